@@ -1,0 +1,923 @@
+"""INR-DOM, a minimal single-script reference on a CPU.
+
+Song, Ha, Park, Park: "Implicit Neural-Representation Learning for Elastic Deformable-Object
+Manipulations" (INR-DOM). The paper has no public code; this file is a runnable reading of it.
+Read it top to bottom like the paper:
+
+  1. Config                        every default, once
+  2. Geometry utilities            FPS, Chamfer, EMD, closed-tube SDF (Sec. IV-A)
+  3. The 2.5D band simulator       pymunk particles + derived heights + crossings (Sec. IV-A)
+  4. Panda velocity interface      simulated gripper and a real-robot adapter (Sec. III-C, IV-B)
+  5. Depth camera                  partial point clouds by z-buffer (Sec. III-A, IV-A)
+  ...                              tasks, model, Stage I, Stage II, CLI follow in later sections
+
+Run `python inr_dom.py --help` for the command line.  Units are metres, seconds, kilograms; the
+table is the plane z = 0, x right, y away from the camera, z up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from dataclasses import dataclass, field, fields
+from typing import Callable, Optional
+
+import numpy as np
+import pymunk
+import pymunk.batch
+from scipy.spatial.transform import Rotation
+
+# ==================================================================================================
+# 1. Config: every default of the reference, declared once
+# ==================================================================================================
+# `Config()` is the CPU default; `Config.paper()` the paper's numbers where they differ.
+
+
+@dataclass
+class Config:
+    # --- 2.5D band simulator (DESIGN Sec. 1; numbers found stable by a prototype) -----------------
+    dt: float = 0.005  # physics step [s]; 10 ms tunnels off thin poles at 2x stretch
+    substeps: int = 20  # physics steps per control step: 20 x 5 ms = the paper's 10 Hz policy
+    particle_mass: float = 1e-3  # mass of one band particle [kg]
+    spring_omega: float = 150.0  # neighbour spring stiffness k = m omega^2 [rad/s]
+    bend_ratio: float = 1.0 / 9.0  # second-neighbour (bending) stiffness as a fraction of k
+    damping_ratio: float = 0.5  # spring damping ratio
+    space_damping: float = math.exp(-10.0)  # velocity kept per second: table friction, quasi-static
+    collision_slop: float = 1e-4  # pymunk's allowed overlap [m]; its default 0.1 is 10 cm here
+    spacing_max_csd: float = 2.5  # spacing at 2x stretch <= this many particle radii ...
+    spacing_pole_clear: float = 1.0  # ... and <= r + this x the thinnest obstacle radius
+    tent_slope: float = 1.0  # height fall-off per metre of arc from a raised particle ("tent")
+    height_iters: int = 3  # fixed-point passes of the height rules (stacks up to 3 deep)
+    crossing_gap: float = 0.95  # a new crossing needs a height gap >= this x d_CSD (rule 1)
+    max_stretch: float = 3.0  # a spring longer than this x its rest length ends the episode
+    # --- simulated parallel-jaw gripper (DESIGN Sec. 2) -------------------------------------------
+    grasp_radius: float = 0.012  # jaw capture radius around the tip, in x-y [m]
+    grasp_height: float = 0.012  # ... and its vertical reach beyond the particle radius [m]
+    grasp_max_force: float = 2.0  # force limit of the pins that hold grasped particles [N]
+    jaw_margin: int = 2  # particles beside the held ones that count as inside the jaws (rule 4)
+    lobe_particles: int = 6  # arc (in particles, each strand) of a lobe turned by a jaw event
+    ramp_particles: int = 2  # particles per strand placed on the axis where the new crossing is
+    v_max: float = 0.10  # end-effector speed limit [m/s]
+    w_max: float = math.pi / 2  # end-effector angular speed limit [rad/s]
+    workspace_lo: tuple = (-0.30, -0.30, 0.0)  # workspace box, lower corner [m]
+    workspace_hi: tuple = (0.30, 0.30, 0.25)  # workspace box, upper corner [m]
+    gripper_radius: float = 0.006  # footprint of the jaw tips, kept out of obstacles [m]
+    # --- real-robot adapter (Sec. IV-B: 10 Hz policy over a 1 kHz impedance controller) ----------
+    control_hz: float = 10.0  # policy rate [Hz]
+    watchdog_s: float = 0.3  # no action for this long -> command zero velocity [s]
+    # --- depth camera (DESIGN Sec. 3) --------------------------------------------------------------
+    n_points: int = 128  # N_p, points per partial cloud after FPS (paper: 1024)
+    n_medial: int = 128  # medial-axis nodes tracked along the band (Sec. IV-A)
+    n_complete: int = 1024  # points of the complete cloud p-bar
+    # ----------------------------------------------------------------------------------------------
+    seed: int = 0  # master seed
+
+    @classmethod
+    def paper(cls) -> "Config":
+        """The paper's numbers (Sec. III, IV-A) where they differ from the CPU default."""
+        return cls(n_points=1024)
+
+    def replace(self, **changes) -> "Config":
+        names = {f.name for f in fields(self)}
+        unknown = sorted(set(changes) - names)
+        if unknown:
+            raise ValueError(f"unknown config field(s) {unknown}; valid: {sorted(names)}")
+        return Config(**{**{n: getattr(self, n) for n in names}, **changes})
+
+
+# ==================================================================================================
+# 2. Geometry utilities
+# ==================================================================================================
+
+
+def cyclic_distance(i, j, n: int):
+    """Index distance along a closed ring of n particles."""
+    d = np.abs(np.asarray(i) - np.asarray(j)) % n
+    return np.minimum(d, n - d)
+
+
+def segment_intersections(xy: np.ndarray):
+    """All x-y intersections of the closed polyline xy (n, 2) with itself.
+
+    Returns (a, b, ta, tb): segment a = (a, a+1) meets segment b = (b, b+1) at parameters ta, tb in
+    [0, 1), with a < b and the two segments not adjacent.
+    """
+    n = len(xy)
+    p, d = xy, np.roll(xy, -1, axis=0) - xy  # segment starts (n, 2) and directions (n, 2)
+    a, b = np.triu_indices(n, k=2)
+    keep = cyclic_distance(a, b, n) > 1
+    a, b = a[keep], b[keep]
+    r, s = d[a], d[b]
+    denom = r[:, 0] * s[:, 1] - r[:, 1] * s[:, 0]  # cross(r, s)
+    qp = p[b] - p[a]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ta = (qp[:, 0] * s[:, 1] - qp[:, 1] * s[:, 0]) / denom
+        tb = (qp[:, 0] * r[:, 1] - qp[:, 1] * r[:, 0]) / denom
+    hit = (np.abs(denom) > 1e-15) & (ta >= 0) & (ta < 1) & (tb >= 0) & (tb < 1)
+    return a[hit], b[hit], ta[hit], tb[hit]
+
+
+def cross2(u, v):
+    """z component of the cross product of 2-D vectors (..., 2)."""
+    return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+
+
+# ==================================================================================================
+# 3. The 2.5D elastic-band simulator (Sec. IV-A; DESIGN Sec. 1)
+# ==================================================================================================
+# The paper simulates bands in IsaacSim. Here a band is a closed ring of pymunk circles on the
+# table plane: neighbours joined by stiff springs (stretch), second neighbours by weaker ones
+# (bending, with the circle as the rest shape). pymunk moves particles in x-y only; the third
+# dimension is *derived* each physics step, never integrated:
+#   * a resting particle sits on its support: the table, the top of an obstacle it is "HIGH" over,
+#     or the band particle it crosses over (sphere resting on sphere);
+#   * a held particle follows the gripper;
+#   * every other particle is at least as high as a "tent" hanging from each raised particle,
+#     falling off with arc length at `tent_slope`, so a lifted band looks like a lifted band.
+# Obstacles (poles, groove walls, the cylinder) are static pymunk shapes with a height. A particle
+# whose bottom rises above an obstacle's top becomes HIGH for that obstacle's height class (its
+# shape filter stops colliding with it, in C) and becomes LOW again only once it overlaps no such
+# obstacle in x-y (hysteresis: a contact re-enabled mid-overlap would pop particles through walls).
+#
+# Crossings make the projected knot diagram honest. Band particles collide with each other, except
+# chain neighbours, through one `pre_solve` callback. On first contact of a pair (i, j) it decides:
+#   rule 2: a pair next to an existing crossing entry inherits its over/under order;
+#   rule 3: ... unless the neighbouring entries disagree (two equal-sign crossings of a real twist
+#           meeting): then the pair collides, and the twist cannot undo itself;
+#   rule 4: a pair inside the gripper's jaws and its tent never becomes a crossing, so a crossing
+#           cannot slide into the grasp and vanish there;
+#   rule 1: otherwise a new crossing needs a height gap >= `crossing_gap` d_CSD (lifted over);
+#   else the pair collides. A rejected pair stays rejected until pymunk's `separate`, where its
+#   entry is dropped (rule 5). Annihilation of a lifted-over-and-laid-back strand (an R-II pair of
+#   opposite signs) needs no code: its two crossings slide together and the entries merge.
+# The signed twist count T is computed from centre-line segment intersections, the over/under of
+# each intersection read from the crossing table (rule 6). T may change only by a jaw event
+# (Sec. 4 below); any other change, or an intersection with no table entry (a strand passed
+# through another), ends the episode with that reason. Sign convention: with t_over and t_under
+# the strand tangents in particle-index order, a crossing's sign is sign((t_over x t_under) . z).
+
+BAND, CATEGORY_BITS = 1, 15  # shape-filter bit of band particles; obstacle height classes < 15
+
+
+@dataclass(frozen=True)
+class BandType:
+    """A circular band: inside diameter d_ID and cross-section diameter d_CSD [m] (Sec. IV-A)."""
+
+    d_id: float
+    d_csd: float
+
+    def __post_init__(self):
+        if not (0.06 - 1e-9 <= self.d_id <= 0.14 + 1e-9 and 0.01 - 1e-9 <= self.d_csd <= 0.03 + 1e-9):
+            raise ValueError(
+                f"unknown band size d_ID={self.d_id} m, d_CSD={self.d_csd} m: the paper's test set "
+                "spans d_ID in [0.06, 0.14] m and d_CSD in [0.01, 0.03] m")
+
+    @property
+    def r(self) -> float:  # particle radius = half the cross-section
+        return self.d_csd / 2
+
+    @property
+    def rest_length(self) -> float:  # centre-line length L0 = pi (d_ID + d_CSD)
+        return math.pi * (self.d_id + self.d_csd)
+
+    def __str__(self):
+        return f"ID{self.d_id * 100:.0f}-CSD{self.d_csd * 100:.0f}"
+
+
+# The nine band types of the occlusion-recovery study (Sec. IV-A): ID x CSD in {6,10,14} x {1,2,3} cm.
+BAND_TYPES = tuple(BandType(i, c) for i in (0.06, 0.10, 0.14) for c in (0.01, 0.02, 0.03))
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A static obstacle with a height: an upright cylinder (pole, O-ring cylinder) or an
+    axis-aligned box (groove wall). Lifted particles whose bottom clears `z_top` pass over it."""
+
+    kind: str  # "cylinder" or "box"
+    center: tuple  # (x, y) [m]
+    radius: float = 0.0  # cylinder radius [m]
+    half_size: tuple = (0.0, 0.0)  # box half extents (hx, hy) [m]
+    z_bottom: float = 0.0
+    z_top: float = 0.05
+
+    def __post_init__(self):
+        if self.kind not in ("cylinder", "box"):
+            raise ValueError(f"unknown obstacle kind {self.kind!r}; valid: 'cylinder', 'box'")
+
+    def footprint_distance(self, xy: np.ndarray) -> np.ndarray:
+        """Signed x-y distance (n,) from points xy (n, 2) to the footprint (negative inside)."""
+        d = xy - np.asarray(self.center)
+        if self.kind == "cylinder":
+            return np.linalg.norm(d, axis=1) - self.radius
+        q = np.abs(d) - np.asarray(self.half_size)
+        return np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(axis=1), 0)
+
+    def push_out(self, xy: np.ndarray, clearance: float) -> np.ndarray:
+        """The point xy (2,) moved to the nearest place at least `clearance` outside the footprint."""
+        d = self.footprint_distance(xy[None])[0]
+        if d >= clearance:
+            return xy
+        eps = 1e-6
+        grad = np.array([(self.footprint_distance((xy + e)[None])[0] - d) / eps
+                         for e in (np.array([eps, 0.0]), np.array([0.0, eps]))])
+        norm = np.linalg.norm(grad)
+        grad = grad / norm if norm > 0 else np.array([1.0, 0.0])
+        return xy + (clearance - d) * grad
+
+
+def particle_count(band: BandType, cfg: Config, r_min_obstacle: float = 0.01) -> int:
+    """Particles on the ring so that at 2x stretch neither a thin pole nor a strand slips between
+    two neighbours: 2 L0 / n <= min(2.5 r, r + R_min) (DESIGN Sec. 1)."""
+    spacing = min(cfg.spacing_max_csd * band.r, band.r + cfg.spacing_pole_clear * r_min_obstacle)
+    return int(math.ceil(2 * band.rest_length / spacing))
+
+
+def circle_centres(band: BandType, n: int, center=(0.0, 0.0)) -> np.ndarray:
+    """The band's rest shape: n centres (n, 2) on the circle of diameter d_ID + d_CSD."""
+    u = 2 * np.pi * np.arange(n) / n
+    return np.asarray(center) + (band.d_id + band.d_csd) / 2 * np.stack([np.cos(u), np.sin(u)], 1)
+
+
+def looped_centres(n: int, half_gap: float, lobe_radius: float, half_twists: int) -> np.ndarray:
+    """A band looped around two poles at (-half_gap, 0) and (+half_gap, 0), its two strands
+    between the poles twisted by `half_twists` half turns about the x axis (n, 3).
+
+    The third column is only the geometric height of the twisted ribbon; where the strands
+    overlap it decides which one is on top, so `BandSim(..., centres=...)` starts with exactly
+    |half_twists| crossings of equal sign: T = half_twists (tested).
+    """
+    m = 4000
+    s = np.linspace(0.0, 1.0, m, endpoint=False)
+    x = -half_gap + 2 * half_gap * s
+    phi = -half_twists * np.pi * (3 * s ** 2 - 2 * s ** 3)  # smooth from 0 to k pi
+    top = np.stack([x, lobe_radius * np.cos(phi), lobe_radius * np.sin(phi)], 1)
+    bottom = np.stack([x[::-1], -lobe_radius * np.cos(phi[::-1]), -lobe_radius * np.sin(phi[::-1])], 1)
+    end_y = top[-1, 1]  # the top strand arrives on the right at +rho (k even) or -rho (k odd)
+    u = np.linspace(0, np.pi, m // 4, endpoint=False)
+    sweep = np.sign(end_y) * (np.pi / 2 - u)  # around the right pole to the bottom strand's start
+    right = np.stack([half_gap + lobe_radius * np.cos(sweep), lobe_radius * np.sin(sweep), 0 * u], 1)
+    left_angle = -np.pi / 2 - u  # around the left pole from the bottom strand back to the top
+    left = np.stack([-half_gap + lobe_radius * np.cos(left_angle), lobe_radius * np.sin(left_angle), 0 * u], 1)
+    curve = np.concatenate([top, right, bottom, left])  # (4 m + ..., 3) closed, dense
+    seg = np.linalg.norm(np.diff(curve[:, :2], axis=0, append=curve[:1, :2]), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)[:-1]])
+    target = np.linspace(0, seg.sum(), n, endpoint=False)
+    return np.stack([np.interp(target, arc, curve[:, d]) for d in range(3)], 1)
+
+
+class BandSim:
+    """One band, its obstacles and the simulated gripper in a pymunk space.
+
+    `centres` (n, 2) or (n, 3) places the band (default: its rest circle at the origin); with a
+    third column the heights decide over/under of the pairs that overlap at the start, which is how
+    twisted starting states are built geometrically. `step()` runs one control step (`substeps`
+    physics steps) of the gripper's current command.
+    """
+
+    def __init__(self, band: BandType, obstacles=(), cfg: Config = None, centres=None, n=None):
+        self.cfg = cfg = cfg or Config()
+        self.band, self.obstacles = band, tuple(obstacles)
+        r_min = min([o.radius for o in self.obstacles if o.kind == "cylinder"] + [0.01])
+        self.n = n or (len(centres) if centres is not None else particle_count(band, cfg, r_min))
+        self.r = band.r
+        self.rest_spacing = band.rest_length / self.n
+        if centres is None:
+            centres = circle_centres(band, self.n)
+        centres = np.asarray(centres, dtype=float)
+        if centres.shape not in ((self.n, 2), (self.n, 3)) or not np.isfinite(centres).all():
+            raise ValueError(f"centres must be a finite ({self.n}, 2) or ({self.n}, 3) array, "
+                             f"got shape {centres.shape}")
+        self.space = space = pymunk.Space()
+        space.collision_slop = cfg.collision_slop
+        space.damping = cfg.space_damping
+        # Obstacles: one shape-filter bit pair per distinct height (LOW particles collide with it).
+        heights = sorted({o.z_top for o in self.obstacles})
+        if len(heights) > CATEGORY_BITS - 1:
+            raise ValueError(f"at most {CATEGORY_BITS - 1} distinct obstacle heights")
+        self.obstacle_class = np.array([heights.index(o.z_top) for o in self.obstacles], dtype=int)
+        self.class_top = np.array(heights)
+        all_obstacle_bits = 0
+        for o, c in zip(self.obstacles, self.obstacle_class):
+            body = space.static_body
+            if o.kind == "cylinder":
+                shape = pymunk.Circle(body, o.radius, tuple(o.center))
+            else:
+                hx, hy = o.half_size
+                cx, cy = o.center
+                shape = pymunk.Poly(body, [(cx - hx, cy - hy), (cx + hx, cy - hy),
+                                           (cx + hx, cy + hy), (cx - hx, cy + hy)])
+            shape.friction = 0.0
+            shape.filter = pymunk.ShapeFilter(categories=1 << (16 + c), mask=1 << (1 + c))
+            all_obstacle_bits |= 1 << (16 + c)
+            space.add(shape)
+        self._obstacle_bits = all_obstacle_bits
+        # Band particles and springs.
+        m = cfg.particle_mass
+        k = m * cfg.spring_omega ** 2
+        damp = 2 * cfg.damping_ratio * math.sqrt(k * m)
+        self.bodies, self.shapes = [], []
+        self._buffer = pymunk.batch.Buffer()
+        for i in range(self.n):
+            body = pymunk.Body(m, float("inf"))
+            body.position = tuple(centres[i, :2])
+            shape = pymunk.Circle(body, self.r)
+            shape.friction, shape.collision_type, shape.idx = 0.0, BAND, i
+            self.bodies.append(body)
+            self.shapes.append(shape)
+            space.add(body, shape)
+        rest_radius = band.rest_length / (2 * np.pi)
+        for offset, stiffness in ((1, k), (2, k * cfg.bend_ratio)):
+            rest = 2 * rest_radius * math.sin(math.pi * offset / self.n)
+            for i in range(self.n):
+                s = pymunk.DampedSpring(self.bodies[i], self.bodies[(i + offset) % self.n],
+                                        (0, 0), (0, 0), rest, stiffness, damp * stiffness / k)
+                s.collide_bodies = False  # chain neighbours never self-collide (in C, at no cost)
+                space.add(s)
+        self.spring_rest = 2 * rest_radius * math.sin(math.pi / self.n)
+        # Per-particle state of the half dimension.
+        self.z = np.full(self.n, self.r)
+        self.high = np.zeros((self.n, len(heights)), dtype=bool)  # HIGH per obstacle height class
+        self._filter_key = np.full(self.n, -1)
+        self.crossings: dict = {}  # (lo, hi) particle pair -> index of the particle on top
+        space.on_collision(BAND, BAND, pre_solve=self._band_contact, separate=self._band_separate)
+        self.gripper = SimGripper(self)
+        self.held = np.zeros(self.n, dtype=bool)
+        self.events = 0  # jaw events so far (each changes T by exactly one)
+        self.truncation: Optional[str] = None  # why the episode must end, once it must
+        if centres.shape[1] == 3:
+            self._record_initial_crossings(centres)
+        self._update_heights(self.xy())
+        self._update_filters()
+        self.twist_count = self.twist()
+        if self.truncation is None and self._leak:
+            raise ValueError("the starting state has a strand crossing another with no over/under")
+
+    # --- state ------------------------------------------------------------------------------------
+    def xy(self) -> np.ndarray:
+        """Particle centres in the table plane (n, 2), read from pymunk in one batch call."""
+        self._buffer.clear()
+        pymunk.batch.get_space_bodies(self.space, pymunk.batch.BodyFields.POSITION, self._buffer)
+        return np.frombuffer(self._buffer.float_buf(), dtype=np.float64).reshape(-1, 2)[: self.n].copy()
+
+    def centres(self) -> np.ndarray:
+        """Particle centres with their derived heights (n, 3)."""
+        return np.column_stack([self.xy(), self.z])
+
+    def velocities(self) -> np.ndarray:
+        return np.array([b.velocity for b in self.bodies])
+
+    def band_length(self) -> float:
+        xy = self.xy()
+        return float(np.linalg.norm(np.roll(xy, -1, 0) - xy, axis=1).sum())
+
+    # --- crossings (rules 1-5) --------------------------------------------------------------------
+    def _record_initial_crossings(self, centres: np.ndarray):
+        """Pairs overlapping at the start take their over/under from the given heights."""
+        xy = centres[:, :2]
+        d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+        i, j = np.where(np.triu(d < 2 * self.r, k=1) & (cyclic_distance(*np.indices(d.shape), self.n) > 2))
+        for a, b in zip(i, j):
+            self.crossings[(a, b)] = a if centres[a, 2] >= centres[b, 2] else b
+
+    def _in_jaws(self, i: int) -> bool:
+        """Particle i is held, or within `jaw_margin` particles of a held one."""
+        if not self.held.any():
+            return False
+        held = np.flatnonzero(self.held)
+        return bool(cyclic_distance(held, i, self.n).min() <= self.cfg.jaw_margin)
+
+    def _lifted_with_grasp(self, i: int) -> bool:
+        """Particle i hangs in the tent of the grasp (raised above its resting height)."""
+        return bool(self.held.any() and self.z[i] > self._floor[i] + 1e-4)
+
+    def _inherited_order(self, i: int, j: int):
+        """Rule 2/3: the over particle a new pair (i, j) inherits from neighbouring entries, None if
+        there are none, or "conflict" if they disagree."""
+        votes = set()
+        for (a, b), over in self.crossings.items():
+            under = b if over == a else a
+            for p, q in ((i, j), (j, i)):
+                if cyclic_distance(over, p, self.n) <= 2 and cyclic_distance(under, q, self.n) <= 2:
+                    votes.add(p)
+        if not votes:
+            return None
+        return votes.pop() if len(votes) == 1 else "conflict"
+
+    def _band_contact(self, arbiter, space, data):
+        a, b = arbiter.shapes
+        i, j = sorted((a.idx, b.idx))
+        if (i, j) in self.crossings:
+            arbiter.process_collision = False
+            return
+        if not arbiter.is_first_contact:
+            return
+        jaws = (self._in_jaws(i) and self._lifted_with_grasp(j)) or \
+               (self._in_jaws(j) and self._lifted_with_grasp(i))
+        if jaws:  # rule 4
+            return
+        order = self._inherited_order(i, j)
+        if order == "conflict":  # rule 3: equal-sign crossings meet and collide
+            return
+        if order is None and abs(self.z[i] - self.z[j]) >= self.cfg.crossing_gap * self.band.d_csd:
+            order = i if self.z[i] > self.z[j] else j  # rule 1: arrived above with a height gap
+        if order is not None:
+            self.crossings[(i, j)] = order
+            arbiter.process_collision = False
+
+    def _band_separate(self, arbiter, space, data):
+        a, b = arbiter.shapes
+        self.crossings.pop(tuple(sorted((a.idx, b.idx))), None)  # rule 5
+
+    # --- heights ----------------------------------------------------------------------------------
+    def _arc_matrix(self, xy: np.ndarray) -> np.ndarray:
+        """Arc-length distance between every pair of particles along the ring (n, n)."""
+        seg = np.linalg.norm(np.roll(xy, -1, 0) - xy, axis=1)
+        s = np.concatenate([[0.0], np.cumsum(seg)[:-1]])
+        d = np.abs(s[:, None] - s[None])
+        return np.minimum(d, seg.sum() - d)
+
+    def _obstacle_overlap(self, xy: np.ndarray) -> np.ndarray:
+        """(n, n_obstacles): particle overlaps the obstacle's footprint in x-y."""
+        if not self.obstacles:
+            return np.zeros((len(xy), 0), dtype=bool)
+        return np.stack([o.footprint_distance(xy) < self.r for o in self.obstacles], axis=1)
+
+    def _update_heights(self, xy: np.ndarray):
+        """Derive z for every particle: support, held, tent (DESIGN Sec. 1, 'Heights')."""
+        overlap = self._obstacle_overlap(xy)
+        floor = np.full(self.n, self.r)  # resting on the table
+        if self.obstacles:
+            high_over = overlap & self.high[:, self.obstacle_class]  # HIGH over an obstacle
+            tops = np.where(high_over, np.array([o.z_top for o in self.obstacles]), 0.0)
+            floor = np.maximum(floor, tops.max(axis=1) + self.r)
+        self._floor = floor
+        held = self.held
+        z = floor.copy()
+        z[held] = self.gripper.held_heights()
+        arc = None
+        pairs = np.array([(over, b if over == a else a) for (a, b), over in self.crossings.items()],
+                         dtype=int).reshape(-1, 2)
+        for _ in range(self.cfg.height_iters):
+            support = floor.copy()
+            if len(pairs):
+                o, u = pairs[:, 0], pairs[:, 1]
+                gap = np.sqrt(np.maximum((2 * self.r) ** 2 - ((xy[o] - xy[u]) ** 2).sum(1), 0))
+                np.maximum.at(support, o, z[u] + gap)  # sphere resting on sphere
+            z = support
+            z[held] = self.gripper.held_heights()
+            raised = np.flatnonzero(z > floor + 1e-9)  # the tent hangs from raised particles only
+            if len(raised):
+                if arc is None:
+                    arc = self._arc_matrix(xy)
+                    np.fill_diagonal(arc, np.inf)
+                tent = (z[raised][None, :] - self.cfg.tent_slope * arc[:, raised]).max(axis=1)
+                z = np.maximum(z, tent)
+                z[held] = self.gripper.held_heights()
+        self.z = z
+        # HIGH/LOW with hysteresis, per obstacle height class.
+        if len(self.class_top):
+            bottom_above = (z - self.r)[:, None] > self.class_top[None, :]
+            over_class = np.zeros_like(self.high)
+            for c in range(len(self.class_top)):
+                over_class[:, c] = overlap[:, self.obstacle_class == c].any(axis=1)
+            self.high = bottom_above | (self.high & over_class)
+
+    def _update_filters(self):
+        """Shape filters from HIGH/LOW: a LOW particle collides with that height class."""
+        low_bits = (~self.high).astype(np.int64) @ (2 << np.arange(self.high.shape[1], dtype=np.int64))
+        for i in np.flatnonzero(low_bits != self._filter_key):
+            self.shapes[i].filter = pymunk.ShapeFilter(
+                categories=BAND | int(low_bits[i]), mask=BAND | SimGripper.GRIPPER_BIT | self._obstacle_bits)
+        self._filter_key = low_bits
+
+    # --- topology: the signed twist count (rule 6) --------------------------------------------------
+    def crossing_list(self, xy=None, table=None):
+        """The knot diagram's crossings: [(a, b, over_segment, sign)] for each intersection of
+        centre-line segments a and b, over/under read from the crossing table. Sets `_leak` if an
+        intersection has no entry. `xy` and `table` default to the current state."""
+        xy = self.xy() if xy is None else xy
+        table = self.crossings if table is None else table
+        a, b, _, _ = segment_intersections(xy)
+        out, self._leak = [], False
+        t = np.roll(xy, -1, 0) - xy  # segment directions = tangents in index order (n, 2)
+        for sa, sb in zip(a, b):
+            over = self._segment_order(sa, sb, table)
+            if over is None:
+                self._leak = True
+                continue
+            under = sb if over == sa else sa
+            out.append((sa, sb, over, int(np.sign(cross2(t[over], t[under])))))
+        return out
+
+    def _segment_order(self, sa: int, sb: int, table: dict):
+        """Which segment is on top at their intersection, from the table entries of the particles
+        at and beside the two segments; None if there is no entry (a strand passed through)."""
+        n, votes = self.n, []
+        for da in (0, 1, -1, 2):
+            for db in (0, 1, -1, 2):
+                i, j = (sa + da) % n, (sb + db) % n
+                over = table.get((min(i, j), max(i, j)))
+                if over is not None:
+                    votes.append(sa if over == i else sb)
+            if votes:
+                break
+        return max(set(votes), key=votes.count) if votes else None
+
+    def twist(self) -> int:
+        """Signed twist count T: the sum of crossing signs (in half twists)."""
+        return int(sum(sign for *_, sign in self.crossing_list()))
+
+    # --- stepping ---------------------------------------------------------------------------------
+    def step(self, substeps: Optional[int] = None) -> Optional[str]:
+        """Run one control step of the gripper's current command. Returns the truncation reason
+        once the band has left the simulator's valid regime (NaN, over-stretch, topology leak)."""
+        for _ in range(substeps or self.cfg.substeps):
+            self.physics_step()
+            if self.truncation:
+                return self.truncation
+        self._check_topology()
+        return self.truncation
+
+    def physics_step(self):
+        """One physics step: gripper kinematics, pymunk, then the derived half dimension."""
+        if self.truncation:
+            return
+        self.gripper.integrate(self.cfg.dt)
+        self.space.step(self.cfg.dt)
+        xy = self.xy()
+        self._update_heights(xy)
+        self._update_filters()
+        self.gripper.after_physics_step()
+        if not np.isfinite(xy).all():
+            self.truncation = "nan: the physics produced a non-finite particle position"
+            return
+        seg = np.linalg.norm(np.roll(xy, -1, 0) - xy, axis=1)
+        if seg.max() > self.cfg.max_stretch * self.spring_rest:
+            self.truncation = f"overstretch: a spring reached {seg.max() / self.spring_rest:.1f}x rest"
+
+    def _check_topology(self):
+        """Rule 6: T changes only by a jaw event; an unordered intersection is a leak."""
+        t = self.twist()
+        if self._leak:
+            self.truncation = "topology: a strand passed through another (intersection, no entry)"
+        elif t != self.twist_count + self.gripper.pending_twist_change:
+            self.truncation = (f"topology: twist changed from {self.twist_count} to {t} "
+                               "without a jaw event")
+        self.twist_count = t
+        self.gripper.pending_twist_change = 0
+
+    # --- jaw events: yaw acts on the band as a discrete half twist (DESIGN Sec. 2) -------------------
+    def _strand_offsets(self):
+        """Held run h0..h1 (contiguous in index order) and the two strands leaving the jaws:
+        A(k) = h1 + k and B(k) = h0 - k."""
+        held, n = self.held, self.n
+        starts = np.flatnonzero(held & ~np.roll(held, 1))
+        h0 = int(starts[0])
+        h1 = int((h0 + held.sum() - 1) % n)
+        return h0, h1
+
+    def _nearest_crossing(self, h0: int, h1: int):
+        """X: the diagram crossing between the two strands leaving the jaws that is nearest to
+        them (smallest enclosed lobe). Returns (ka, kb, sign, table entries at X) or None."""
+        n, best = self.n, None
+        for sa, sb, _, sign in self.crossing_list():
+            for u, v in ((sa, sb), (sb, sa)):  # u on strand A's side, v on strand B's
+                ka, kb = (u + 1 - h1) % n, (h0 - v) % n  # segment u = (u, u+1): its far particle
+                if ka >= 1 and kb >= 1 and ka + kb + self.held.sum() <= n:
+                    if best is None or ka + kb < best[0] + best[1]:
+                        best = (ka, kb, sign, u, v)
+        if best is None:
+            return None
+        ka, kb, sign, u, v = best
+        group = [key for key in self.crossings
+                 if min(cyclic_distance(key[0], u, n) + cyclic_distance(key[1], v, n),
+                        cyclic_distance(key[1], u, n) + cyclic_distance(key[0], v, n)) <= 5]
+        return ka, kb, sign, group
+
+    def jaw_event(self, direction: int) -> bool:
+        """A half twist of sign `direction` applied at the jaws (T changes by exactly +direction).
+
+        Cancel: if the nearest crossing X between the strands leaving the jaws has sign -direction,
+        mirror the lobe (jaws to X) across the line from the gripper through X and drop X.
+        Create: otherwise turn the lobe (jaws to a root beyond X, or `lobe_particles` long) by 180
+        degrees about the line from the gripper to its root: in projection a mirror with
+        over/under swapped inside the lobe, and the strands re-join the rest of the band through a
+        ramp where they cross once, on top the strand that makes the new crossing's sign
+        `direction`. Returns False (deferred) if it would put a resting particle into an obstacle.
+        """
+        n, xy = self.n, self.xy()
+        h0, h1 = self._strand_offsets()
+        g = self.gripper.position[:2]
+        A = lambda k: (h1 + k) % n  # noqa: E731  (strand A leaves the jaws at h1)
+        B = lambda k: (h0 - k) % n  # noqa: E731  (strand B leaves the jaws at h0)
+        x = self._nearest_crossing(h0, h1)
+        cancel = x is not None and x[2] == -direction
+        free = (n - int(self.held.sum())) // 2 - self.cfg.ramp_particles - 2
+        if cancel:
+            ka, kb, _, group = x
+            lobe_a, lobe_b = range(1, ka + 1), range(1, kb + 1)
+            axis_end = (xy[A(ka)] + xy[B(kb)]) / 2
+        elif x is not None:
+            # X has the sign this turn would add: the new crossing would sit beside an equal one
+            # at the jaws, where the 2.5D table cannot keep two equal crossings of the same two
+            # strands apart (prototype: they leak). The event waits; see README "Deviations".
+            return False
+        else:
+            sep = lambda k: np.linalg.norm(xy[A(k)] - xy[B(k)])  # noqa: E731
+            first = self.cfg.jaw_margin + 1  # root at the lobe's narrowest neck past the jaws
+            k = min(range(first, max(first, min(self.cfg.lobe_particles, free)) + 1), key=sep)
+            if k > free:
+                return False
+            lobe_a = lobe_b = range(1, k + 1)
+            axis_end = (xy[A(k)] + xy[B(k)]) / 2
+        lobe = np.array([A(k) for k in lobe_a] + [B(k) for k in lobe_b] + list(np.flatnonzero(self.held)))
+        u = axis_end - g
+        if np.linalg.norm(u) < 1e-6:
+            return False
+        u = u / np.linalg.norm(u)
+        new = xy.copy()
+        rel = xy[lobe] - g
+        new[lobe] = g + 2 * (rel @ u)[:, None] * u - rel  # mirror across the axis (n_lobe, 2)
+        w = np.array([-u[1], u[0]])  # unit normal of the axis
+        k = len(lobe_a)
+        # Ramp long enough that its springs stay below 1.5x rest across the lobe's width.
+        width = np.linalg.norm(xy[A(k)] - xy[B(k)])
+        R = max(self.cfg.ramp_particles, math.ceil(width / (1.5 * self.spring_rest)) - 1)
+        if not cancel and k + R + 1 > free + self.cfg.ramp_particles:
+            return False
+        ramp_a = [A(k + m) for m in range(0, R + 2)]
+        ramp_b = [B(k + m) for m in range(0, R + 2)]
+        if cancel:  # each strand's particles near X move at least r + 1 mm to their new side
+            for strand, ks in ((A, lobe_a), (B, lobe_b)):
+                side = np.sign(np.mean((new[[strand(k) for k in ks]] - g) @ w)) or 1.0
+                for k in list(ks)[-3:]:
+                    i = strand(k)
+                    off = (new[i] - g) @ w
+                    new[i] += (side * max(abs(off), self.r + 1e-3) - off) * w
+        else:  # the ramp: straight from the turned lobe back to the band, the strands crossing
+            for strand in (A, B):
+                p0, p1 = new[strand(k)], new[strand(k + R + 1)]
+                for m in range(1, R + 1):
+                    new[strand(k + m)] = p0 + (p1 - p0) * m / (R + 1)
+            lobe = np.concatenate([lobe, ramp_a, ramp_b])
+        # Deferred if a moved particle resting at table height would land inside an obstacle.
+        for o, c in zip(self.obstacles, self.obstacle_class):
+            inside = o.footprint_distance(new[lobe]) < self.r
+            if (inside & ~self.high[lobe, c]).any():
+                return False
+        table = dict(self.crossings)
+        if cancel:
+            for key in group:
+                table.pop(key, None)
+        else:
+            turned = set(int(i) for i in lobe[: len(lobe_a) + len(lobe_b) + int(self.held.sum())])
+            for key in list(table):
+                a, b = key
+                if a in turned and b in turned:  # a 3-D half turn swaps over and under
+                    table[key] = b if table[key] == a else a
+                elif a in turned or b in turned or a in ramp_a + ramp_b or b in ramp_a + ramp_b:
+                    del table[key]  # straddles the root
+            ta = new[A(k + R + 1)] - new[A(k)]  # strand A runs with the particle index ...
+            tb = new[B(k)] - new[B(k + R + 1)]  # ... strand B against it, so reverse
+            a_on_top = np.sign(cross2(ta, tb)) == direction
+            for i in ramp_a:
+                for j in ramp_b:
+                    if np.linalg.norm(new[i] - new[j]) < 2 * self.r + 1e-3:
+                        table[(min(i, j), max(i, j))] = i if a_on_top else j
+        # The contract (rule 6): an event changes T by exactly `direction`, or it waits.
+        before = sum(c[3] for c in self.crossing_list())
+        after = sum(c[3] for c in self.crossing_list(new, table))
+        if self._leak or after != before + direction:
+            self._leak = False
+            return False
+        self.crossings = table
+        for i in np.unique(lobe):
+            self.bodies[i].position = tuple(new[i])
+            self.bodies[i].velocity = (0.0, 0.0)
+        self.gripper.repin()
+        self.events += 1
+        return True
+
+
+# ==================================================================================================
+# 4. The Panda velocity interface (Sec. III-C "Action", Sec. IV-B; DESIGN Sec. 2)
+# ==================================================================================================
+# The paper's policy sends a_t = (v in R^3, w in R^3, gripper in {0, 1}) at 10 Hz to a 1 kHz
+# Cartesian impedance controller. One interface, two backends:
+#   SimGripper        a kinematic gripper in the band simulator: its 6-DoF pose integrates the
+#                     twist each physics step, clamped to speed limits, the workspace box and the
+#                     outside of obstacles; closing pins the particles inside the jaws (force-
+#                     limited pivots), opening releases them. Held particles keep their x-y offsets
+#                     and follow the translation; pitch and roll change only their heights; yaw
+#                     acts through jaw events (each passage of k x 180 degrees of yaw since the
+#                     grasp, while the held particles clear every obstacle: BandSim.jaw_event).
+#   RealRobotAdapter  the same clamps over user-supplied callables (send a twist, read the state),
+#                     a watchdog that commands zero velocity when no action arrives in time, and
+#                     10 Hz rate control. No robot library is imported.
+# Proprioception s^p = [x_ee (3), q_ee (4, x-y-z-w), xdot_ee (3), w_ee (3), s_gripper (1)].
+
+PROPRIO_DIM = 14
+
+
+def clamp_twist(v, w, cfg: Config):
+    """Scale linear and angular velocity into the speed limits; reject NaN and wrong shapes."""
+    v, w = np.asarray(v, dtype=float), np.asarray(w, dtype=float)
+    if v.shape != (3,) or w.shape != (3,):
+        raise ValueError(f"a twist is v (3,) and w (3,), got {v.shape} and {w.shape}")
+    if not (np.isfinite(v).all() and np.isfinite(w).all()):
+        raise ValueError(f"the twist contains NaN or inf: v={v}, w={w}")
+    for vec, limit in ((v, cfg.v_max), (w, cfg.w_max)):
+        norm = np.linalg.norm(vec)
+        if norm > limit:
+            vec *= limit / norm
+    return v, w
+
+
+class VelocityInterface:
+    """What a policy talks to: a 10 Hz end-effector twist and a gripper command."""
+
+    def command(self, v, w, close: bool) -> None:
+        raise NotImplementedError
+
+    def proprio(self) -> np.ndarray:
+        raise NotImplementedError
+
+
+class SimGripper(VelocityInterface):
+    """The simulated backend: a kinematic parallel-jaw gripper in a BandSim."""
+
+    GRIPPER_BIT = 1 << 15
+
+    def __init__(self, sim: BandSim, position=(0.0, 0.0, 0.1)):
+        self.sim, self.cfg = sim, sim.cfg
+        self.position = np.array(position, dtype=float)
+        self.rotation = Rotation.identity()
+        self.v, self.w = np.zeros(3), np.zeros(3)
+        self.closed = False
+        self.body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+        self.body.position = tuple(self.position[:2])
+        self.shape = pymunk.Circle(self.body, self.cfg.gripper_radius)
+        self.shape.filter = pymunk.ShapeFilter(categories=self.GRIPPER_BIT, mask=0)
+        sim.space.add(self.body, self.shape)
+        self.pins: list = []
+        self.offsets = np.zeros((0, 3))  # held particles' offsets from the tip at the grasp
+        self.grasp_rotation = Rotation.identity()
+        self.yaw_since_grasp = 0.0
+        self.pending_passages: list = []
+        self.pending_twist_change = 0
+
+    # --- VelocityInterface --------------------------------------------------------------------------
+    def command(self, v, w, close: bool) -> None:
+        self.v, self.w = clamp_twist(v, w, self.cfg)
+        if bool(close) != self.closed:
+            self.grasp() if close else self.release()
+
+    def proprio(self) -> np.ndarray:
+        return np.concatenate([self.position, self.rotation.as_quat(), self.v, self.w,
+                               [float(self.closed)]]).astype(np.float32)
+
+    # --- kinematics ---------------------------------------------------------------------------------
+    def integrate(self, dt: float):
+        """Advance the pose by the clamped twist for one physics step."""
+        lo, hi = np.array(self.cfg.workspace_lo), np.array(self.cfg.workspace_hi)
+        target = np.clip(self.position + self.v * dt, lo, hi)
+        clearance = self.cfg.gripper_radius + (self.sim.r if self.closed else 0.0)
+        for o in self.sim.obstacles:  # the jaws never enter an obstacle below its top
+            if target[2] - (self.sim.r if self.closed else 0.0) < o.z_top:
+                target[:2] = o.push_out(target[:2], clearance)
+        self.body.velocity = tuple((target[:2] - self.position[:2]) / dt)
+        self.position = target
+        if self.w.any():
+            self.rotation = Rotation.from_rotvec(self.w * dt) * self.rotation
+        if self.closed:
+            before = self.yaw_since_grasp
+            self.yaw_since_grasp += self.w[2] * dt
+            tol = math.radians(2.0)  # a commanded 180-degree turn counts even if it falls short
+            k0 = math.floor((before + tol) / math.pi)
+            k1 = math.floor((self.yaw_since_grasp + tol) / math.pi)
+            for passage in [1] * max(k1 - k0, 0) + [-1] * max(k0 - k1, 0):
+                if self.pending_passages and self.pending_passages[-1] == -passage:
+                    self.pending_passages.pop()  # turned back before the event could run
+                else:
+                    self.pending_passages.append(passage)
+        # Open and low enough, the jaws push the band; closed or above it, they pass.
+        low = self.position[2] < 2 * self.sim.band.d_csd
+        mask = BAND if (low and not self.closed) else 0
+        if self.shape.filter.mask != mask:
+            self.shape.filter = pymunk.ShapeFilter(categories=self.GRIPPER_BIT, mask=mask)
+
+    def after_physics_step(self):
+        """Run one pending jaw event, if the held particles clear every obstacle."""
+        if not (self.pending_passages and self.closed and self.sim.held.any()):
+            self.pending_passages = [] if not self.closed else self.pending_passages
+            return
+        tops = [o.z_top for o in self.sim.obstacles] or [0.0]
+        clear = (self.sim.z[self.sim.held] - self.sim.r).min() > max(tops)
+        if clear and self.sim.jaw_event(self.pending_passages[0]):
+            self.pending_twist_change += self.pending_passages.pop(0)
+
+    def held_heights(self) -> np.ndarray:
+        """Heights of the held particles: the tip height plus their offsets turned by the pitch
+        and roll since the grasp (yaw does not move them: it acts through jaw events)."""
+        if not len(self.offsets):
+            return np.zeros(0)
+        rel = self.rotation * self.grasp_rotation.inv()
+        return self.position[2] + rel.apply(self.offsets)[:, 2]
+
+    # --- grasping -----------------------------------------------------------------------------------
+    def grasp(self):
+        """Close the jaws: pin the contiguous run of particles inside the capture region."""
+        self.closed = True
+        sim = self.sim
+        xy = sim.xy()
+        d = np.linalg.norm(xy - self.position[:2], axis=1)
+        inside = (d <= self.cfg.grasp_radius) & (np.abs(sim.z - self.position[2]) <= sim.r + self.cfg.grasp_height)
+        if not inside.any():
+            return
+        # Keep the contiguous run around the nearest particle (one strand between the jaws).
+        centre = int(np.argmin(np.where(inside, d, np.inf)))
+        held = np.zeros(sim.n, dtype=bool)
+        for step in (1, -1):
+            i = centre
+            while inside[i] and not held[i]:
+                held[i] = True
+                i = (i + step) % sim.n
+        sim.held = held
+        self.grasp_rotation = self.rotation
+        self.yaw_since_grasp = 0.0
+        self.pending_passages = []
+        idx = np.flatnonzero(held)
+        self.offsets = np.column_stack([xy[idx] - self.position[:2], sim.z[idx] - self.position[2]])
+        self.offsets[:, 2] = np.maximum(self.offsets[:, 2], -sim.r)  # held no lower than the tip
+        self.repin()
+
+    def repin(self):
+        """(Re)create the force-limited pins from the gripper to the held particles."""
+        sim = self.sim
+        for pin in self.pins:
+            sim.space.remove(pin)
+        self.pins = []
+        idx = np.flatnonzero(sim.held)
+        xy = sim.xy()
+        self.offsets[:, :2] = xy[idx] - self.position[:2]
+        for i, off in zip(idx, self.offsets):
+            pin = pymunk.PivotJoint(self.body, sim.bodies[i], tuple(off[:2]), (0.0, 0.0))
+            pin.max_force = self.cfg.grasp_max_force
+            pin.collide_bodies = False
+            sim.space.add(pin)
+            self.pins.append(pin)
+
+    def release(self):
+        """Open the jaws: unpin everything."""
+        self.closed = False
+        for pin in self.pins:
+            self.sim.space.remove(pin)
+        self.pins = []
+        self.sim.held = np.zeros(self.sim.n, dtype=bool)
+        self.offsets = np.zeros((0, 3))
+        self.pending_passages = []
+
+
+class RealRobotAdapter(VelocityInterface):
+    """The real-robot backend over user-supplied callables.
+
+    send_twist(v (3,), w (3,), close: bool) forwards a command to the robot's Cartesian controller;
+    read_state() -> (x_ee (3), q_ee (4), xdot_ee (3), w_ee (3), s_gripper). Commands are clamped
+    like the simulator's; `tick()` keeps the 10 Hz loop (sleeping the rest of the period) and fires
+    the watchdog, which commands zero velocity if no action arrived within `watchdog_s`.
+    """
+
+    def __init__(self, send_twist: Callable, read_state: Callable, cfg: Config = None,
+                 clock: Callable = time.monotonic, sleep: Callable = time.sleep):
+        self.cfg = cfg or Config()
+        self.send_twist, self.read_state, self.clock, self.sleep = send_twist, read_state, clock, sleep
+        self.last_command = self.clock()
+        self.next_tick = self.last_command + 1.0 / self.cfg.control_hz
+        self.closed = False
+        self.watchdog_fired = 0
+
+    def command(self, v, w, close: bool) -> None:
+        v, w = clamp_twist(v, w, self.cfg)
+        x = self.read_state()[0]
+        lo, hi = np.array(self.cfg.workspace_lo), np.array(self.cfg.workspace_hi)
+        outward = ((x <= lo) & (v < 0)) | ((x >= hi) & (v > 0))  # no motion out of the workspace
+        v[outward] = 0.0
+        self.closed = bool(close)
+        self.send_twist(v, w, self.closed)
+        self.last_command = self.clock()
+
+    def proprio(self) -> np.ndarray:
+        x, q, xd, wd, grip = self.read_state()
+        return np.concatenate([x, q, xd, wd, [float(grip)]]).astype(np.float32)
+
+    def tick(self) -> None:
+        """Wait for the next 10 Hz period; zero the velocity if the policy went quiet."""
+        if self.clock() - self.last_command > self.cfg.watchdog_s:
+            self.send_twist(np.zeros(3), np.zeros(3), self.closed)
+            self.watchdog_fired += 1
+        delay = self.next_tick - self.clock()
+        if delay > 0:
+            self.sleep(delay)
+        self.next_tick = max(self.next_tick + 1.0 / self.cfg.control_hz, self.clock())

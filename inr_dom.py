@@ -802,8 +802,9 @@ class SimGripper(VelocityInterface):
                     self.pending_passages.pop()  # turned back before the event could run
                 else:
                     self.pending_passages.append(passage)
-        # Open and low enough, the jaws push the band; closed or above it, they pass.
-        low = self.position[2] < 2 * self.sim.band.d_csd
+        # Open jaws straddle the band; lowered to the table (below half a particle radius) the
+        # open tips push it like a finger. Closed, they only move what they hold.
+        low = self.position[2] < 0.5 * self.sim.r
         mask = BAND if (low and not self.closed) else 0
         if self.shape.filter.mask != mask:
             self.shape.filter = pymunk.ShapeFilter(categories=self.GRIPPER_BIT, mask=mask)

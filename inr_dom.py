@@ -119,6 +119,14 @@ def segment_intersections(xy: np.ndarray):
     return a[hit], b[hit], ta[hit], tb[hit]
 
 
+def winding_number(polygon: np.ndarray, point) -> int:
+    """How many times the closed polygon (n, 2) winds around `point` (2,) (0: outside)."""
+    d = polygon - np.asarray(point)
+    angles = np.arctan2(d[:, 1], d[:, 0])
+    turn = np.diff(np.concatenate([angles, angles[:1]]))
+    return int(round(((turn + np.pi) % (2 * np.pi) - np.pi).sum() / (2 * np.pi)))
+
+
 def cross2(u, v):
     """z component of the cross product of 2-D vectors (..., 2)."""
     return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
@@ -600,16 +608,19 @@ class BandSim:
         """A half twist of sign `direction` applied at the jaws (T changes by exactly +direction).
 
         Cancel: if the nearest crossing X between the strands leaving the jaws has sign -direction,
-        mirror the lobe (jaws to X) across the line from the gripper through X and drop X.
-        Create: otherwise turn the lobe (jaws to a root beyond X, or `lobe_particles` long) by 180
-        degrees about the line from the gripper to its root: in projection a mirror with
-        over/under swapped inside the lobe, and the strands re-join the rest of the band through a
-        ramp where they cross once, on top the strand that makes the new crossing's sign
-        `direction`. Returns False (deferred) if it would put a resting particle into an obstacle.
+        mirror the lobe (jaws to X) across the line from X through the lobe's centroid, move the
+        particles next to X to their strand's new side, and drop X.
+        Create: if there is no such crossing, turn the lobe (`lobe_particles` long, rooted at its
+        narrowest neck) by 180 degrees about the line from its root through its centroid: in
+        projection a mirror with over/under swapped inside the lobe; the strands re-join the band
+        through a ramp where they cross once, on top the strand that gives the new crossing the
+        sign `direction`.
+        The event is deferred (returns False) if it would put a resting particle into an obstacle,
+        if it would not change T by exactly `direction` (checked on the moved state before it is
+        committed), or if X has the sign the turn would add (see the comment there).
         """
         n, xy = self.n, self.xy()
         h0, h1 = self._strand_offsets()
-        g = self.gripper.position[:2]
         A = lambda k: (h1 + k) % n  # noqa: E731  (strand A leaves the jaws at h1)
         B = lambda k: (h0 - k) % n  # noqa: E731  (strand B leaves the jaws at h0)
         x = self._nearest_crossing(h0, h1)
@@ -633,6 +644,9 @@ class BandSim:
             lobe_a = lobe_b = range(1, k + 1)
             axis_end = (xy[A(k)] + xy[B(k)]) / 2
         lobe = np.array([A(k) for k in lobe_a] + [B(k) for k in lobe_b] + list(np.flatnonzero(self.held)))
+        # The turn axis runs from X (or the root) through the lobe's centroid: for a lobe still
+        # around its pole that is the pole's centre, so the mirrored lobe stays outside the pole.
+        g = xy[lobe].mean(axis=0)
         u = axis_end - g
         if np.linalg.norm(u) < 1e-6:
             return False
@@ -662,9 +676,10 @@ class BandSim:
                 for m in range(1, R + 1):
                     new[strand(k + m)] = p0 + (p1 - p0) * m / (R + 1)
             lobe = np.concatenate([lobe, ramp_a, ramp_b])
-        # Deferred if a moved particle resting at table height would land inside an obstacle.
+        # Deferred if a moved particle resting at table height would land inside an obstacle
+        # (deeper than half its radius: resting contact is allowed).
         for o, c in zip(self.obstacles, self.obstacle_class):
-            inside = o.footprint_distance(new[lobe]) < self.r
+            inside = o.footprint_distance(new[lobe]) < 0.5 * self.r
             if (inside & ~self.high[lobe, c]).any():
                 return False
         table = dict(self.crossings)

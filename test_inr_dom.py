@@ -258,16 +258,31 @@ def test_yaw_of_lifted_lobe_changes_twist_by_one_half_twist(direction):
 
 
 @pytest.mark.parametrize("k", [-2, -1, 1, 2])
-def test_yaw_the_right_way_removes_half_twists(k):
+def test_yaw_the_right_way_removes_half_twists_around_the_pole(k):
+    """Lift the lobe's tip just clear of the pole and turn it: the lobe stays around its pole."""
     sim = looped_sim(k)
-    grasp_right_tip_and_lift(sim)
+    xy = sim.xy()
+    i = int(np.argmax(xy[:, 0]))
+    goto(sim, [xy[i, 0], xy[i, 1], sim.r], close=False)
+    sim.gripper.command(np.zeros(3), np.zeros(3), True)
+    goto(sim, [xy[i, 0], xy[i, 1], 0.03 + sim.r + 0.007])
     for expected in range(abs(k) - 1, -1, -1):
         yaw(sim, -np.sign(k) * math.pi)
         assert sim.twist() == np.sign(k) * expected
-    put_back_and_release(sim)
-    assert sim.twist() == 0
-    if abs(k) == 1:  # the untwisted lobe goes back around the right pole
-        assert sim.xy()[:, 0].max() > 0.07 + 0.01
+    goto(sim, [xy[i, 0], xy[i, 1], sim.r])  # lowered beside the pole, then let go
+    sim.gripper.command(np.zeros(3), np.zeros(3), False)
+    for _ in range(10):
+        assert sim.step() is None
+    assert sim.twist() == 0 and sim.events == abs(k)
+    for pole in sim.obstacles:  # looped around both poles
+        assert abs(m.winding_number(sim.xy(), pole.center)) == 1
+
+
+def test_winding_number():
+    square = np.array([[0, 0], [1, 0], [1, 1], [0, 1.0]])
+    assert m.winding_number(square, (0.5, 0.5)) == 1
+    assert m.winding_number(square[::-1], (0.5, 0.5)) == -1
+    assert m.winding_number(square, (1.5, 0.5)) == 0
 
 
 def test_yaw_without_lift_does_nothing():

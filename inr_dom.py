@@ -17,16 +17,16 @@ table is the plane z = 0, x right, y away from the camera, z up.
 
 from __future__ import annotations
 
-import argparse
 import math
-import sys
 import time
-from dataclasses import dataclass, field, fields
-from typing import Callable, Optional
+from collections.abc import Callable
+from dataclasses import dataclass, fields
 
 import numpy as np
 import pymunk
 import pymunk.batch
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 # ==================================================================================================
@@ -68,18 +68,25 @@ class Config:
     control_hz: float = 10.0  # policy rate [Hz]
     watchdog_s: float = 0.3  # no action for this long -> command zero velocity [s]
     # --- depth camera (DESIGN Sec. 3) --------------------------------------------------------------
-    n_points: int = 128  # N_p, points per partial cloud after FPS (paper: 1024)
+    n_points: int = 128  # N_p, points per partial cloud after FPS (paper: 1024, Sec. IV-A)
     n_medial: int = 128  # medial-axis nodes tracked along the band (Sec. IV-A)
     n_complete: int = 1024  # points of the complete cloud p-bar
+    cam_width: int = 160  # depth image width [pixels]
+    cam_height: int = 160  # depth image height [pixels]
+    cam_fov_y_deg: float = 32.0  # vertical field of view of the pinhole camera [degrees]
+    cam_position: tuple = (0.0, -0.45, 0.55)  # camera centre [m]: above and in front of the table
+    cam_target: tuple = (0.0, 0.0, 0.0)  # a point on the optical axis [m]
+    cam_voxel: float = 0.0  # voxel edge [m] thinning FPS candidates first; 0 = no thinning
+    cam_depth_noise: float = 0.0  # std [m] of Gaussian range noise (needs an rng)
     # ----------------------------------------------------------------------------------------------
     seed: int = 0  # master seed
 
     @classmethod
-    def paper(cls) -> "Config":
+    def paper(cls) -> Config:
         """The paper's numbers (Sec. III, IV-A) where they differ from the CPU default."""
-        return cls(n_points=1024)
+        return cls(n_points=1024, cam_width=384, cam_height=384)
 
-    def replace(self, **changes) -> "Config":
+    def replace(self, **changes) -> Config:
         names = {f.name for f in fields(self)}
         unknown = sorted(set(changes) - names)
         if unknown:
@@ -88,8 +95,216 @@ class Config:
 
 
 # ==================================================================================================
-# 2. Geometry utilities
+# 2. Geometry utilities: FPS, Chamfer, EMD, medial axis, SDF of a tube (Sec. III-B, IV-A)
 # ==================================================================================================
+# The band is a tube: the set of points within radius r of its closed centre-line polyline
+# (particle centres in index order, segment i -> i+1 and n-1 -> 0). Equivalently it is the union
+# of capsules, one per segment, i.e. the union of spheres of radius r around the densely resampled
+# polyline. Everything below uses that one definition, so the SDF, the complete cloud p-bar and the
+# rendered partial cloud p agree to rounding error:
+# - tube_sdf: exact signed distance (distance to the polyline minus r, negative inside).
+# - complete_cloud: points uniform by area on the outer tube surface with outward unit normals.
+#   Candidates are drawn on every segment's cylinder and every node's sphere (the capsule pieces);
+#   candidates with tube_sdf < -1 nm lie inside another piece (the inner side of a bend, where one
+#   strand rests on or crosses another) and are DROPPED, so p-bar is the true outer surface and its
+#   normals equal the SDF gradient.
+# - medial axis: the centre line resampled to 128 equally spaced nodes (Sec. IV-A).
+# - Chamfer distance: PCN's L1 convention, the mean of the two directed mean nearest-neighbour
+#   Euclidean distances, in metres. EMD: exact, by linear assignment on equal-size sets.
+# - farthest_point_sampling: the iterative FPS of Sec. IV-B (one distance update per chosen point).
+
+
+# -------------------------------------------------------------------------------- input checks
+def _as_points(name, a, min_rows=1):
+    """float64 (n, 3) array, or ValueError naming the problem."""
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (n, 3), got shape {a.shape}")
+    if a.shape[0] < min_rows:
+        raise ValueError(f"{name} needs at least {min_rows} rows, got {a.shape[0]}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name} contains NaN or inf")
+    return a
+
+
+def _as_loop(name, centres):
+    """A closed centre line: (n >= 3, 3), finite, with non-zero length."""
+    c = _as_points(name, centres, min_rows=3)
+    if not np.any(np.diff(np.vstack([c, c[:1]]), axis=0)):
+        raise ValueError(f"{name} has zero length (all nodes coincide)")
+    return c
+
+
+def _as_radius(r):
+    r = float(r)
+    if not (np.isfinite(r) and r > 0.0):
+        raise ValueError(f"tube radius r must be a positive finite number, got {r}")
+    return r
+
+
+# ------------------------------------------------------------------------- sampling and metrics
+def farthest_point_sampling(points, n, start=0):
+    """Indices (n,) of iterative farthest point sampling of points (M, 3), from index `start`.
+
+    Deterministic: ties go to the lowest index (argmax). If M < n, all M points are ordered by FPS
+    and that order is repeated cyclically to length n (so every point appears, none is invented).
+    Distances use |p|^2 - 2 p.q + |q|^2 on centred coordinates: one mat-vec per chosen point."""
+    p = _as_points("points", points, min_rows=1)
+    n, m = int(n), len(p)
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    if not 0 <= start < m:
+        raise ValueError(f"start must index points (0 <= start < {m}), got {start}")
+    if m < n:
+        order = farthest_point_sampling(p, m, start)
+        return order[np.arange(n) % m]
+    q = p - p.mean(axis=0)
+    sq = np.einsum("ij,ij->i", q, q)  # (M,) |q|^2
+    idx = np.empty(n, dtype=np.intp)
+    idx[0] = start
+    d = sq - 2.0 * (q @ q[start]) + sq[start]  # squared distance to the chosen set, (M,)
+    tmp = np.empty_like(d)
+    for k in range(1, n):
+        i = int(d.argmax())
+        idx[k] = i
+        np.dot(q, q[i], out=tmp)
+        tmp *= -2.0
+        tmp += sq
+        tmp += sq[i]
+        np.minimum(d, tmp, out=d)
+    return idx
+
+
+def voxel_thin(points, voxel):
+    """Indices (ascending) of the first point in each occupied cubic voxel of edge `voxel`."""
+    p = _as_points("points", points, min_rows=0)
+    if not (np.isfinite(voxel) and voxel > 0.0):
+        raise ValueError(f"voxel must be a positive finite length, got {voxel}")
+    if len(p) == 0:
+        return np.zeros(0, dtype=np.intp)
+    key = np.floor((p - p.min(axis=0)) / voxel).astype(np.int64)  # (M, 3) >= 0
+    span = key.max(axis=0) + 1
+    flat = (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]
+    _, first = np.unique(flat, return_index=True)
+    return np.sort(first)
+
+
+def chamfer_distance(a, b):
+    """PCN's CD (L1 form): (mean_a min_b |a-b| + mean_b min_a |a-b|) / 2, in metres."""
+    a, b = _as_points("a", a), _as_points("b", b)
+    d_ab, _ = cKDTree(b).query(a)
+    d_ba, _ = cKDTree(a).query(b)
+    return 0.5 * (d_ab.mean() + d_ba.mean())
+
+
+def earth_movers_distance(a, b):
+    """Exact EMD of equal-size sets: mean Euclidean distance under the optimal 1-1 matching."""
+    a, b = _as_points("a", a), _as_points("b", b)
+    if len(a) != len(b):
+        raise ValueError(f"EMD needs equal-size sets, got {len(a)} and {len(b)} points")
+    cost = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)  # (N, N)
+    rows, cols = linear_sum_assignment(cost)
+    return cost[rows, cols].mean()
+
+
+# ------------------------------------------------------------------------------ the tube itself
+def resample_closed_polyline(centres, m):
+    """m points equally spaced by arc length along the closed loop, starting at centres[0]."""
+    c = _as_loop("centres", centres)
+    m = int(m)
+    if m < 1:
+        raise ValueError(f"m must be >= 1, got {m}")
+    closed = np.vstack([c, c[:1]])  # (n + 1, 3)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))])
+    s_new = np.arange(m) * (s[-1] / m)
+    return np.stack([np.interp(s_new, s, closed[:, j]) for j in range(3)], axis=1)  # (m, 3)
+
+
+def medial_axis(centres, n_nodes: int):
+    """The band's medial axis: its centre line at n_nodes equally spaced nodes (Sec. IV-A)."""
+    return resample_closed_polyline(centres, n_nodes)
+
+
+def _segments(c):
+    """Start points A (S, 3), vectors AB (S, 3) and squared lengths (S,) of the closed loop."""
+    ab = np.roll(c, -1, axis=0) - c
+    return c, ab, np.einsum("ij,ij->i", ab, ab)
+
+
+def tube_sdf(points, centerline, radius):
+    """Exact SDF (Q,) of the tube: distance to the closed polyline minus radius (< 0 inside).
+
+    The nearest segment is found for all points x segments with two mat-muls (centred
+    coordinates); the distance to that segment is then recomputed directly, so the value is exact
+    to rounding even on the surface."""
+    p = _as_points("points", points, min_rows=0)
+    c = _as_loop("centerline", centerline)
+    radius = _as_radius(radius)
+    origin = c.mean(axis=0)
+    p, c = p - origin, c - origin
+    a, ab, l2 = _segments(c)
+    l2s = np.maximum(l2, 1e-300)
+    pa = p @ a.T  # (Q, S) p.a
+    pab = p @ ab.T  # (Q, S) p.ab
+    aab = np.einsum("ij,ij->i", a, ab)  # (S,)
+    aa = np.einsum("ij,ij->i", a, a)  # (S,)
+    pp = np.einsum("ij,ij->i", p, p)  # (Q,)
+    t = np.clip((pab - aab) / l2s, 0.0, 1.0)  # (Q, S) closest-point parameter
+    d2 = pp[:, None] - 2.0 * pa + aa - 2.0 * t * (pab - aab) + t * t * l2  # |p - a - t ab|^2
+    k = d2.argmin(axis=1)  # (Q,) nearest segment
+    tk = t[np.arange(len(p)), k]
+    diff = p - (a[k] + tk[:, None] * ab[k])  # (Q, 3) exact offset from the nearest point
+    return np.sqrt(np.einsum("ij,ij->i", diff, diff)) - radius
+
+
+def _segment_normals(ab, l2):
+    """Two unit normals (u, v), (S, 3) each, per segment; zero-length segments get any pair."""
+    t = ab / np.sqrt(np.maximum(l2, 1e-300))[:, None]  # (S, 3) unit tangents
+    ref = np.where(np.abs(t[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+    u = np.cross(t, ref)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    return u, np.cross(t, u)
+
+
+def complete_cloud(centres, r, n_points, rng):
+    """p-bar: n_points (n_points, 3) uniform by area on the outer tube surface, outward unit
+    normals (n_points, 3).
+
+    Candidates: on segment cylinders (area 2 pi r L_k: uniform arc parameter and angle, frame per
+    segment) and on node spheres (area 4 pi r^2, uniform directions); a candidate keeps the
+    radial direction of its own piece as normal. Candidates inside another piece (tube_sdf < -1 nm:
+    inner sides of bends, the contact of crossing strands) are dropped and more are drawn, so the
+    survivors are uniform on the true outer surface."""
+    c = _as_loop("centres", centres)
+    r = _as_radius(r)
+    n_points = int(n_points)
+    if n_points < 1:
+        raise ValueError(f"n_points must be >= 1, got {n_points}")
+    a, ab, l2 = _segments(c)
+    s = len(c)
+    u, v = _segment_normals(ab, l2)
+    area = np.concatenate([2.0 * np.pi * r * np.sqrt(l2), np.full(s, 4.0 * np.pi * r * r)])
+    cum = np.cumsum(area) / area.sum()
+    pts, nrm, have = [], [], 0
+    while have < n_points:
+        k = 2 * n_points
+        piece = np.minimum(np.searchsorted(cum, rng.random(k), side="right"), 2 * s - 1)
+        cyl = piece < s
+        seg = np.where(cyl, piece, piece - s)
+        theta = 2.0 * np.pi * rng.random(k)
+        w_cyl = np.cos(theta)[:, None] * u[seg] + np.sin(theta)[:, None] * v[seg]  # (k, 3)
+        w_sph = rng.standard_normal((k, 3))
+        w_sph /= np.linalg.norm(w_sph, axis=1, keepdims=True)
+        w = np.where(cyl[:, None], w_cyl, w_sph)
+        along = np.where(cyl, rng.random(k), 0.0)
+        p = a[seg] + along[:, None] * ab[seg] + r * w  # (k, 3)
+        keep = tube_sdf(p, c, r) >= -1e-9
+        pts.append(p[keep])
+        nrm.append(w[keep])
+        have += int(keep.sum())
+    return np.concatenate(pts)[:n_points], np.concatenate(nrm)[:n_points]
+
+
 
 
 def cyclic_distance(i, j, n: int):
@@ -124,7 +339,7 @@ def winding_number(polygon: np.ndarray, point) -> int:
     d = polygon - np.asarray(point)
     angles = np.arctan2(d[:, 1], d[:, 0])
     turn = np.diff(np.concatenate([angles, angles[:1]]))
-    return int(round(((turn + np.pi) % (2 * np.pi) - np.pi).sum() / (2 * np.pi)))
+    return round(float(((turn + np.pi) % (2 * np.pi) - np.pi).sum()) / (2 * np.pi))
 
 
 def cross2(u, v):
@@ -213,6 +428,15 @@ class Obstacle:
     def __post_init__(self):
         if self.kind not in ("cylinder", "box"):
             raise ValueError(f"unknown obstacle kind {self.kind!r}; valid: 'cylinder', 'box'")
+        vals = [*self.center, self.z_bottom, self.z_top, self.radius, *self.half_size]
+        if len(self.center) != 2 or len(self.half_size) != 2 or not np.isfinite(vals).all():
+            raise ValueError(f"obstacle needs a finite 2-D center and half_size, got {self}")
+        if self.z_top <= self.z_bottom:
+            raise ValueError(f"obstacle z_top must exceed z_bottom, got {self}")
+        if self.kind == "cylinder" and not self.radius > 0.0:
+            raise ValueError(f"a cylinder obstacle needs radius > 0, got {self}")
+        if self.kind == "box" and not min(self.half_size) > 0.0:
+            raise ValueError(f"a box obstacle needs half_size > 0, got {self}")
 
     def footprint_distance(self, xy: np.ndarray) -> np.ndarray:
         """Signed x-y distance (n,) from points xy (n, 2) to the footprint (negative inside)."""
@@ -239,7 +463,7 @@ def particle_count(band: BandType, cfg: Config, r_min_obstacle: float = 0.01) ->
     """Particles on the ring so that at 2x stretch neither a thin pole nor a strand slips between
     two neighbours: 2 L0 / n <= min(2.5 r, r + R_min) (DESIGN Sec. 1)."""
     spacing = min(cfg.spacing_max_csd * band.r, band.r + cfg.spacing_pole_clear * r_min_obstacle)
-    return int(math.ceil(2 * band.rest_length / spacing))
+    return math.ceil(2 * band.rest_length / spacing)
 
 
 def circle_centres(band: BandType, n: int, center=(0.0, 0.0)) -> np.ndarray:
@@ -353,7 +577,7 @@ class BandSim:
         self.gripper = SimGripper(self)
         self.held = np.zeros(self.n, dtype=bool)
         self.events = 0  # jaw events so far (each changes T by exactly one)
-        self.truncation: Optional[str] = None  # why the episode must end, once it must
+        self.truncation: str | None = None  # why the episode must end, once it must
         if centres.shape[1] == 3:
             self._record_initial_crossings(centres)
         self._update_heights(self.xy())
@@ -538,7 +762,7 @@ class BandSim:
         return int(sum(sign for *_, sign in self.crossing_list()))
 
     # --- stepping ---------------------------------------------------------------------------------
-    def step(self, substeps: Optional[int] = None) -> Optional[str]:
+    def step(self, substeps: int | None = None) -> str | None:
         """Run one control step of the gripper's current command. Returns the truncation reason
         once the band has left the simulator's valid regime (NaN, over-stretch, topology leak)."""
         for _ in range(substeps or self.cfg.substeps):
@@ -593,9 +817,9 @@ class BandSim:
         for sa, sb, _, sign in self.crossing_list():
             for u, v in ((sa, sb), (sb, sa)):  # u on strand A's side, v on strand B's
                 ka, kb = (u + 1 - h1) % n, (h0 - v) % n  # segment u = (u, u+1): its far particle
-                if ka >= 1 and kb >= 1 and ka + kb + self.held.sum() <= n:
-                    if best is None or ka + kb < best[0] + best[1]:
-                        best = (ka, kb, sign, u, v)
+                nearer = best is None or ka + kb < best[0] + best[1]
+                if ka >= 1 and kb >= 1 and ka + kb + self.held.sum() <= n and nearer:
+                    best = (ka, kb, sign, u, v)
         if best is None:
             return None
         ka, kb, sign, u, v = best
@@ -621,8 +845,8 @@ class BandSim:
         """
         n, xy = self.n, self.xy()
         h0, h1 = self._strand_offsets()
-        A = lambda k: (h1 + k) % n  # noqa: E731  (strand A leaves the jaws at h1)
-        B = lambda k: (h0 - k) % n  # noqa: E731  (strand B leaves the jaws at h0)
+        A = lambda k: (h1 + k) % n
+        B = lambda k: (h0 - k) % n
         x = self._nearest_crossing(h0, h1)
         cancel = x is not None and x[2] == -direction
         free = (n - int(self.held.sum())) // 2 - self.cfg.ramp_particles - 2
@@ -636,7 +860,7 @@ class BandSim:
             # strands apart (prototype: they leak). The event waits; see README "Deviations".
             return False
         else:
-            sep = lambda k: np.linalg.norm(xy[A(k)] - xy[B(k)])  # noqa: E731
+            sep = lambda k: np.linalg.norm(xy[A(k)] - xy[B(k)])
             first = self.cfg.jaw_margin + 1  # root at the lobe's narrowest neck past the jaws
             k = min(range(first, max(first, min(self.cfg.lobe_particles, free)) + 1), key=sep)
             if k > free:
@@ -661,8 +885,8 @@ class BandSim:
         R = max(self.cfg.ramp_particles, math.ceil(width / (1.5 * self.spring_rest)) - 1)
         if not cancel and k + R + 1 > free + self.cfg.ramp_particles:
             return False
-        ramp_a = [A(k + m) for m in range(0, R + 2)]
-        ramp_b = [B(k + m) for m in range(0, R + 2)]
+        ramp_a = [A(k + m) for m in range(R + 2)]
+        ramp_b = [B(k + m) for m in range(R + 2)]
         if cancel:  # each strand's particles near X move at least r + 1 mm to their new side
             for strand, ks in ((A, lobe_a), (B, lobe_b)):
                 side = np.sign(np.mean((new[[strand(k) for k in ks]] - g) @ w)) or 1.0
@@ -687,7 +911,7 @@ class BandSim:
             for key in group:
                 table.pop(key, None)
         else:
-            turned = set(int(i) for i in lobe[: len(lobe_a) + len(lobe_b) + int(self.held.sum())])
+            turned = {int(i) for i in lobe[: len(lobe_a) + len(lobe_b) + int(self.held.sum())]}
             for key in list(table):
                 a, b = key
                 if a in turned and b in turned:  # a 3-D half turn swaps over and under
@@ -937,3 +1161,208 @@ class RealRobotAdapter(VelocityInterface):
         if delay > 0:
             self.sleep(delay)
         self.next_tick = max(self.next_tick + 1.0 / self.cfg.control_hz, self.clock())
+
+
+# ==================================================================================================
+# 5. Depth camera: depth-like partial observations (Sec. IV-A, IV-B)
+# ==================================================================================================
+# A pinhole depth camera above and in front of the table looks down at the workspace (like the
+# paper's table-mounted RGB-D camera): by default from (0, -0.45, 0.55) m at the origin, 32 deg
+# vertical field of view, so the image covers the table from y = -0.21 m (x +-0.16 m) to
+# y = +0.34 m (x +-0.26 m). It RAY-CASTS instead of splatting points: each pixel-centre ray is
+# intersected analytically with the band's capsules (one per centre-line segment, tested only
+# for the pixels in the capsule's exact screen box) and with the obstacles; the nearest hit wins
+# (a z-buffer). This is exact and hole-free at any resolution, and cheaper than splatting enough
+# surface samples to leave no holes. Back faces, self-occlusion, strand over strand and occlusion
+# by poles, groove walls and the cylinder all follow from "nearest hit".
+# - Obstacles are solids: upright cylinders and axis-aligned boxes between z_bottom and z_top
+#   (slab test, entry distance). The table is not an occluder: no band surface lies below it
+#   except inside an open groove channel, and it is never part of the segmented band cloud.
+# - Visible band pixels are back-projected as camera + t * ray (t the exact hit range), so every
+#   point of p lies on the tube surface (tube_sdf = 0 to rounding). Segmentation is given, as
+#   SAM2 gives it in the paper: only band pixels become points (raster order).
+# - p = FPS to N_p points (Sec. IV-B), after optional voxel thinning (cfg.cam_voxel; skipped when
+#   it would leave fewer than N_p candidates). Measured, thinning gains little below N_p = 1024.
+# - Fewer visible pixels than N_p: FPS orders all of them and repeats that order cyclically.
+#   No band pixel at all (band entirely hidden): p is all zeros, and the visible count (0) is
+#   returned on request, for the env's `info`. Nothing is borrowed from the privileged complete
+#   cloud: the camera returns only what a camera could see.
+# - Range noise (cfg.cam_depth_noise, default 0) moves points along their rays; it needs an rng.
+# Cost (time_observation, median ms on a shared 2-core CPU; render + FPS): 160 x 160 and
+# N_p = 128 (the CPU default): 0.4 + 0.5 for a 55-particle d_CSD 1 cm band (570 visible pixels),
+# 1.0 + 0.8 for d_CSD 3 cm (1,550 pixels); the smallest band (d_ID 6, d_CSD 1 cm) shows only
+# ~210 pixels, so N_p = 256 needs 192 x 192 (~310 pixels; 1.5-3 ms in all). Paper scale
+# (N_p = 1024) needs ~384 x 384 (1,200-9,000 pixels): 1-4 ms render + 5-20 ms FPS.
+
+
+class DepthCamera:
+    """Pinhole depth camera; image u to the right, v down, pixel centres at (u + 0.5, v + 0.5)."""
+
+    def __init__(self, cfg: Config):
+        self.cfg = cfg
+        self.width, self.height = int(cfg.cam_width), int(cfg.cam_height)
+        if self.width < 1 or self.height < 1:
+            raise ValueError(f"camera image size must be positive, got {self.width}x{self.height}")
+        self.origin = np.asarray(cfg.cam_position, dtype=np.float64)  # (3,)
+        fwd = np.asarray(cfg.cam_target, dtype=np.float64) - self.origin
+        right = np.cross(fwd, [0.0, 0.0, 1.0])
+        if np.linalg.norm(fwd) == 0.0 or np.linalg.norm(right) < 1e-9 * np.linalg.norm(fwd):
+            raise ValueError("camera must look at a target off its position and not straight down")
+        self.forward = fwd / np.linalg.norm(fwd)
+        self.right = right / np.linalg.norm(right)
+        self.down = np.cross(self.forward, self.right)
+        self.focal = 0.5 * self.height / np.tan(np.radians(cfg.cam_fov_y_deg) / 2.0)  # pixels
+        self.cx, self.cy = 0.5 * self.width, 0.5 * self.height
+        v, u = np.mgrid[0 : self.height, 0 : self.width]
+        d = (
+            self.forward
+            + ((u.ravel() + 0.5 - self.cx) / self.focal)[:, None] * self.right
+            + ((v.ravel() + 0.5 - self.cy) / self.focal)[:, None] * self.down
+        )  # (H*W, 3) ray directions, raster order
+        self.rays = d / np.linalg.norm(d, axis=1, keepdims=True)
+        self.cos_axis = self.rays @ self.forward  # (H*W,) range -> z-depth factor
+
+    # ------------------------------------------------------------------------------- geometry
+    def project(self, points):
+        """Continuous pixel coordinates (u, v) and z-depth of points (N, 3)."""
+        q = points - self.origin
+        z = q @ self.forward
+        return (
+            self.cx + self.focal * (q @ self.right) / z,
+            self.cy + self.focal * (q @ self.down) / z,
+            z,
+        )
+
+    def _band_hits(self, c, r):
+        """Nearest ray hit of the tube per covered pixel: pixel ids (K,) ascending, ranges (K,)."""
+        a, ab, l2 = _segments(c)
+        s = len(c)
+        # Screen box of each capsule = union of the exact screen boxes of its two end spheres
+        # (a capsule is their convex hull, and projection keeps convex hulls).
+        q = a - self.origin
+        cam_xyz = np.stack([q @ self.right, q @ self.down, q @ self.forward])  # (3, S) camera frame
+        ang = np.arctan2(cam_xyz[:2], cam_xyz[2])  # (2, S) direction of each node
+        with np.errstate(invalid="ignore"):
+            half = np.arcsin(r / np.hypot(cam_xyz[:2], cam_xyz[2]))  # (2, S) angular radius
+        centre = np.array([[self.cx], [self.cy]])  # (2, 1)
+        lo_node = centre + self.focal * np.tan(np.maximum(ang - half, -1.5))  # (2, S)
+        hi_node = centre + self.focal * np.tan(np.minimum(ang + half, 1.5))
+        size = np.array([[self.width], [self.height]])  # (2, 1)
+        first = np.ceil(np.minimum(lo_node, np.roll(lo_node, -1, axis=1)) - 0.5).clip(0, size)
+        last = np.floor(np.maximum(hi_node, np.roll(hi_node, -1, axis=1)) - 0.5).clip(-1, size - 1)
+        near = (cam_xyz[2] <= r * 1.000001) | np.isnan(half).any(axis=0)  # sphere not in front
+        near |= np.roll(near, -1)  # its capsules get the whole image
+        first[:, near] = 0
+        last[:, near] = size - 1
+        first = first.astype(np.intp)
+        extent = np.maximum(last.astype(np.intp) - first + 1, 0)  # (2, S) box width, height
+        count = extent[0] * extent[1]
+        seg = np.repeat(np.arange(s), count)  # (P,) segment of each (pixel, segment) pair
+        local = np.arange(len(seg)) - np.repeat(np.cumsum(count) - count, count)
+        bw = extent[0][seg]
+        pix = (first[1][seg] + local // bw) * self.width + first[0][seg] + local % bw  # (P,)
+        # Ray-capsule entry (body: the infinite cylinder clipped to the segment; cap: the sphere
+        # at each segment start, which is also the end cap of the previous segment).
+        oa = self.origin - a  # (S, 3)
+        baoa = np.einsum("ij,ij->i", ab, oa)[seg]
+        oaoa = np.einsum("ij,ij->i", oa, oa)[seg]
+        baba = l2[seg]
+        d = self.rays[pix]  # (P, 3)
+        bard = np.einsum("ij,ij->i", d, ab[seg])
+        rdoa = np.einsum("ij,ij->i", d, oa[seg])
+        qa = baba - bard * bard
+        qb = baba * rdoa - baoa * bard
+        h = qb * qb - qa * (baba * (oaoa - r * r) - baoa * baoa)
+        hs = rdoa * rdoa - oaoa + r * r
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_body = (-qb - np.sqrt(h)) / qa
+            y = baoa + t_body * bard  # axial coordinate of the hit, times |ab|
+            body = (h >= 0) & (qa > 1e-12 * baba) & (y > 0) & (y < baba)
+            t = np.fmin(np.where(body, t_body, np.inf), -rdoa - np.sqrt(hs))  # fmin: nan = no cap
+        hit = (t > 0) & (t < np.inf)
+        zbuf = np.full(self.width * self.height, np.inf)
+        np.minimum.at(zbuf, pix[hit], t[hit])  # z-buffer: nearest hit per pixel
+        pix = np.flatnonzero(zbuf < np.inf)
+        return pix, zbuf[pix]
+
+    def _obstacle_ranges(self, pix, obstacles):
+        """Nearest obstacle entry range (K,) along the rays of pixels pix (inf: no obstacle)."""
+        best = np.full(len(pix), np.inf)
+        if not obstacles or len(pix) == 0:
+            return best
+        d = self.rays[pix]  # (K, 3)
+        o = self.origin
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for ob in obstacles:
+                t_bottom, t_top = (ob.z_bottom - o[2]) / d[:, 2], (ob.z_top - o[2]) / d[:, 2]
+                t_in, t_out = np.minimum(t_bottom, t_top), np.maximum(t_bottom, t_top)  # z slab
+                cx, cy = ob.center
+                if ob.kind == "cylinder":
+                    ox, oy = o[0] - cx, o[1] - cy
+                    qa = d[:, 0] ** 2 + d[:, 1] ** 2
+                    qb = ox * d[:, 0] + oy * d[:, 1]
+                    qc = ox * ox + oy * oy - ob.radius**2
+                    h = qb * qb - qa * qc
+                    sq = np.sqrt(np.maximum(h, 0.0))
+                    vertical = qa < 1e-24  # ray parallel to the axis: inside footprint or not
+                    t1 = np.where(vertical, np.where(qc <= 0, -np.inf, np.inf), (-qb - sq) / qa)
+                    t2 = np.where(vertical, np.where(qc <= 0, np.inf, -np.inf), (-qb + sq) / qa)
+                    miss = ~vertical & (h < 0)
+                    t_in = np.maximum(t_in, np.where(miss, np.inf, t1))
+                    t_out = np.minimum(t_out, np.where(miss, -np.inf, t2))
+                else:
+                    for j, (cj, hj) in enumerate(((cx, ob.half_size[0]), (cy, ob.half_size[1]))):
+                        t1 = (cj - hj - o[j]) / d[:, j]
+                        t2 = (cj + hj - o[j]) / d[:, j]
+                        t_in = np.maximum(t_in, np.minimum(t1, t2))
+                        t_out = np.minimum(t_out, np.maximum(t1, t2))
+                hit = (t_in <= t_out) & (t_out > 0)
+                best = np.where(hit, np.minimum(best, np.maximum(t_in, 0.0)), best)
+        return best
+
+    # ----------------------------------------------------------------------------- public API
+    def visible_points(self, centres, r, obstacles=()):
+        """All visible band pixels back-projected to 3D, (M, 3) in raster order, and their pixel
+        ids (M,)."""
+        c = _as_loop("centres", centres)
+        r = _as_radius(r)
+        pix, t = self._band_hits(c, r)
+        seen = t < self._obstacle_ranges(pix, list(obstacles))
+        pix, t = pix[seen], t[seen]
+        return self.origin + t[:, None] * self.rays[pix], pix
+
+    def observe(
+        self, centres, r, obstacles=(), n_points=None, rng=None, return_visible_count=False
+    ):
+        """Partial cloud p (n_points, 3): visible band surface, FPS-downsampled (Sec. IV-B).
+        With return_visible_count, also the number of visible band pixels (0: p is all zeros)."""
+        n_points = self.cfg.n_points if n_points is None else int(n_points)
+        if n_points < 1:
+            raise ValueError(f"n_points must be >= 1, got {n_points}")
+        pts, pix = self.visible_points(centres, r, obstacles)
+        m = len(pts)
+        if self.cfg.cam_depth_noise > 0.0:
+            if rng is None:
+                raise ValueError("cam_depth_noise > 0 needs an rng (np.random.Generator)")
+            pts = pts + self.cfg.cam_depth_noise * rng.standard_normal(m)[:, None] * self.rays[pix]
+        out = self.downsample(pts, n_points) if m else np.zeros((n_points, 3))
+        return (out, m) if return_visible_count else out
+
+    def downsample(self, pts, n_points):
+        """FPS of visible points (M >= 1, 3) to (n_points, 3), after voxel thinning when
+        cfg.cam_voxel > 0 and thinning leaves at least n_points candidates (Sec. IV-B)."""
+        if self.cfg.cam_voxel > 0.0 and len(pts) > n_points:
+            keep = voxel_thin(pts, self.cfg.cam_voxel)
+            if len(keep) >= n_points:
+                pts = pts[keep]
+        return pts[farthest_point_sampling(pts, n_points)]
+
+    def depth_image(self, centres, r, obstacles=()):
+        """Depth image (H, W): z-depth along the optical axis of the nearest surface (band or
+        obstacle), inf for background (the table is not rendered)."""
+        c = _as_loop("centres", centres)
+        r = _as_radius(r)
+        ranges = self._obstacle_ranges(np.arange(self.width * self.height), list(obstacles))
+        pix, t = self._band_hits(c, r)
+        ranges[pix] = np.minimum(ranges[pix], t)
+        return (ranges * self.cos_axis).reshape(self.height, self.width)  # range -> z-depth

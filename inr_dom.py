@@ -17,7 +17,9 @@ table is the plane z = 0, x right, y away from the camera, z up.
 
 from __future__ import annotations
 
+import argparse
 import math
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, fields
@@ -530,6 +532,7 @@ class BandSim:
             raise ValueError(f"at most {CATEGORY_BITS - 1} distinct obstacle heights")
         self.obstacle_class = np.array([heights.index(o.z_top) for o in self.obstacles], dtype=int)
         self.class_top = np.array(heights)
+        self._class_onehot = (self.obstacle_class[:, None] == np.arange(len(heights))).astype(float)
         all_obstacle_bits = 0
         for o, c in zip(self.obstacles, self.obstacle_class):
             body = space.static_body
@@ -573,7 +576,7 @@ class BandSim:
         self.high = np.zeros((self.n, len(heights)), dtype=bool)  # HIGH per obstacle height class
         self._filter_key = np.full(self.n, -1)
         self.crossings: dict = {}  # (lo, hi) particle pair -> index of the particle on top
-        space.on_collision(BAND, BAND, pre_solve=self._band_contact, separate=self._band_separate)
+        space.on_collision(BAND, BAND, begin=self._band_contact, separate=self._band_separate)
         self.gripper = SimGripper(self)
         self.held = np.zeros(self.n, dtype=bool)
         self.events = 0  # jaw events so far (each changes T by exactly one)
@@ -638,12 +641,12 @@ class BandSim:
         return votes.pop() if len(votes) == 1 else "conflict"
 
     def _band_contact(self, arbiter, space, data):
+        """pymunk `begin`: decide once, at first contact, whether a band pair crosses or collides
+        (a rejection lasts until `separate`, so no Python runs while a pair stays in contact)."""
         a, b = arbiter.shapes
         i, j = sorted((a.idx, b.idx))
         if (i, j) in self.crossings:
             arbiter.process_collision = False
-            return
-        if not arbiter.is_first_contact:
             return
         jaws = (self._in_jaws(i) and self._lifted_with_grasp(j)) or \
                (self._in_jaws(j) and self._lifted_with_grasp(i))
@@ -663,12 +666,14 @@ class BandSim:
         self.crossings.pop(tuple(sorted((a.idx, b.idx))), None)  # rule 5
 
     # --- heights ----------------------------------------------------------------------------------
-    def _arc_matrix(self, xy: np.ndarray) -> np.ndarray:
-        """Arc-length distance between every pair of particles along the ring (n, n)."""
+    def _arc_from(self, xy: np.ndarray, sources: np.ndarray) -> np.ndarray:
+        """Arc-length distance along the ring from every particle to each source (n, n_sources)."""
         seg = np.linalg.norm(np.roll(xy, -1, 0) - xy, axis=1)
         s = np.concatenate([[0.0], np.cumsum(seg)[:-1]])
-        d = np.abs(s[:, None] - s[None])
-        return np.minimum(d, seg.sum() - d)
+        d = np.abs(s[:, None] - s[None, sources])
+        d = np.minimum(d, seg.sum() - d)
+        d[sources, np.arange(len(sources))] = np.inf  # a particle does not tent itself
+        return d
 
     def _obstacle_overlap(self, xy: np.ndarray) -> np.ndarray:
         """(n, n_obstacles): particle overlaps the obstacle's footprint in x-y."""
@@ -685,35 +690,30 @@ class BandSim:
             tops = np.where(high_over, np.array([o.z_top for o in self.obstacles]), 0.0)
             floor = np.maximum(floor, tops.max(axis=1) + self.r)
         self._floor = floor
-        held = self.held
-        z = floor.copy()
-        z[held] = self.gripper.held_heights()
-        arc = None
+        held, held_z = self.held, self.gripper.held_heights()
         pairs = np.array([(over, b if over == a else a) for (a, b), over in self.crossings.items()],
                          dtype=int).reshape(-1, 2)
-        for _ in range(self.cfg.height_iters):
+        z = floor.copy()
+        for _ in range(self.cfg.height_iters if len(pairs) else 1):  # stacks need a few passes
             support = floor.copy()
             if len(pairs):
                 o, u = pairs[:, 0], pairs[:, 1]
                 gap = np.sqrt(np.maximum((2 * self.r) ** 2 - ((xy[o] - xy[u]) ** 2).sum(1), 0))
                 np.maximum.at(support, o, z[u] + gap)  # sphere resting on sphere
-            z = support
-            z[held] = self.gripper.held_heights()
-            raised = np.flatnonzero(z > floor + 1e-9)  # the tent hangs from raised particles only
+            support[held] = held_z
+            raised = np.flatnonzero(support > floor + 1e-9)  # the tent hangs from raised ones
             if len(raised):
-                if arc is None:
-                    arc = self._arc_matrix(xy)
-                    np.fill_diagonal(arc, np.inf)
-                tent = (z[raised][None, :] - self.cfg.tent_slope * arc[:, raised]).max(axis=1)
-                z = np.maximum(z, tent)
-                z[held] = self.gripper.held_heights()
+                tent = support[raised][None, :] - self.cfg.tent_slope * self._arc_from(xy, raised)
+                support = np.maximum(support, tent.max(axis=1))
+                support[held] = held_z
+            if np.array_equal(support, z):
+                break
+            z = support
         self.z = z
         # HIGH/LOW with hysteresis, per obstacle height class.
         if len(self.class_top):
             bottom_above = (z - self.r)[:, None] > self.class_top[None, :]
-            over_class = np.zeros_like(self.high)
-            for c in range(len(self.class_top)):
-                over_class[:, c] = overlap[:, self.obstacle_class == c].any(axis=1)
+            over_class = (overlap.astype(float) @ self._class_onehot) > 0  # (n, classes)
             self.high = bottom_above | (self.high & over_class)
 
     def _update_filters(self):
@@ -931,10 +931,14 @@ class BandSim:
         if self._leak or after != before + direction:
             self._leak = False
             return False
-        self.crossings = table
         for i in np.unique(lobe):
             self.bodies[i].position = tuple(new[i])
             self.bodies[i].velocity = (0.0, 0.0)
+            # Drop the moved particle's contacts (their `separate` may pop entries), so that each
+            # contact is decided afresh by `begin` against the new table.
+            self.space.remove(self.shapes[i])
+            self.space.add(self.shapes[i])
+        self.crossings = table
         self.gripper.repin()
         self.events += 1
         return True
@@ -1006,6 +1010,7 @@ class SimGripper(VelocityInterface):
         self.yaw_since_grasp = 0.0
         self.pending_passages: list = []
         self.pending_twist_change = 0
+        self._tilt = None
 
     # --- VelocityInterface --------------------------------------------------------------------------
     def command(self, v, w, close: bool) -> None:
@@ -1030,6 +1035,7 @@ class SimGripper(VelocityInterface):
         self.position = target
         if self.w.any():
             self.rotation = Rotation.from_rotvec(self.w * dt) * self.rotation
+            self._tilt = None  # pitch/roll since the grasp changed: recompute on demand
         if self.closed:
             before = self.yaw_since_grasp
             self.yaw_since_grasp += self.w[2] * dt
@@ -1063,8 +1069,9 @@ class SimGripper(VelocityInterface):
         and roll since the grasp (yaw does not move them: it acts through jaw events)."""
         if not len(self.offsets):
             return np.zeros(0)
-        rel = self.rotation * self.grasp_rotation.inv()
-        return self.position[2] + rel.apply(self.offsets)[:, 2]
+        if self._tilt is None:  # z row of the rotation since the grasp, applied to the offsets
+            self._tilt = (self.rotation * self.grasp_rotation.inv()).as_matrix()[2]
+        return self.position[2] + self.offsets @ self._tilt
 
     # --- grasping -----------------------------------------------------------------------------------
     def grasp(self):
@@ -1086,6 +1093,7 @@ class SimGripper(VelocityInterface):
                 i = (i + step) % sim.n
         sim.held = held
         self.grasp_rotation = self.rotation
+        self._tilt = None
         self.yaw_since_grasp = 0.0
         self.pending_passages = []
         idx = np.flatnonzero(held)
@@ -1366,3 +1374,92 @@ class DepthCamera:
         pix, t = self._band_hits(c, r)
         ranges[pix] = np.minimum(ranges[pix], t)
         return (ranges * self.cos_axis).reshape(self.height, self.width)  # range -> z-depth
+
+
+# ==================================================================================================
+# 6. Benchmarks (a CLI mode, not a test): `python inr_dom.py --bench sim`
+# ==================================================================================================
+
+
+def bench_sim(cfg: Config, control_steps: int = 200) -> dict:
+    """Physics and control-step rates for a typical band (d_ID 10 cm, d_CSD 1 cm) looped around
+    two poles, the gripper holding its lobe and moving, with the full observation each step."""
+    band = BandType(0.10, 0.01)
+    poles = [Obstacle("cylinder", (x, 0.0), radius=0.01, z_top=0.03) for x in (-0.07, 0.07)]
+    sim = BandSim(band, poles, cfg, centres=looped_centres(particle_count(band, cfg), 0.07, 0.018, 1))
+    camera = DepthCamera(cfg)
+    xy = sim.xy()
+    tip = xy[np.argmax(xy[:, 0])]
+    sim.gripper.position[:] = [tip[0], tip[1], sim.r]
+    sim.gripper.body.position = tuple(tip)
+    sim.gripper.command(np.zeros(3), np.zeros(3), True)
+    split = {"physics": 0.0, "rendering": 0.0, "sampling": 0.0}
+    t_start = time.perf_counter()
+    for k in range(control_steps):
+        phase = 2 * np.pi * k / 50
+        v = cfg.v_max * np.array([0.5 * np.cos(phase), 0.5 * np.sin(phase), 0.3 * np.sin(2 * phase)])
+        sim.gripper.command(v, np.zeros(3), True)
+        t0 = time.perf_counter()
+        sim.step()
+        t1 = time.perf_counter()
+        pts, _ = camera.visible_points(sim.centres(), sim.r, sim.obstacles)
+        t2 = time.perf_counter()
+        camera.downsample(pts, cfg.n_points) if len(pts) else None
+        t3 = time.perf_counter()
+        split["physics"] += t1 - t0
+        split["rendering"] += t2 - t1
+        split["sampling"] += t3 - t2
+    total = time.perf_counter() - t_start
+    t0 = time.perf_counter()
+    for _ in range(2000):
+        sim.space.step(cfg.dt)
+    bare = 2000 / (time.perf_counter() - t0)
+    return {"band": str(band), "particles": sim.n, "n_points": cfg.n_points,
+            "bare_pymunk_steps_per_s": bare,
+            "physics_steps_per_s": control_steps * cfg.substeps / split["physics"],
+            "control_steps_per_s": control_steps / total,
+            "ms_per_control_step": {k: 1e3 * v / control_steps for k, v in split.items()},
+            "truncation": sim.truncation}
+
+
+def print_bench_sim(cfg: Config):
+    r = bench_sim(cfg)
+    print(f"band {r['band']} ({r['particles']} particles), N_p = {r['n_points']}")
+    print(f"  bare pymunk space.step       {r['bare_pymunk_steps_per_s']:9.0f} steps/s")
+    print(f"  physics step (2.5D rules)    {r['physics_steps_per_s']:9.0f} steps/s")
+    print(f"  control step + observation   {r['control_steps_per_s']:9.1f} steps/s")
+    split = ", ".join(f"{k} {v:.2f} ms" for k, v in r["ms_per_control_step"].items())
+    print(f"  time per control step: {split}")
+    return r
+
+
+# ==================================================================================================
+# CLI
+# ==================================================================================================
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="inr_dom.py", description="INR-DOM reference: 2.5D elastic-band simulator, tasks, "
+        "Stage I pre-training and Stage II fine-tuning at CPU scale.")
+    p.add_argument("--bench", choices=["sim"], help="print a benchmark and exit")
+    p.add_argument("--seed", type=int, default=Config.seed, help="master seed")
+    p.add_argument("--n-points", type=int, default=Config.n_points, help="N_p, points per cloud")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    cfg = Config(seed=args.seed, n_points=args.n_points)
+    if args.n_points < 1:
+        print(f"error: --n-points must be positive, got {args.n_points}", file=sys.stderr)
+        return 2
+    if args.bench == "sim":
+        print_bench_sim(cfg)
+        return 0
+    build_parser().print_help()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -553,6 +553,7 @@ class BandSim:
         k = m * cfg.spring_omega ** 2
         damp = 2 * cfg.damping_ratio * math.sqrt(k * m)
         self.bodies, self.shapes = [], []
+        self._next = np.r_[1 : self.n, 0]  # index of each particle's successor on the ring
         self._buffer = pymunk.batch.Buffer()
         for i in range(self.n):
             body = pymunk.Body(m, float("inf"))
@@ -583,7 +584,8 @@ class BandSim:
         self.truncation: str | None = None  # why the episode must end, once it must
         if centres.shape[1] == 3:
             self._record_initial_crossings(centres)
-        self._update_heights(self.xy())
+        xy = self.xy()
+        self._update_heights(xy, self._segment_lengths(xy))
         self._update_filters()
         self.twist_count = self.twist()
         if self.truncation is None and self._leak:
@@ -666,9 +668,14 @@ class BandSim:
         self.crossings.pop(tuple(sorted((a.idx, b.idx))), None)  # rule 5
 
     # --- heights ----------------------------------------------------------------------------------
-    def _arc_from(self, xy: np.ndarray, sources: np.ndarray) -> np.ndarray:
-        """Arc-length distance along the ring from every particle to each source (n, n_sources)."""
-        seg = np.linalg.norm(np.roll(xy, -1, 0) - xy, axis=1)
+    def _segment_lengths(self, xy: np.ndarray) -> np.ndarray:
+        """Length of each spring i -> i+1 (n,)."""
+        d = xy[self._next] - xy
+        return np.sqrt((d * d).sum(axis=1))
+
+    def _arc_from(self, seg: np.ndarray, sources: np.ndarray) -> np.ndarray:
+        """Arc-length distance along the ring from every particle to each source (n, n_sources),
+        given the segment lengths seg (n,)."""
         s = np.concatenate([[0.0], np.cumsum(seg)[:-1]])
         d = np.abs(s[:, None] - s[None, sources])
         d = np.minimum(d, seg.sum() - d)
@@ -681,7 +688,7 @@ class BandSim:
             return np.zeros((len(xy), 0), dtype=bool)
         return np.stack([o.footprint_distance(xy) < self.r for o in self.obstacles], axis=1)
 
-    def _update_heights(self, xy: np.ndarray):
+    def _update_heights(self, xy: np.ndarray, seg: np.ndarray):
         """Derive z for every particle: support, held, tent (DESIGN Sec. 1, 'Heights')."""
         overlap = self._obstacle_overlap(xy)
         floor = np.full(self.n, self.r)  # resting on the table
@@ -703,7 +710,7 @@ class BandSim:
             support[held] = held_z
             raised = np.flatnonzero(support > floor + 1e-9)  # the tent hangs from raised ones
             if len(raised):
-                tent = support[raised][None, :] - self.cfg.tent_slope * self._arc_from(xy, raised)
+                tent = support[raised][None, :] - self.cfg.tent_slope * self._arc_from(seg, raised)
                 support = np.maximum(support, tent.max(axis=1))
                 support[held] = held_z
             if np.array_equal(support, z):
@@ -779,13 +786,13 @@ class BandSim:
         self.gripper.integrate(self.cfg.dt)
         self.space.step(self.cfg.dt)
         xy = self.xy()
-        self._update_heights(xy)
-        self._update_filters()
-        self.gripper.after_physics_step()
         if not np.isfinite(xy).all():
             self.truncation = "nan: the physics produced a non-finite particle position"
             return
-        seg = np.linalg.norm(np.roll(xy, -1, 0) - xy, axis=1)
+        seg = self._segment_lengths(xy)
+        self._update_heights(xy, seg)
+        self._update_filters()
+        self.gripper.after_physics_step()
         if seg.max() > self.cfg.max_stretch * self.spring_rest:
             self.truncation = f"overstretch: a spring reached {seg.max() / self.spring_rest:.1f}x rest"
 

@@ -823,3 +823,39 @@ def test_bad_commands_raise_clear_errors():
         sim.gripper.command([0, 0], [0, 0, 0], False)
     with pytest.raises(ValueError, match="centres must be"):
         m.BandSim(m.BAND_TYPES[0], cfg=CFG, centres=np.full((36, 2), np.nan))
+
+
+# --------------------------------------------------------------------------------------------------
+# 3 + 5. Observations of simulated bands
+# --------------------------------------------------------------------------------------------------
+
+def test_plus_and_minus_half_twist_same_silhouette_different_clouds():
+    plus, minus = looped_sim(1), looped_sim(-1)
+    assert plus.twist() == 1 and minus.twist() == -1
+    np.testing.assert_allclose(plus.xy(), minus.xy(), atol=1e-12)  # same x-y silhouette
+    assert not np.allclose(plus.z, minus.z)  # ... but the other strand is on top
+    cam = DepthCamera(CFG)
+    p_plus = cam.observe(plus.centres(), plus.r, plus.obstacles, CFG.n_points)
+    p_minus = cam.observe(minus.centres(), minus.r, minus.obstacles, CFG.n_points)
+    (sa, sb, over_plus, _), = plus.crossing_list()
+    (_, _, over_minus, _), = minus.crossing_list()
+    assert over_plus != over_minus and {sa, sb} == {over_plus, over_minus}
+    at = plus.xy()[sa]  # the crossing
+
+    def near(p):
+        return p[np.linalg.norm(p[:, :2] - at, axis=1) < 0.02]
+
+    assert chamfer_distance(near(p_plus), near(p_minus)) > 2e-3  # the clouds differ there
+
+
+def test_partial_cloud_of_simulated_band_lies_on_its_surface_and_misses_occluded_parts():
+    sim = looped_sim(1)
+    c = sim.centres()
+    cam = DepthCamera(CFG)
+    partial = cam.observe(c, sim.r, sim.obstacles, CFG.n_points)
+    assert np.abs(tube_sdf(partial, c, sim.r)).max() < 1e-6
+    complete, _ = complete_cloud(c, sim.r, CFG.n_complete, np.random.default_rng(0))
+    seen, _ = cam.visible_points(c, sim.r, sim.obstacles)
+    d, _ = cKDTree(seen).query(complete)
+    assert (d > 3e-3).mean() > 0.2  # undersides, the pole-hidden side and the crossing's under strand
+    assert medial_axis(c, CFG.n_medial).shape == (CFG.n_medial, 3)

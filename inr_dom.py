@@ -584,6 +584,11 @@ class BandSim:
         self.truncation: str | None = None  # why the episode must end, once it must
         if centres.shape[1] == 3:
             self._record_initial_crossings(centres)
+            if len(heights):  # a particle placed on an obstacle's top starts HIGH for it
+                self.high = (centres[:, 2] - self.r)[:, None] >= self.class_top[None, :] - 1e-9
+        overlap = self._obstacle_overlap(centres[:, :2])
+        if (overlap & ~self.high[:, self.obstacle_class]).any():
+            raise ValueError("the starting state puts a band particle inside an obstacle")
         xy = self.xy()
         self._update_heights(xy, self._segment_lengths(xy))
         self._update_filters()

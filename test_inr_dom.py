@@ -595,7 +595,7 @@ def test_stretch_to_twice_rest_length_and_recover():
 def test_ten_thousand_random_physics_steps_stay_finite(band):
     """10,000 physics steps, a new random gripper command (full speed, random grasp) at each."""
     rng = np.random.default_rng(1)
-    sim = m.BandSim(band, two_poles(0.09), CFG, n=None)
+    sim = m.BandSim(band, two_poles(0.13), CFG)
     g = sim.gripper
     for _ in range(10_000):
         v = rng.uniform(-1, 1, 3) * CFG.v_max

@@ -22,6 +22,7 @@ import math
 import sys
 import time
 from collections.abc import Callable
+from typing import Optional
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -80,6 +81,18 @@ class Config:
     cam_target: tuple = (0.0, 0.0, 0.0)  # a point on the optical axis [m]
     cam_voxel: float = 0.0  # voxel edge [m] thinning FPS candidates first; 0 = no thinning
     cam_depth_noise: float = 0.0  # std [m] of Gaussian range noise (needs an rng)
+    # --- tasks (Sec. IV-A; DESIGN Sec. 4) ----------------------------------------------------------
+    max_episode_steps: int = 200  # the paper's episode length
+    success_delta: float = 0.004  # delta of Eq. (5): CD to the goal cloud that counts as success [m]
+    reward_alpha: float = 100.0  # alpha of Eq. (5) [1/m]
+    random_band_prob: float = 0.3  # share of random band sizes (30 of the paper's 100 test bands)
+    seal_stretch: float = 1.25  # groove centre line / band rest length (the band must stretch)
+    groove_height: float = 0.015  # height of the groove's walls and block [m]
+    install_stretch: float = 1.2  # ring around the cylinder / ring at rest (cylinder is wider)
+    cylinder_height: float = 0.03  # [m]
+    pole_radius: float = 0.01  # disentanglement poles [m]
+    pole_height: float = 0.03  # [m]
+    loop_stretch: float = 1.15  # band length around the poles / rest length
     # ----------------------------------------------------------------------------------------------
     seed: int = 0  # master seed
 
@@ -1389,7 +1402,464 @@ class DepthCamera:
 
 
 # ==================================================================================================
-# 6. Benchmarks (a CLI mode, not a test): `python inr_dom.py --bench sim`
+# 6. Tasks: sealing, installation, disentanglement as gymnasium environments (Sec. IV-A)
+# ==================================================================================================
+# Small-scale versions of the paper's three simulated tasks. Each episode draws a band: one of the
+# nine training types with probability 0.7, otherwise a random band with d_ID in [6, 14] cm and
+# d_CSD in [1, 3] cm (the paper's 100 test environments include 30 random bands), and a random
+# placement. The policy sees s = (s^p, p): the 14-D proprioception and the partial cloud of N_p
+# points. Actions are the paper's subspace of a_t = (v, w, gripper), scaled to [-1, 1]:
+#   sealing          (v_x, v_y, v_z, grip)            in R^4
+#   installation     (v_x, v_z, w_y, grip)            in R^4 (the jaws close along y)
+#   disentanglement  (v_x, v_y, v_z, w_z, grip)       in R^5
+# grip > 0 closes the jaws. The reward is Eq. (5), R = 100 1[CD(p_t, p_des) <= delta] - alpha CD,
+# with p_des the camera's cloud of the goal configuration (built geometrically at reset). Success
+# is the paper's check, CD(p_t, p_des) <= delta, with the jaws open; it ends the episode, 200 steps
+# truncate it, and so does the simulator leaving its valid regime (`info["truncation"]`). `info`
+# also carries the privileged task state (seated fraction, encircling, signed twist count), which
+# the evaluation reports beside success so the CD check can be audited.
+#   sealing: a square block in a closed square groove whose centre line is longer than the band
+#     (the band must stretch by `seal_stretch`). The band starts lying on the block's top at a
+#     random offset and angle; a particle pulled off the edge over the channel drops in, and the
+#     walls hold it there (LOW) until it is lifted.
+#   installation: an O-ring beside a cylinder wider than the ring (by `install_stretch`) on the
+#     x axis; it must be drawn over the cylinder and seat around its base.
+#   disentanglement: a band looped around two poles with |T| in {1, 2} half twists either way;
+#     the goal is T = 0 around both poles.
+
+import gymnasium  # noqa: E402  (kept beside the section that needs it)
+from gymnasium import spaces  # noqa: E402
+
+TASKS = ("sealing", "installation", "disentanglement")
+
+
+def sample_band(rng: np.random.Generator, cfg: Config) -> BandType:
+    """A training type with probability 1 - `random_band_prob`, else a random size (Sec. IV-A)."""
+    if rng.random() < cfg.random_band_prob:
+        return BandType(float(rng.uniform(0.06, 0.14)), float(rng.uniform(0.01, 0.03)))
+    return BAND_TYPES[int(rng.integers(len(BAND_TYPES)))]
+
+
+def rotate_xy(xy: np.ndarray, angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return xy @ np.array([[c, s], [-s, c]])
+
+
+class BandTaskEnv(gymnasium.Env):
+    """Shared machinery of the three tasks; subclasses define the scene, the goal and the state."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    task = ""
+    action_names: tuple = ()
+
+    def __init__(self, cfg: Optional[Config] = None, render_mode: Optional[str] = None):
+        self.cfg = cfg = cfg or Config()
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
+        self.camera = DepthCamera(cfg)
+        bound = np.float32(1.0)  # metres: every cloud point lies well inside +-1 m
+        self.observation_space = spaces.Dict({
+            "proprio": spaces.Box(-2.0, 2.0, (PROPRIO_DIM,), np.float32),  # m, unit quat, m/s, rad/s
+            "points": spaces.Box(-bound, bound, (cfg.n_points, 3), np.float32)})
+        self.action_space = spaces.Box(-1.0, 1.0, (len(self.action_names),), np.float32)
+        self.sim: Optional[BandSim] = None
+
+    # --- to be defined by each task ----------------------------------------------------------------
+    def _scene(self, rng: np.random.Generator):
+        """-> (band, obstacles, centres (n, 3), goal centres (n, 3), gripper start (3,))"""
+        raise NotImplementedError
+
+    def task_state(self) -> dict:
+        raise NotImplementedError
+
+    def _to_command(self, a: np.ndarray):
+        """Action in [-1, 1]^A -> (v (3,), w (3,)) in physical units."""
+        raise NotImplementedError
+
+    # --- gymnasium API -----------------------------------------------------------------------------
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        band, obstacles, centres, goal, start = self._scene(self.np_random)
+        self.sim = BandSim(band, obstacles, self.cfg, centres=centres)
+        self.sim.gripper.position[:] = start
+        self.sim.gripper.body.position = tuple(start[:2])
+        self.goal_centres = goal
+        self.p_des = self._cloud(goal)
+        self.t = 0
+        obs = self._observation()
+        return obs, self._info(obs)
+
+    def step(self, action):
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != self.action_space.shape:
+            raise ValueError(f"{self.task} actions are {self.action_names} of shape "
+                             f"{self.action_space.shape}, got shape {a.shape}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"the action contains NaN or inf: {a}")
+        if self.sim is None:
+            raise RuntimeError("call reset() before step()")
+        a = np.clip(a, -1.0, 1.0)
+        v, w = self._to_command(a)
+        self.sim.gripper.command(v, w, bool(a[-1] > 0))
+        reason = self.sim.step()
+        self.t += 1
+        obs = self._observation()
+        info = self._info(obs)
+        reward = reward_eq5(info["cd"], self.cfg.success_delta, self.cfg.reward_alpha)
+        terminated = bool(info["success"])
+        truncated = self.t >= self.cfg.max_episode_steps or reason is not None
+        return obs, reward, terminated, truncated, info
+
+    def _cloud(self, centres: np.ndarray) -> np.ndarray:
+        return self.camera.observe(centres, self.sim.r, self.sim.obstacles,
+                                   self.cfg.n_points).astype(np.float32)
+
+    def _observation(self) -> dict:
+        return {"proprio": self.sim.gripper.proprio(), "points": self._cloud(self.sim.centres())}
+
+    def _info(self, obs) -> dict:
+        cd = float(chamfer_distance(obs["points"], self.p_des))
+        state = self.task_state()
+        return {"success": cd <= self.cfg.success_delta and not self.sim.gripper.closed, "cd": cd,
+                "truncation": self.sim.truncation, "band": str(self.sim.band), **state}
+
+    # --- pictures ----------------------------------------------------------------------------------
+    def render(self):
+        if self.render_mode != "rgb_array" or self.sim is None:
+            return None
+        return render_top_down(self.sim, self.goal_centres, self.cfg)
+
+
+def reward_eq5(cd: float, delta: float, alpha: float) -> float:
+    """Eq. (5): R = +100 1[CD(p_t, p_des) <= delta] - alpha CD(p_t, p_des)."""
+    return 100.0 * float(cd <= delta) - alpha * cd
+
+
+def render_top_down(sim: BandSim, goal: np.ndarray, cfg: Config, size: int = 240) -> np.ndarray:
+    """A top-down RGB picture (size, size, 3) of the workspace drawn with numpy: obstacles grey
+    (darker = taller), the goal's centre line green, band particles blue (table) to red (lifted),
+    the gripper black (a ring when open, a disc when closed)."""
+    half = 0.2  # metres shown either side of the origin
+    img = np.full((size, size, 3), 245, dtype=np.uint8)
+    ys, xs = np.mgrid[0:size, 0:size]
+    px = (xs + 0.5) / size * 2 * half - half  # (size, size) x of each pixel
+    py = half - (ys + 0.5) / size * 2 * half  # y up in the picture
+
+    def disc(cx, cy, radius, colour, ring=False):
+        d = np.hypot(px - cx, py - cy)
+        mask = (d <= radius) & ((d >= radius - 0.0015) if ring else True)
+        img[mask] = colour
+
+    grid = np.stack([px.ravel(), py.ravel()], 1)
+    for o in sorted(sim.obstacles, key=lambda o: o.z_top):
+        shade = int(200 - 1500 * min(o.z_top, 0.09))
+        img[(o.footprint_distance(grid) <= 0).reshape(size, size)] = (shade, shade, shade)
+    for x, y in goal[:, :2]:
+        disc(x, y, 0.0015, (40, 170, 60))
+    lift = np.clip((sim.z - sim.r) / 0.06, 0, 1)
+    for (x, y), h in zip(sim.xy(), lift):
+        disc(x, y, sim.r, (int(40 + 200 * h), 60, int(220 - 180 * h)))
+    g = sim.gripper.position
+    disc(g[0], g[1], 0.006, (0, 0, 0), ring=not sim.gripper.closed)
+    return img
+
+
+# --- the three tasks -----------------------------------------------------------------------------
+
+
+class SealingEnv(BandTaskEnv):
+    task, action_names = "sealing", ("v_x", "v_y", "v_z", "grip")
+
+    def _to_command(self, a):
+        return a[:3] * self.cfg.v_max, np.zeros(3)
+
+    def groove(self, band: BandType):
+        """Inner block half size, channel width: the band pressed against the block has a centre
+        line `seal_stretch` times its rest length."""
+        h_in = self.cfg.seal_stretch * band.rest_length / 8 - band.r
+        width = band.d_csd + 2 * self.cfg.gripper_radius + 0.004
+        return h_in, width
+
+    def _scene(self, rng):
+        band = sample_band(rng, self.cfg)
+        h_in, width = self.groove(band)
+        wall, top = 0.01, self.cfg.groove_height
+        out = h_in + width + wall / 2  # centre of the outer walls
+        block = Obstacle("box", (0.0, 0.0), half_size=(h_in, h_in), z_top=top)
+        walls = [Obstacle("box", (0.0, s * out), half_size=(out + wall / 2, wall / 2), z_top=top)
+                 for s in (-1, 1)]
+        walls += [Obstacle("box", (s * out, 0.0), half_size=(wall / 2, out - wall / 2), z_top=top)
+                  for s in (-1, 1)]
+        n = particle_count(band, self.cfg)
+        xy = rotate_xy(circle_centres(band, n), rng.uniform(0, 2 * np.pi))
+        xy = xy + rng.uniform(-0.2, 0.2, 2) * band.d_csd  # a random offset on the block's top
+        over_block = block.footprint_distance(xy) < band.r
+        centres = np.column_stack([xy, np.where(over_block, top + band.r, band.r)])
+        # goal: pressed against the block all round, at the channel floor
+        u = np.linspace(0, 1, n, endpoint=False)
+        side = h_in + band.r
+        goal_xy = square_loop(u, side)
+        goal = np.column_stack([goal_xy, np.full(n, band.r)])
+        return band, [block, *walls], centres, goal, np.array([0.0, -0.12, 0.08])
+
+    def task_state(self):
+        block = self.sim.obstacles[0]
+        d = block.footprint_distance(self.sim.xy())
+        seated = (d >= self.sim.r * 0.5) & ~self.sim.high[:, self.sim.obstacle_class[0]]
+        return {"seated": float(seated.mean())}
+
+
+def square_loop(u: np.ndarray, half: float) -> np.ndarray:
+    """Points at arc fractions u in [0, 1) along the square of half side `half` (m, 2)."""
+    s = (u % 1.0) * 8 * half  # arc length from (half, -half), counter-clockwise
+    side, t = np.floor_divide(s, 2 * half), np.mod(s, 2 * half) - half
+    corners = {0: lambda t: (half, t), 1: lambda t: (-t, half), 2: lambda t: (-half, -t),
+               3: lambda t: (t, -half)}
+    return np.array([corners[int(k) % 4](tt) for k, tt in zip(side, t)])
+
+
+class InstallationEnv(BandTaskEnv):
+    task, action_names = "installation", ("v_x", "v_z", "w_y", "grip")
+
+    def _to_command(self, a):
+        v = np.array([a[0], 0.0, a[1]]) * self.cfg.v_max
+        return v, np.array([0.0, a[2], 0.0]) * self.cfg.w_max
+
+    def _scene(self, rng):
+        band = sample_band(rng, self.cfg)
+        ring_radius = band.rest_length / (2 * np.pi)
+        radius = self.cfg.install_stretch * ring_radius - band.r  # ring around it: stretched
+        cylinder = Obstacle("cylinder", (0.0, 0.0), radius=radius, z_top=self.cfg.cylinder_height)
+        n = particle_count(band, self.cfg, radius)
+        gap = rng.uniform(0.002, 0.01)  # the ring lies beside the cylinder on the +x axis
+        centre = (radius + ring_radius + band.r + gap, float(rng.uniform(-0.005, 0.005)))
+        xy = rotate_xy(circle_centres(band, n), rng.uniform(0, 2 * np.pi)) + centre
+        centres = np.column_stack([xy, np.full(n, band.r)])
+        u = 2 * np.pi * np.arange(n) / n
+        goal = np.column_stack([(radius + band.r) * np.cos(u), (radius + band.r) * np.sin(u),
+                                np.full(n, band.r)])
+        return band, [cylinder], centres, goal, np.array([centre[0], 0.0, 0.08])
+
+    def task_state(self):
+        cyl = self.sim.obstacles[0]
+        xy = self.sim.xy()
+        low = ~self.sim.high[:, 0]
+        seated = low & (cyl.footprint_distance(xy) < self.sim.r + 0.006)
+        return {"seated": float(seated.mean()),
+                "encircles": abs(winding_number(xy, cyl.center)) == 1 and bool(low.all())}
+
+
+class DisentanglementEnv(BandTaskEnv):
+    task, action_names = "disentanglement", ("v_x", "v_y", "v_z", "w_z", "grip")
+
+    def _to_command(self, a):
+        return a[:3] * self.cfg.v_max, np.array([0.0, 0.0, a[3]]) * self.cfg.w_max
+
+    def _scene(self, rng):
+        band = sample_band(rng, self.cfg)
+        k = int(rng.choice([-2, -1, 1, 2]))
+        lobe = self.cfg.pole_radius + band.r + 0.003
+        # the strands between the poles as long as the band at `loop_stretch`
+        half_gap = max((self.cfg.loop_stretch * band.rest_length - 2 * np.pi * lobe) / 4,
+                       lobe + band.d_csd)
+        poles = [Obstacle("cylinder", (s * half_gap, 0.0), radius=self.cfg.pole_radius,
+                          z_top=self.cfg.pole_height) for s in (-1, 1)]
+        n = particle_count(band, self.cfg, self.cfg.pole_radius)
+        centres = looped_centres(n, half_gap, lobe, k)
+        goal = looped_centres(n, half_gap, lobe, 0)
+        goal[:, 2] = band.r
+        return band, poles, centres, goal, np.array([0.0, -0.1, 0.08])
+
+    def task_state(self):
+        xy = self.sim.xy()
+        around = all(abs(winding_number(xy, p.center)) == 1 for p in self.sim.obstacles)
+        return {"twist": int(self.sim.twist_count), "around_poles": bool(around)}
+
+
+TASK_ENVS = {"sealing": SealingEnv, "installation": InstallationEnv,
+             "disentanglement": DisentanglementEnv}
+for _name, _cls in TASK_ENVS.items():
+    _id = f"inr_dom/{_name.capitalize()}-v0"
+    if _id not in gymnasium.registry:
+        gymnasium.register(id=_id, entry_point=_cls)
+
+
+def make_env(task: str, cfg: Optional[Config] = None, render_mode=None) -> BandTaskEnv:
+    if task not in TASK_ENVS:
+        raise ValueError(f"unknown task {task!r}; valid tasks: {', '.join(TASKS)}")
+    return TASK_ENVS[task](cfg, render_mode=render_mode)
+
+
+# ==================================================================================================
+# 7. Scripted experts (privileged state; they act only through the task's action space)
+# ==================================================================================================
+# Each expert is a small state machine over way-points of the gripper tip. It reads the simulator
+# (particle positions, heights, twist count), which a learner cannot, but its output is an action in
+# the same [-1, 1] space as a learner's. They show the tasks are solvable here and supply the
+# demonstrations of the RLPD option (Sec. IV-B).
+
+
+class ScriptedExpert:
+    """Base: servo the tip toward way-points; subclasses plan the way-points."""
+
+    gain = 12.0  # proportional gain of the tip servo [1/s]
+
+    def __init__(self, env: BandTaskEnv):
+        self.env = env.unwrapped
+        self.plan: list = []  # [(target (3,), close, None or [yaw rate in [-1, 1], angle left])]
+        self.last = None  # tip position at the previous call: a stalled tip counts as arrived
+
+    def __call__(self, obs) -> np.ndarray:
+        sim, cfg = self.env.sim, self.env.cfg
+        here = sim.gripper.position.copy()
+        stalled = self.last is not None and np.linalg.norm(here - self.last) < 2e-4
+        self.last = here
+        while True:
+            if not self.plan:
+                self.plan = self.replan(sim)
+            target, close, yaw = self.plan[0]
+            err = np.asarray(target) - sim.gripper.position
+            reached = (np.linalg.norm(err) < 1.5e-3 or stalled) and close == sim.gripper.closed
+            stalled = False  # only the way-point the tip was heading for can have stalled
+            if yaw is not None:  # a turn: held until the commanded angle is done
+                if yaw[1] <= 0:
+                    self.plan.pop(0)
+                    continue
+                yaw[1] -= cfg.w_max * cfg.dt * cfg.substeps
+                return self.action(np.zeros(3), close, yaw[0])
+            if reached:
+                self.plan.pop(0)
+                if self.plan:
+                    continue
+                self.plan = self.replan(sim)
+                target, close, _ = self.plan[0]
+                err = np.asarray(target) - sim.gripper.position
+            return self.action(self.gain * err / cfg.v_max, close, 0.0)
+
+    def replan(self, sim: BandSim) -> list:
+        raise NotImplementedError
+
+    def action(self, v: np.ndarray, close: bool, yaw: float) -> np.ndarray:
+        raise NotImplementedError
+
+
+def move(p, close, yaw=None):
+    return (np.asarray(p, dtype=float), bool(close), yaw)
+
+
+class SealingExpert(ScriptedExpert):
+    """Pick the unseated particle nearest the block's edge, draw it out over the channel and press
+    it in; repeat until the band is seated, then let go."""
+
+    def action(self, v, close, yaw):
+        return np.clip(np.r_[v, 1.0 if close else -1.0], -1, 1).astype(np.float32)
+
+    def replan(self, sim):
+        env, cfg = self.env, self.env.cfg
+        block = sim.obstacles[0]
+        h_in, width = env.groove(sim.band)
+        xy = sim.xy()
+        up = cfg.groove_height + sim.r + 0.015
+        unseated = np.flatnonzero(sim.high[:, 0] | (block.footprint_distance(xy) < 0.5 * sim.r))
+        here = sim.gripper.position
+        if len(unseated) == 0:  # seated: open and wait above
+            return [move([here[0], here[1], up], False)]
+        i = unseated[np.argmax(block.footprint_distance(xy[unseated]))]
+        p = xy[i]
+        axis = int(np.argmax(np.abs(p)))  # push out across the nearest side of the block
+        dest = p.copy()
+        dest[axis] = np.sign(p[axis]) * (h_in + width / 2)
+        dest[1 - axis] = np.clip(p[1 - axis], -h_in, h_in)
+        return [move([here[0], here[1], up], False), move([p[0], p[1], up], False),
+                move([p[0], p[1], sim.z[i]], False), move([p[0], p[1], sim.z[i]], True),
+                move([p[0], p[1], up], True), move([dest[0], dest[1], up], True),
+                move([dest[0], dest[1], sim.r], True), move([dest[0], dest[1], sim.r], False),
+                move([dest[0], dest[1], up], False)]
+
+
+class InstallationExpert(ScriptedExpert):
+    """One-sided contact: grasp the ring at its far point and push it against the cylinder, so its
+    two sides part round the cylinder's wall; then lift the grasped point over the cylinder's top
+    to the other side, lower it to the base and let go: the ring closes round the base."""
+
+    def action(self, v, close, yaw):
+        return np.clip(np.r_[v[0], v[2], 0.0, 1.0 if close else -1.0], -1, 1).astype(np.float32)
+
+    def replan(self, sim):
+        cfg = self.env.cfg
+        cyl = sim.obstacles[0]
+        xy = sim.xy()
+        here = sim.gripper.position
+        if self.env.task_state()["encircles"] or sim.gripper.closed:
+            return [move([here[0], 0.0, here[2]], False),
+                    move([here[0], 0.0, cfg.cylinder_height + 0.03], False)]
+        i = int(np.argmax(xy[:, 0]))
+        over = cfg.cylinder_height + sim.r + 0.015
+        near = cyl.radius + 3 * sim.d_csd if hasattr(sim, "d_csd") else cyl.radius + 3 * sim.band.d_csd
+        far = -(cyl.radius + sim.r + 0.012)
+        return [move([xy[i, 0], 0.0, over + 0.02], False), move([xy[i, 0], 0.0, sim.r], False),
+                move([xy[i, 0], 0.0, sim.r], True), move([near, 0.0, sim.r], True),
+                move([near, 0.0, over], True), move([far, 0.0, over], True),
+                move([far, 0.0, sim.r], True), move([far, 0.0, sim.r], False)]
+
+
+class DisentanglementExpert(ScriptedExpert):
+    """Grasp the right lobe at its tip, lift it just clear of the pole, turn it 180 degrees against
+    the twist until T = 0 (one half twist per turn), lower it beside the pole and let go."""
+
+    def action(self, v, close, yaw):
+        return np.clip(np.r_[v, yaw, 1.0 if close else -1.0], -1, 1).astype(np.float32)
+
+    def replan(self, sim):
+        cfg = self.env.cfg
+        here = sim.gripper.position
+        clear = cfg.pole_height + sim.r + 0.007
+        if sim.twist_count == 0:
+            if sim.gripper.closed:
+                return [move([here[0], here[1], sim.r], True), move([here[0], here[1], sim.r], False),
+                        move([here[0], here[1], clear + 0.03], False)]
+            return [move([here[0], here[1], clear + 0.03], False)]
+        if sim.held.any() and (sim.z[sim.held] - sim.r).min() > cfg.pole_height:
+            return [move(here, True, [-float(np.sign(sim.twist_count)), math.pi])]
+        xy = sim.xy()
+        i = int(np.argmax(xy[:, 0]))
+        return [move([here[0], here[1], clear + 0.03], False), move([xy[i, 0], xy[i, 1], clear + 0.03], False),
+                move([xy[i, 0], xy[i, 1], sim.r], False), move([xy[i, 0], xy[i, 1], sim.r], True),
+                move([xy[i, 0], xy[i, 1], clear], True)]
+
+
+EXPERTS = {"sealing": SealingExpert, "installation": InstallationExpert,
+           "disentanglement": DisentanglementExpert}
+
+
+def expert_policy(env) -> Callable:
+    """The scripted expert of env's task: a callable obs -> action."""
+    return EXPERTS[env.unwrapped.task](env)
+
+
+def run_episodes(task: str, policy_factory: Callable, episodes: int, cfg: Config, seed: int = 0,
+                 frames_of_first: bool = False):
+    """Roll out `episodes` seeded episodes; returns per-episode results (and frames of the first)."""
+    env = make_env(task, cfg, render_mode="rgb_array" if frames_of_first else None)
+    results, frames = [], []
+    for e in range(episodes):
+        obs, info = env.reset(seed=seed + e)
+        policy = policy_factory(env)
+        ret, steps = 0.0, 0
+        while True:
+            obs, r, terminated, truncated, info = env.step(policy(obs))
+            ret, steps = ret + r, steps + 1
+            if frames_of_first and e == 0 and steps % 10 == 1:
+                frames.append(env.render())
+            if terminated or truncated:
+                break
+        results.append({"success": bool(info["success"]), "steps": steps, "return": ret, **info})
+    return results, frames
+
+
+# ==================================================================================================
+# 8. Benchmarks (a CLI mode, not a test): `python inr_dom.py --bench sim`
 # ==================================================================================================
 
 

@@ -22,7 +22,6 @@ import math
 import sys
 import time
 from collections.abc import Callable
-from typing import Optional
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -62,7 +61,7 @@ class Config:
     jaw_margin: int = 2  # particles beside the held ones that count as inside the jaws (rule 4)
     lobe_particles: int = 6  # arc (in particles, each strand) of a lobe turned by a jaw event
     ramp_particles: int = 2  # particles per strand placed on the axis where the new crossing is
-    v_max: float = 0.10  # end-effector speed limit [m/s]
+    v_max: float = 0.15  # end-effector speed limit [m/s]
     w_max: float = math.pi / 2  # end-effector angular speed limit [rad/s]
     workspace_lo: tuple = (-0.30, -0.30, 0.0)  # workspace box, lower corner [m]
     workspace_hi: tuple = (0.30, 0.30, 0.25)  # workspace box, upper corner [m]
@@ -83,11 +82,13 @@ class Config:
     cam_depth_noise: float = 0.0  # std [m] of Gaussian range noise (needs an rng)
     # --- tasks (Sec. IV-A; DESIGN Sec. 4) ----------------------------------------------------------
     max_episode_steps: int = 200  # the paper's episode length
-    success_delta: float = 0.004  # delta of Eq. (5): CD to the goal cloud that counts as success [m]
+    delta_sealing: float = 0.005  # delta of Eq. (5) per task: CD to the goal cloud that counts ...
+    delta_installation: float = 0.005  # ... as success [m], set between the CD of solved states ...
+    delta_disentanglement: float = 0.006  # ... and of unsolved ones (measured by --expert runs)
     reward_alpha: float = 100.0  # alpha of Eq. (5) [1/m]
     random_band_prob: float = 0.3  # share of random band sizes (30 of the paper's 100 test bands)
     seal_stretch: float = 1.25  # groove centre line / band rest length (the band must stretch)
-    groove_height: float = 0.015  # height of the groove's walls and block [m]
+    groove_height: float = 0.015  # height of the groove's inner block [m] (outer walls: twice)
     install_stretch: float = 1.2  # ring around the cylinder / ring at rest (cylinder is wider)
     cylinder_height: float = 0.03  # [m]
     pole_radius: float = 0.01  # disentanglement poles [m]
@@ -1427,8 +1428,8 @@ class DepthCamera:
 #   disentanglement: a band looped around two poles with |T| in {1, 2} half twists either way;
 #     the goal is T = 0 around both poles.
 
-import gymnasium  # noqa: E402  (kept beside the section that needs it)
-from gymnasium import spaces  # noqa: E402
+import gymnasium
+from gymnasium import spaces
 
 TASKS = ("sealing", "installation", "disentanglement")
 
@@ -1448,11 +1449,11 @@ def rotate_xy(xy: np.ndarray, angle: float) -> np.ndarray:
 class BandTaskEnv(gymnasium.Env):
     """Shared machinery of the three tasks; subclasses define the scene, the goal and the state."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 10}
     task = ""
     action_names: tuple = ()
 
-    def __init__(self, cfg: Optional[Config] = None, render_mode: Optional[str] = None):
+    def __init__(self, cfg: Config | None = None, render_mode: str | None = None):
         self.cfg = cfg = cfg or Config()
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
@@ -1463,7 +1464,8 @@ class BandTaskEnv(gymnasium.Env):
             "proprio": spaces.Box(-2.0, 2.0, (PROPRIO_DIM,), np.float32),  # m, unit quat, m/s, rad/s
             "points": spaces.Box(-bound, bound, (cfg.n_points, 3), np.float32)})
         self.action_space = spaces.Box(-1.0, 1.0, (len(self.action_names),), np.float32)
-        self.sim: Optional[BandSim] = None
+        self.sim: BandSim | None = None
+        self.delta = getattr(cfg, f"delta_{self.task}")  # Eq. (5)'s success threshold
 
     # --- to be defined by each task ----------------------------------------------------------------
     def _scene(self, rng: np.random.Generator):
@@ -1480,6 +1482,7 @@ class BandTaskEnv(gymnasium.Env):
     # --- gymnasium API -----------------------------------------------------------------------------
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
+        self.options = dict(options or {})
         band, obstacles, centres, goal, start = self._scene(self.np_random)
         self.sim = BandSim(band, obstacles, self.cfg, centres=centres)
         self.sim.gripper.position[:] = start
@@ -1506,7 +1509,7 @@ class BandTaskEnv(gymnasium.Env):
         self.t += 1
         obs = self._observation()
         info = self._info(obs)
-        reward = reward_eq5(info["cd"], self.cfg.success_delta, self.cfg.reward_alpha)
+        reward = reward_eq5(info["cd"], self.delta, self.cfg.reward_alpha)
         terminated = bool(info["success"])
         truncated = self.t >= self.cfg.max_episode_steps or reason is not None
         return obs, reward, terminated, truncated, info
@@ -1521,7 +1524,7 @@ class BandTaskEnv(gymnasium.Env):
     def _info(self, obs) -> dict:
         cd = float(chamfer_distance(obs["points"], self.p_des))
         state = self.task_state()
-        return {"success": cd <= self.cfg.success_delta and not self.sim.gripper.closed, "cd": cd,
+        return {"success": cd <= self.delta and not self.sim.gripper.closed, "cd": cd,
                 "truncation": self.sim.truncation, "band": str(self.sim.band), **state}
 
     # --- pictures ----------------------------------------------------------------------------------
@@ -1587,9 +1590,10 @@ class SealingEnv(BandTaskEnv):
         wall, top = 0.01, self.cfg.groove_height
         out = h_in + width + wall / 2  # centre of the outer walls
         block = Obstacle("box", (0.0, 0.0), half_size=(h_in, h_in), z_top=top)
-        walls = [Obstacle("box", (0.0, s * out), half_size=(out + wall / 2, wall / 2), z_top=top)
-                 for s in (-1, 1)]
-        walls += [Obstacle("box", (s * out, 0.0), half_size=(wall / 2, out - wall / 2), z_top=top)
+        rim = 2 * top  # the outer walls stand higher than the block: a band lifted off the block
+        walls = [Obstacle("box", (0.0, s * out), half_size=(out + wall / 2, wall / 2), z_top=rim)
+                 for s in (-1, 1)]  # ... cannot be draped over them by accident
+        walls += [Obstacle("box", (s * out, 0.0), half_size=(wall / 2, out - wall / 2), z_top=rim)
                   for s in (-1, 1)]
         n = particle_count(band, self.cfg)
         xy = rotate_xy(circle_centres(band, n), rng.uniform(0, 2 * np.pi))
@@ -1659,6 +1663,9 @@ class DisentanglementEnv(BandTaskEnv):
     def _scene(self, rng):
         band = sample_band(rng, self.cfg)
         k = int(rng.choice([-2, -1, 1, 2]))
+        k = int(self.options.get("half_twists", k))  # reset(options={"half_twists": k}) fixes it
+        if k not in (-2, -1, 0, 1, 2):
+            raise ValueError(f"half_twists must be in -2..2, got {k}")
         lobe = self.cfg.pole_radius + band.r + 0.003
         # the strands between the poles as long as the band at `loop_stretch`
         half_gap = max((self.cfg.loop_stretch * band.rest_length - 2 * np.pi * lobe) / 4,
@@ -1685,7 +1692,7 @@ for _name, _cls in TASK_ENVS.items():
         gymnasium.register(id=_id, entry_point=_cls)
 
 
-def make_env(task: str, cfg: Optional[Config] = None, render_mode=None) -> BandTaskEnv:
+def make_env(task: str, cfg: Config | None = None, render_mode=None) -> BandTaskEnv:
     if task not in TASK_ENVS:
         raise ValueError(f"unknown task {task!r}; valid tasks: {', '.join(TASKS)}")
     return TASK_ENVS[task](cfg, render_mode=render_mode)
@@ -1703,7 +1710,7 @@ def make_env(task: str, cfg: Optional[Config] = None, render_mode=None) -> BandT
 class ScriptedExpert:
     """Base: servo the tip toward way-points; subclasses plan the way-points."""
 
-    gain = 12.0  # proportional gain of the tip servo [1/s]
+    gain = 8.0  # proportional gain of the tip servo [1/s] (x 0.1 s per step < 1: no overshoot)
 
     def __init__(self, env: BandTaskEnv):
         self.env = env.unwrapped
@@ -1749,8 +1756,9 @@ def move(p, close, yaw=None):
 
 
 class SealingExpert(ScriptedExpert):
-    """Pick the unseated particle nearest the block's edge, draw it out over the channel and press
-    it in; repeat until the band is seated, then let go."""
+    """Take the middle particle of the longest unseated stretch of band, draw it out over the
+    channel and press it in (its neighbours follow it off the block's edge); repeat until seated,
+    then let go."""
 
     def action(self, v, close, yaw):
         return np.clip(np.r_[v, 1.0 if close else -1.0], -1, 1).astype(np.float32)
@@ -1760,22 +1768,36 @@ class SealingExpert(ScriptedExpert):
         block = sim.obstacles[0]
         h_in, width = env.groove(sim.band)
         xy = sim.xy()
-        up = cfg.groove_height + sim.r + 0.015
-        unseated = np.flatnonzero(sim.high[:, 0] | (block.footprint_distance(xy) < 0.5 * sim.r))
+        up = cfg.groove_height + sim.r + 0.005
+        unseated = sim.high[:, 0] | (block.footprint_distance(xy) < 0.5 * sim.r)
         here = sim.gripper.position
-        if len(unseated) == 0:  # seated: open and wait above
-            return [move([here[0], here[1], up], False)]
-        i = unseated[np.argmax(block.footprint_distance(xy[unseated]))]
+        if not unseated.any():  # seated: open and wait above
+            return [move(here, False), move([here[0], here[1], up + 0.02], False)]
+        i = middle_of_longest_run(unseated)
         p = xy[i]
-        axis = int(np.argmax(np.abs(p)))  # push out across the nearest side of the block
+        axis = int(np.argmax(np.abs(p)))  # out across the nearest side of the block
         dest = p.copy()
         dest[axis] = np.sign(p[axis]) * (h_in + width / 2)
         dest[1 - axis] = np.clip(p[1 - axis], -h_in, h_in)
         return [move([here[0], here[1], up], False), move([p[0], p[1], up], False),
                 move([p[0], p[1], sim.z[i]], False), move([p[0], p[1], sim.z[i]], True),
-                move([p[0], p[1], up], True), move([dest[0], dest[1], up], True),
-                move([dest[0], dest[1], sim.r], True), move([dest[0], dest[1], sim.r], False),
-                move([dest[0], dest[1], up], False)]
+                move([dest[0], dest[1], up], True), move([dest[0], dest[1], sim.r], True),
+                move([dest[0], dest[1], sim.r], False)]
+
+
+def middle_of_longest_run(mask: np.ndarray) -> int:
+    """Index of the middle element of the longest cyclic run of True in mask (n,)."""
+    n = len(mask)
+    if mask.all():
+        return 0
+    start = int(np.argmin(mask))  # a False: runs do not wrap past it
+    rolled = np.roll(mask, -start)
+    best, best_len, run = 0, 0, 0
+    for k, on in enumerate(rolled):
+        run = run + 1 if on else 0
+        if run > best_len:
+            best, best_len = k, run
+    return int((start + best - best_len // 2) % n)
 
 
 class InstallationExpert(ScriptedExpert):
@@ -1858,6 +1880,54 @@ def run_episodes(task: str, policy_factory: Callable, episodes: int, cfg: Config
     return results, frames
 
 
+def write_png(path, img: np.ndarray) -> None:
+    """Write an RGB uint8 image (H, W, 3) as a PNG with the standard library only."""
+    import struct
+    import zlib
+
+    h, w, _ = img.shape
+    raw = b"".join(b"\x00" + img[y].tobytes() for y in range(h))  # filter byte 0 per row
+
+    def chunk(kind, data):
+        body = kind + data
+        return struct.pack(">I", len(data)) + body + struct.pack(">I", zlib.crc32(body) & 0xFFFFFFFF)
+
+    with open(path, "wb") as f:
+        f.write(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+                + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+
+
+def random_policy(env) -> Callable:
+    """Uniform random actions from the env's own (seeded) action space."""
+    env.action_space.seed(int(env.np_random.integers(2**31)))
+    return lambda obs: env.action_space.sample()
+
+
+def report_rollouts(task: str, policy: str, episodes: int, cfg: Config, out_dir: str = "runs",
+                    render: bool = False) -> dict:
+    """`--task T --expert N` / `--random N`: success rate and mean episode length, printed."""
+    import os
+
+    factory = expert_policy if policy == "expert" else random_policy
+    t0 = time.perf_counter()
+    results, frames = run_episodes(task, factory, episodes, cfg, seed=cfg.seed, frames_of_first=render)
+    rate = float(np.mean([r["success"] for r in results]))
+    length = float(np.mean([r["steps"] for r in results]))
+    steps = sum(r["steps"] for r in results)
+    print(f"{task}, {policy} policy, {episodes} seeded episodes (seeds {cfg.seed}..{cfg.seed + episodes - 1}): "
+          f"success {rate:.2f}, mean length {length:.1f} steps "
+          f"({steps / (time.perf_counter() - t0):.0f} env steps/s)")
+    truncations = [r["truncation"].split(":")[0] for r in results if r["truncation"]]
+    if truncations:
+        print(f"  simulator truncations: {dict(zip(*np.unique(truncations, return_counts=True)))}")
+    if render and frames:
+        os.makedirs(out_dir, exist_ok=True)
+        path = os.path.join(out_dir, f"{task}_{policy}_episode.png")
+        write_png(path, np.concatenate(frames, axis=1))
+        print(f"  picture strip of episode 0 (every 10th step): {path}")
+    return {"success": rate, "mean_length": length}
+
+
 # ==================================================================================================
 # 8. Benchmarks (a CLI mode, not a test): `python inr_dom.py --bench sim`
 # ==================================================================================================
@@ -1924,6 +1994,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="inr_dom.py", description="INR-DOM reference: 2.5D elastic-band simulator, tasks, "
         "Stage I pre-training and Stage II fine-tuning at CPU scale.")
+    p.add_argument("--task", choices=TASKS, help="the task to run")
+    p.add_argument("--expert", type=int, metavar="N", help="run the scripted expert for N seeded "
+                   "episodes of --task and print its success rate")
+    p.add_argument("--random", type=int, metavar="N", help="the same for a uniform random policy")
+    p.add_argument("--render", action="store_true", help="with --expert/--random: write a picture "
+                   "strip of the first episode under runs/")
     p.add_argument("--bench", choices=["sim"], help="print a benchmark and exit")
     p.add_argument("--seed", type=int, default=Config.seed, help="master seed")
     p.add_argument("--n-points", type=int, default=Config.n_points, help="N_p, points per cloud")
@@ -1939,6 +2015,14 @@ def main(argv=None) -> int:
     if args.bench == "sim":
         print_bench_sim(cfg)
         return 0
+    for flag in ("expert", "random"):
+        n = getattr(args, flag)
+        if n is not None:
+            if args.task is None or n < 1:
+                print(f"error: --{flag} N needs --task and N >= 1", file=sys.stderr)
+                return 2
+            report_rollouts(args.task, flag, n, cfg, render=args.render)
+            return 0
     build_parser().print_help()
     return 0
 

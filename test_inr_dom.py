@@ -859,3 +859,94 @@ def test_partial_cloud_of_simulated_band_lies_on_its_surface_and_misses_occluded
     d, _ = cKDTree(seen).query(complete)
     assert (d > 3e-3).mean() > 0.2  # undersides, the pole-hidden side and the crossing's under strand
     assert medial_axis(c, CFG.n_medial).shape == (CFG.n_medial, 3)
+
+
+# --------------------------------------------------------------------------------------------------
+# 6-7. Tasks and scripted experts
+# --------------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("task", m.TASKS)
+def test_env_checker_and_seeded_resets(task):
+    import gymnasium
+    from gymnasium.utils.env_checker import check_env
+
+    env = gymnasium.make(f"inr_dom/{task.capitalize()}-v0")
+    check_env(env.unwrapped, skip_render_check=True)
+    a, _ = env.reset(seed=7)
+    b, _ = env.reset(seed=7)
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key])
+    c, _ = env.reset(seed=8)
+    assert not np.array_equal(a["points"], c["points"])
+    action = env.action_space.sample()
+    env.reset(seed=7)
+    step1 = env.step(action)
+    env.reset(seed=7)
+    step2 = env.step(action)
+    np.testing.assert_array_equal(step1[0]["points"], step2[0]["points"])
+    assert step1[1] == step2[1]
+
+
+def test_reward_is_eq5_by_hand():
+    env = m.make_env("sealing")
+    obs, info = env.reset(seed=0)
+    obs, reward, *_, info = env.step(np.zeros(4, dtype=np.float32))
+    a, b = obs["points"].astype(np.float64), env.p_des.astype(np.float64)
+    d_ab = np.sqrt(((a[:, None] - b[None]) ** 2).sum(-1)).min(1).mean()
+    d_ba = np.sqrt(((b[:, None] - a[None]) ** 2).sum(-1)).min(1).mean()
+    cd = (d_ab + d_ba) / 2
+    assert info["cd"] == pytest.approx(cd, rel=1e-6)
+    expected = 100.0 * (cd <= CFG.delta_sealing) - CFG.reward_alpha * cd
+    assert reward == pytest.approx(expected, rel=1e-6)
+    assert m.reward_eq5(0.003, 0.004, 100.0) == pytest.approx(100 - 0.3)
+    assert m.reward_eq5(0.005, 0.004, 100.0) == pytest.approx(-0.5)
+
+
+def test_bad_actions_and_tasks():
+    env = m.make_env("disentanglement")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(4))
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(np.array([0, 0, np.nan, 0, 0]))
+    with pytest.raises(ValueError, match="valid tasks"):
+        m.make_env("folding")
+
+
+def test_cli_unknown_task_lists_valid_ones(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        m.main(["--task", "folding", "--expert", "1"])
+    assert exit_info.value.code != 0
+    assert "disentanglement" in capsys.readouterr().err
+
+
+def test_render_draws_the_scene():
+    env = m.make_env("disentanglement", render_mode="rgb_array")
+    env.reset(seed=0)
+    img = env.render()
+    assert img.shape == (240, 240, 3) and img.dtype == np.uint8
+    assert (img[..., 2] > img[..., 0] + 60).sum() > 100  # blue band pixels
+    grey = (img[..., 0] == img[..., 1]) & (img[..., 1] == img[..., 2]) & (img[..., 0] < 200)
+    assert grey.sum() > 20  # the poles
+
+
+@pytest.mark.parametrize("k", [-2, -1, 1, 2])
+def test_disentanglement_expert_untwists_each_start(k):
+    env = m.make_env("disentanglement")
+    obs, info = env.reset(seed=k + 10, options={"half_twists": k})
+    assert info["twist"] == k
+    policy = m.expert_policy(env)
+    twists = [k]
+    for _ in range(CFG.max_episode_steps):
+        obs, _, terminated, truncated, info = env.step(policy(obs))
+        twists.append(info["twist"])
+        if terminated or truncated:
+            break
+    assert terminated and info["success"] and info["twist"] == 0 and info["around_poles"]
+    steps = np.diff(twists)
+    assert set(steps) <= {0, -int(np.sign(k))}  # each change is one half twist toward 0
+
+
+def test_random_policy_rarely_untangles():
+    results, _ = m.run_episodes("disentanglement", m.random_policy, 2, CFG, seed=0)
+    assert not any(r["success"] for r in results)

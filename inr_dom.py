@@ -66,7 +66,7 @@ class Config:
     w_max: float = math.pi / 2  # end-effector angular speed limit [rad/s]
     workspace_lo: tuple = (-0.30, -0.30, 0.0)  # workspace box, lower corner [m]
     workspace_hi: tuple = (0.30, 0.30, 0.25)  # workspace box, upper corner [m]
-    gripper_radius: float = 0.006  # footprint of the jaw tips, kept out of obstacles [m]
+    gripper_radius: float = 0.004  # footprint of the jaw tips, kept out of obstacles [m]
     # --- real-robot adapter (Sec. IV-B: 10 Hz policy over a 1 kHz impedance controller) ----------
     control_hz: float = 10.0  # policy rate [Hz]
     watchdog_s: float = 0.3  # no action for this long -> command zero velocity [s]
@@ -1769,18 +1769,17 @@ class SealingExpert(ScriptedExpert):
         block = sim.obstacles[0]
         h_in, width = env.groove(sim.band)
         xy = sim.xy()
-        up = cfg.groove_height + sim.r + 0.005
+        up = cfg.groove_height + sim.r + 0.005  # carry height: just clear of the block
+        inside = np.abs(sim.gripper.position[:2]).max() < h_in + width  # within the outer walls
+        travel = up if inside else 2 * cfg.groove_height + 0.01  # else clear the outer walls
         unseated = sim.high[:, 0] | (block.footprint_distance(xy) < 0.5 * sim.r)
         here = sim.gripper.position
         if not unseated.any():  # seated: open and wait above
-            return [move(here, False), move([here[0], here[1], up + 0.02], False)]
+            return [move(here, False), move([here[0], here[1], travel], False)]
         i = middle_of_longest_run(unseated)
         p = xy[i]
-        axis = int(np.argmax(np.abs(p)))  # out across the nearest side of the block
-        dest = p.copy()
-        dest[axis] = np.sign(p[axis]) * (h_in + width / 2)
-        dest[1 - axis] = np.clip(p[1 - axis], -h_in, h_in)
-        return [move([here[0], here[1], up], False), move([p[0], p[1], up], False),
+        dest = p * (h_in + width / 2) / np.abs(p).max()  # out along its ray to the channel
+        return [move([here[0], here[1], max(here[2], travel)], False), move([p[0], p[1], travel], False),
                 move([p[0], p[1], sim.z[i]], False), move([p[0], p[1], sim.z[i]], True),
                 move([dest[0], dest[1], up], True), move([dest[0], dest[1], sim.r], True),
                 move([dest[0], dest[1], sim.r], False)]

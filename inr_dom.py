@@ -18,6 +18,8 @@ table is the plane z = 0, x right, y away from the camera, z up.
 from __future__ import annotations
 
 import argparse
+import copy
+import itertools
 import math
 import sys
 import time
@@ -28,9 +30,15 @@ from typing import ClassVar
 import numpy as np
 import pymunk
 import pymunk.batch
+import torch
+import torch.nn.functional as F
 from scipy.optimize import linear_sum_assignment
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
+from scipy.spatial.distance import cdist
 from scipy.spatial.transform import Rotation
+from torch import nn
 
 # ==================================================================================================
 # 1. Config: every default of the reference, declared once
@@ -95,13 +103,69 @@ class Config:
     pole_radius: float = 0.01  # disentanglement poles [m]
     pole_height: float = 0.03  # [m]
     loop_stretch: float = 1.15  # band length around the poles / rest length
+    # --- Stage I: PointNet-VAE, hypernetwork, SIREN and the five losses (Sec. III-B) ------------
+    n_z: int = 64  # latent size N_z (Sec. III-B)
+    encoder_widths: tuple[int, ...] = (64, 128, 256)  # PointNet shared per-point MLP widths (paper: 64-64-64-128-1024)
+    encoder_logvar_bound: float = 10.0  # |log sigma^2| clamp of the encoder head (numerical safety)
+    encoder_logvar_init: float = -6.0  # initial log sigma^2 (bias of the head): sigma starts at 0.05
+    hyper_hidden: int = 256  # hypernetwork Psi hidden width (Sec. III-B)
+    hyper_layers: int = 3  # hypernetwork Psi hidden layers (Sec. III-B)
+    hyper_out_weight_scale: float = 1e-2  # factor on Psi's Kaiming-init output weights (SIREN hypernet)
+    siren_width: int = 64  # SIREN hidden width (paper-scale 128, see Config.paper)
+    siren_layers: int = 3  # SIREN hidden (sine) layers (Sec. III-B)
+    siren_omega: float = 30.0  # SIREN frequency omega_0 of sin(omega_0 .)
+    frame_center: tuple[float, float, float] = (0.0, 0.0, 0.0)  # workspace frame origin c (m)
+    frame_half_size: float = 0.3  # workspace half-size s (m): x_n = (x - c) / s, all bands inside
+    sdf_alpha: float = 100.0  # alpha of the off-surface term exp(-alpha |f|), Eq. (3)
+    sdf_w_value: float = 3e3  # weight of |f| on surface queries, Eq. (3) (SIREN)
+    sdf_w_normal: float = 1e2  # weight of 1 - cos(grad f, n) on surface queries, Eq. (3) (SIREN)
+    sdf_w_eikonal: float = 5e1  # weight of | |grad f| - 1 | on all queries, Eq. (3) (SIREN)
+    sdf_w_offsurface: float = 1e2  # weight of exp(-alpha |f|) off surface, Eq. (3) (SIREN)
+    skel_eps: float = 1e-3  # epsilon of max(Laplacian f, eps), Eq. (4)
+    lambda_skel: float = 1.0  # l1: L_skel weight (-log Laplacian ~ -3 at a fitted torus; ablation: 0)
+    lambda_kl: float = 1e-3  # l2: L_KL weight (KL ~160 at the initial sigma: 0.16, <1 % of L_SDF)
+    lambda_weight: float = 1e2  # l3: L_weight weight (SIREN's hypernet fw_weight, same normalisation)
+    lambda_cns: float = 1e1  # l4: L_cns weight (error 1 per latent dim costs 10, ~L_SDF/4 when fitted)
+    stage1_lr: float = 1e-4  # Adam learning rate of Stage I (SIREN's SDF rate)
+    stage1_grad_clip: float = 1.0  # gradient-norm clip of a Stage I step (SIREN's hypernet clip_grad)
+    extract_candidates: int = 32  # candidate points per requested surface point (extraction)
+    extract_iters: int = 10  # Newton projections x <- x - f grad f / |grad f|^2
+    extract_tol: float = 2e-3  # keep projected points with |f| below this (normalised units)
+    extract_bound: float = 1.0  # candidates are drawn uniformly in [-bound, bound]^3
+    extract_link_radius: float = 0.05  # level-set points closer than this are one component
+    # --- Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A) ---------------------------
+    sac_hidden: tuple[int, ...] = (256, 128, 64)  # actor and critic MLP widths, ReLU (Sec. IV-A)
+    sac_gamma: float = 0.99  # discount factor
+    sac_tau: float = 0.005  # Polyak rate of the target Q heads
+    sac_lr_critic: float = 3e-4  # Adam learning rate of the Q heads and the encoder
+    sac_lr_actor: float = 3e-4  # Adam learning rate of the actor
+    sac_lr_alpha: float = 3e-4  # Adam learning rate of log(alpha)
+    sac_init_alpha: float = 0.1  # initial entropy temperature alpha (CURL)
+    sac_log_std_min: float = -5.0  # lower bound of the actor's log standard deviation
+    sac_log_std_max: float = 2.0  # upper bound of the actor's log standard deviation
+    sac_batch_size: int = 256  # transitions per SAC update
+    sac_utd_ratio: int = 1  # gradient updates per environment step (paper's real robot: 4)
+    cl_tau: float = 0.1  # InfoNCE temperature tau (Eq. 6)
+    cl_momentum: float = 0.95  # EMA momentum m of the key / target encoder (CURL: 1 - 0.05)
+    cl_weight: float = 1.0  # weight of L_infoNCE added to the critic loss for the encoder
+    cl_batch: int = 32  # contrastive queries per update
+    cl_negatives: int = 16  # K negative keys per query (Eq. 6)
+    cl_top_m: int = 5  # M episodes kept by d_sg before the DTW search (Sec. III-C)
+    cl_refresh_every: int = 1000  # updates between full re-embeddings of the buffer
+    replay_capacity_episodes: int = 200  # whole episodes kept; the oldest is dropped
+    replay_points_dtype: str = "float32"  # storage dtype of point clouds ("float16" halves memory)
+    rlpd_demo_fraction: float = 0.5  # share of each batch drawn from demonstrations (RLPD)
     # ----------------------------------------------------------------------------------------------
     seed: int = 0  # master seed
 
     @classmethod
-    def paper(cls) -> Config:
-        """The paper's numbers (Sec. III, IV-A) where they differ from the CPU default."""
-        return cls(n_points=1024, cam_width=384, cam_height=384)
+    def paper(cls, **overrides) -> Config:
+        """The paper's numbers (Sec. III, IV-A) where they differ from the CPU default:
+        N_p = 1024 (with an image large enough to show that many band pixels), PointNet
+        64-64-64-128-1024 and SIREN width 128 (N_theta = 41,857)."""
+        values = {"n_points": 1024, "cam_width": 384, "cam_height": 384,
+                  "encoder_widths": (64, 64, 64, 128, 1024), "siren_width": 128}
+        return cls(**{**values, **overrides})
 
     def replace(self, **changes) -> Config:
         names = {f.name for f in fields(self)}
@@ -1928,8 +1992,1167 @@ def report_rollouts(task: str, policy: str, episodes: int, cfg: Config, out_dir:
     return {"success": rate, "mean_length": length}
 
 
+# =====================================================================================
+# 9. Model and Stage I losses: PointNet-VAE encoder, hypernetwork, z-conditioned SIREN
+#    (Sec. III-B, Eq. (1)-(4))
+# =====================================================================================
+# Stage I learns an occlusion-tolerant embedding z of a partial point cloud p by decoding it into
+# the signed distance function of the *complete* band. Three networks (Eq. (1)):
+#   Phi : p -> z       PointNet without T-Net (a T-Net would normalise away the very pose the
+#                      policy needs), shared per-point MLP + max-pool, heads for mu and log sigma^2.
+#                      Training samples z = mu + sigma * eps (reparameterisation), evaluation z = mu.
+#                      No BatchNorm: an embedding depends on its own cloud only, so single
+#                      observations (Stage II, the EMA key encoder) embed exactly as in training.
+#   Psi : z -> theta   MLP, three hidden layers of 256, ReLU, emitting every SIREN parameter.
+#   Omega_theta(x, z)  SIREN (sin(omega_0 .), omega_0 = 30) on the input concat(x, z), three
+#                      hidden layers, linear scalar output: the signed distance (outside > 0).
+# Paper discrepancy: the text says the SIREN has "32 units per layer", but the stated
+# N_theta = 41,857 is exactly (3 + 64) * 128 + 128 + 2 * (128 * 128 + 128) + 128 + 1, i.e. three
+# hidden layers of 128 units (32 units give 4,321). `Config.paper()` uses 128 and reproduces
+# N_theta = 41,857; the CPU default uses 64 (N_theta = 12,737).
+#
+# Hypernetwork initialisation (SIREN's meta_modules.HyperNetwork, Sitzmann et al. 2020): the
+# output layer's weights are Kaiming-normal scaled by 1e-2, so at initialisation theta is close to
+# the output bias; that bias is drawn chunk by chunk so that the generated SIREN starts at SIREN's
+# own initialisation: first-layer weights U(-1/in, 1/in), other weights
+# U(-sqrt(6/in)/omega_0, +sqrt(6/in)/omega_0), biases U(-1/sqrt(in), 1/sqrt(in)) (nn.Linear's
+# default, which SIREN's sine layers keep; SIREN's hypernetwork draws bias chunks U(-1/256, 1/256)
+# and all weight chunks U(-1/in, 1/in), which differs from the rule above by <10 % at width 128).
+# Three deviations, measured on the single-torus fit of the tests (300 Adam steps, lr 1e-4):
+# - First layer: the coordinate columns use in = 3 (SIREN's rule for its 3-D input), the latent
+#   columns in = 3 + N_z. With in = 67 everywhere the coordinate frequencies shrink 22-fold
+#   (omega_0 / 67 < 0.5 rad per unit): the fit ends at L_SDF 171 (normal term 54) instead of 37,
+#   and even a directly optimised SIREN stays at 1 - cos(grad f, n) ~ 0.3 (in = 3: ~0.001).
+# - The 1e-2 factor is applied in the forward pass, theta = b + 1e-2 W h with W Kaiming-normal
+#   (ProGAN's "equalised learning rate"). The function at initialisation is the same, but Adam
+#   moves each weight by ~lr per step, so with the factor folded into W (SIREN's form) a step
+#   moves theta by up to ~lr * sum|h| ~ 200 lr, against lr for a SIREN's own weights. Measured,
+#   300 steps on the torus, 3 seeds: L_SDF 37/34/36 and zero-set accuracy 0.004 here, against
+#   54/56/49 and 0.011 folded.
+# - The log-variance head starts at log sigma^2 = -6 (sigma = 0.05). At sigma = 1 the sampled z
+#   shifts the first-layer phases by ~2 rad every step, the generated SDF is new noise each step
+#   and the fit ends at L_SDF 220 with the normal term near its random value (95 of ~100).
+#
+# Coordinate frame. SIREN expects coordinates in about [-1, 1]. The simulator works in metres and
+# the bands span ~6-40 cm (up to 2x stretch), so every point set (partial and complete clouds,
+# queries, medial nodes) is mapped into a fixed workspace frame x_n = (x - c) / s with
+# s = `frame_half_size` metres (`normalise_frame`). The frame is fixed, not per cloud, because the
+# encoder must keep the band's pose (no T-Net). Distances scale with it: an SDF value f_n in the
+# normalised frame is f_n * s metres (so alpha = 100 acts on |f| ~ 1/100 of s = 3 mm), gradients
+# and normals are unchanged, and a Laplacian in the frame is s times the one in metres (1/m).
+# The callers normalise; every function below takes normalised coordinates.
+#
+# Query batch (all in the normalised frame):
+#   surface (B, Q_s, 3) with unit outward normals (B, Q_s, 3)   the set bar-Q of Eq. (3)
+#   offsurface (B, Q_o, 3)   near-surface and uniform points     Q \ bar-Q
+#   medial (B, N_m, 3)       medial-axis nodes (paper: 128)      Q_* of Eq. (4)
+#   partial (B, N, 3), complete (B, M, 3)                        p and bar-p
+#
+# Losses, L = L_SDF + l1 L_skel + l2 L_KL + l3 L_weight + l4 L_cns (Eq. (2)); each integral of
+# Eq. (3)/(4) is the mean over its query set (Monte-Carlo estimate up to the set's volume).
+# Choices the paper leaves open, documented where they are made:
+# - normal term: we use 1 - cos(grad f, n) (SIREN's implementation) rather than the literal
+#   1 - grad f . n. The two agree when the eikonal term holds (|grad f| = 1), but the literal
+#   form is unbounded below: with SIREN's weights (1e2 on the normal term > 5e1 on the eikonal
+#   term) it rewards |grad f| -> infinity on the surface.
+# - L_KL is summed over the N_z dimensions and averaged over the batch.
+# - L_cns compares embeddings, i.e. posterior means: z = mu(partial), z_bar = mu(complete) (a
+#   sampled z would add sum sigma^2, a second pull on sigma that fights L_KL). z_bar is
+#   detached: the complete cloud is the target the partial view is pulled toward; an undetached
+#   z_bar would also pull the complete view toward the partial one (both toward a collapse).
+# - eikonal term on all of Q (surface and off-surface queries), never on the medial nodes (where
+#   the true SDF is not differentiable).
+# - the lambda values are not given in the paper; the defaults are explained in `Config`.
+#
+# Surface extraction (evaluation, Sec. IV-A) replaces marching cubes by Newton projection of
+# random points onto the zero level set, keeping the level-set components that the observed
+# cloud lies on (SIREN's far field is constrained only by the eikonal term and a short fit leaves
+# spurious zero crossings away from the data; measured on the torus fit after 300 steps: about
+# half of the projected points lay on such crossings, mean true |SDF| of the extracted points
+# 0.30 without the filter, 0.004 with it).
+
+# ------------------------------------------------------------------------------ input checks
+def check_points(points: torch.Tensor, name: str, dims: int = 3) -> None:
+    """Raise ValueError unless `points` is a finite tensor of shape (B, N, dims), B, N >= 1."""
+    shape = tuple(getattr(points, "shape", ()))
+    if len(shape) != 3 or shape[-1] != dims or shape[0] < 1 or shape[1] < 1:
+        raise ValueError(f"{name} must be a tensor of shape (B, N, {dims}) with B, N >= 1, got shape {shape}")
+    if not torch.isfinite(torch.as_tensor(points)).all():
+        raise ValueError(f"{name} contains NaN or infinite values")
+
+
+def _frame_center(points, center, scale: float):
+    if scale <= 0:
+        raise ValueError(f"frame scale must be positive, got {scale}")
+    if isinstance(points, torch.Tensor):
+        return torch.as_tensor(center, dtype=points.dtype)
+    return np.asarray(center, dtype=float)
+
+
+def normalise_frame(points, center, scale: float):
+    """Map metres into the normalised workspace frame: x_n = (x - center) / scale, (..., 3).
+
+    SDF values and distances computed in this frame are in units of `scale` metres; normals are
+    unchanged; Laplacians are multiplied by `scale`. Works for numpy arrays and torch tensors;
+    the project passes cfg.frame_center and cfg.frame_half_size."""
+    return (points - _frame_center(points, center, scale)) / scale
+
+
+def denormalise_frame(points, center, scale: float):
+    """Inverse of `normalise_frame`: x = x_n * scale + center (metres)."""
+    return points * scale + _frame_center(points, center, scale)
+
+
+# ------------------------------------------------------------------------------ encoder Phi
+class PointNetVAE(nn.Module):
+    """Phi: PointNet without T-Net -> (z, mu, logvar), each (B, N_z) (Sec. III-B)."""
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        widths = (3, *cfg.encoder_widths)
+        self.shared = nn.ModuleList(nn.Linear(a, b) for a, b in itertools.pairwise(widths))
+        self.mu_head = nn.Linear(widths[-1], cfg.n_z)
+        self.logvar_head = nn.Linear(widths[-1], cfg.n_z)
+        with torch.no_grad():
+            self.logvar_head.bias.fill_(cfg.encoder_logvar_init)
+        self.logvar_bound = cfg.encoder_logvar_bound
+
+    def moments(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Posterior mean and log-variance, (B, N_z) each, of a cloud (B, N, 3)."""
+        check_points(points, "point cloud")
+        h = points
+        for layer in self.shared:  # shared per-point MLP, (B, N, C)
+            h = torch.relu(layer(h))
+        g = h.max(dim=1).values  # symmetric max-pool, (B, C)
+        mu = self.mu_head(g)  # (B, N_z)
+        logvar = self.logvar_head(g).clamp(-self.logvar_bound, self.logvar_bound)  # (B, N_z)
+        return mu, logvar
+
+    def forward(self, points: torch.Tensor, generator: torch.Generator | None = None):
+        """(z, mu, logvar); z = mu + sigma * eps in training mode, z = mu in eval mode."""
+        mu, logvar = self.moments(points)
+        if self.training:  # reparameterisation trick
+            eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype)
+            z = mu + torch.exp(0.5 * logvar) * eps
+        else:
+            z = mu
+        return z, mu, logvar
+
+
+# ------------------------------------------------------------------------------ SIREN Omega
+def siren_layer_shapes(cfg: Config) -> list[tuple[int, int]]:
+    """(out, in) of every SIREN layer: siren_layers sine layers, then the linear output layer."""
+    w = cfg.siren_width
+    shapes = [(w, 3 + cfg.n_z)] + [(w, w)] * (cfg.siren_layers - 1) + [(1, w)]
+    return shapes
+
+
+def split_theta(theta: torch.Tensor, shapes: list[tuple[int, int]]):
+    """theta (B, N_theta) -> [(W (B, out, in), b (B, out)), ...]; layout per layer: W row-major, b."""
+    B = theta.shape[0]
+    params, k = [], 0
+    for out_f, in_f in shapes:
+        W = theta[:, k:k + out_f * in_f].reshape(B, out_f, in_f)  # (B, out, in)
+        k += out_f * in_f
+        b = theta[:, k:k + out_f]  # (B, out)
+        k += out_f
+        params.append((W, b))
+    if k != theta.shape[1]:
+        raise ValueError(f"theta has {theta.shape[1]} entries, the SIREN needs {k}")
+    return params
+
+
+class ConditionedSiren(nn.Module):
+    """Omega_theta(x, z): SIREN on concat(x, z) with per-shape generated weights (no own parameters).
+
+    x (B, Q, 3), z (B, N_z), theta (B, N_theta) -> sdf (B, Q, 1). The first layer is split into
+    its x and z columns, W1 [x; z] = W1x x + W1z z, so the z part is computed once per shape."""
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        self.shapes = siren_layer_shapes(cfg)
+        self.n_theta = sum(o * i + o for o, i in self.shapes)
+        self.omega = cfg.siren_omega
+        self.n_z = cfg.n_z
+
+    def forward(self, x: torch.Tensor, z: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+        check_points(x, "query points")
+        B = x.shape[0]
+        if z.shape != (B, self.n_z):
+            raise ValueError(f"z must have shape ({B}, {self.n_z}), got {tuple(z.shape)}")
+        if theta.shape != (B, self.n_theta):
+            raise ValueError(f"theta must have shape ({B}, {self.n_theta}), got {tuple(theta.shape)}")
+        params = split_theta(theta, self.shapes)
+        W1, b1 = params[0]
+        shape_term = torch.bmm(W1[:, :, 3:], z.unsqueeze(-1)).squeeze(-1) + b1  # (B, width)
+        h = torch.baddbmm(shape_term.unsqueeze(1), x, W1[:, :, :3].transpose(1, 2))  # (B, Q, width)
+        h = torch.sin(self.omega * h)
+        for W, b in params[1:-1]:
+            h = torch.sin(self.omega * torch.baddbmm(b.unsqueeze(1), h, W.transpose(1, 2)))  # (B, Q, width)
+        W, b = params[-1]
+        return torch.baddbmm(b.unsqueeze(1), h, W.transpose(1, 2))  # linear output, (B, Q, 1)
+
+
+# ------------------------------------------------------------------------------ hypernetwork Psi
+class HyperNetwork(nn.Module):
+    """Psi: z (B, N_z) -> theta (B, N_theta), an MLP with `hyper_layers` ReLU layers of `hyper_hidden`."""
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        self.shapes = siren_layer_shapes(cfg)
+        self.n_theta = sum(o * i + o for o, i in self.shapes)
+        widths = [cfg.n_z] + [cfg.hyper_hidden] * cfg.hyper_layers
+        self.hidden = nn.ModuleList(nn.Linear(a, b) for a, b in itertools.pairwise(widths))
+        self.out = nn.Linear(widths[-1], self.n_theta)
+        with torch.no_grad():
+            for layer in self.hidden:  # SIREN's FCBlock init for ReLU layers
+                nn.init.kaiming_normal_(layer.weight, a=0.0, nonlinearity="relu", mode="fan_in")
+            nn.init.kaiming_normal_(self.out.weight, a=0.0, nonlinearity="relu", mode="fan_in")
+            self.out.bias.copy_(self.siren_init_vector(cfg))
+        self.out_scale = cfg.hyper_out_weight_scale  # applied in forward (equalised learning rate)
+
+    def siren_init_vector(self, cfg: Config) -> torch.Tensor:
+        """A theta drawn from SIREN's own initialisation (the output bias, i.e. theta at init)."""
+        chunks = []
+        for layer, (out_f, in_f) in enumerate(self.shapes):
+            W = torch.empty(out_f, in_f)
+            if layer == 0:  # SIREN first_layer_sine_init, per input group (see the section comment)
+                W[:, :3].uniform_(-1.0 / 3.0, 1.0 / 3.0)  # coordinate columns: fan-in 3
+                W[:, 3:].uniform_(-1.0 / in_f, 1.0 / in_f)  # latent columns: fan-in 3 + N_z
+            else:
+                bound_w = math.sqrt(6.0 / in_f) / cfg.siren_omega  # SIREN sine_init
+                W.uniform_(-bound_w, bound_w)
+            chunks.append(W.reshape(-1))
+            bound_b = 1.0 / math.sqrt(in_f)  # nn.Linear default bias, kept by SIREN
+            chunks.append(torch.empty(out_f).uniform_(-bound_b, bound_b))
+        return torch.cat(chunks)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        h = z
+        for layer in self.hidden:
+            h = torch.relu(layer(h))
+        return F.linear(h, self.out.weight * self.out_scale, self.out.bias)  # (B, N_theta)
+
+
+# ------------------------------------------------------------------------------ the bundle
+class INR(nn.Module):
+    """Encoder Phi, hypernetwork Psi and SIREN Omega (Eq. (1)); `n_theta` = N_theta.
+
+    `seed` makes the initialisation reproducible without touching the global torch RNG."""
+
+    def __init__(self, cfg: Config, seed: int | None = None):
+        super().__init__()
+        with torch.random.fork_rng(devices=[]):
+            if seed is not None:
+                torch.manual_seed(seed)
+            self.encoder = PointNetVAE(cfg)
+            self.hyper = HyperNetwork(cfg)
+            self.siren = ConditionedSiren(cfg)
+        self.n_theta = self.siren.n_theta
+        self.n_z = cfg.n_z
+
+    def encode(self, points: torch.Tensor, generator: torch.Generator | None = None):
+        """(z, mu, logvar) of a cloud (B, N, 3); z is sampled in training mode, = mu in eval mode."""
+        return self.encoder(points, generator)
+
+    def embed(self, points: torch.Tensor) -> torch.Tensor:
+        """The state embedding mu of a cloud (B, N, 3) -> (B, N_z), in either mode (no sampling)."""
+        return self.encoder.moments(points)[0]
+
+    def sdf(self, x: torch.Tensor, z: torch.Tensor, theta: torch.Tensor | None = None) -> torch.Tensor:
+        """Omega_theta(x, z) (B, Q, 1); theta = Psi(z) unless given."""
+        if theta is None:
+            theta = self.hyper(z)
+        return self.siren(x, z, theta)
+
+    def forward(self, points: torch.Tensor, x: torch.Tensor, generator: torch.Generator | None = None):
+        z, mu, logvar = self.encode(points, generator)
+        theta = self.hyper(z)
+        return {"z": z, "mu": mu, "logvar": logvar, "theta": theta, "sdf": self.siren(x, z, theta)}
+
+
+# ------------------------------------------------------------------------------ differential operators
+def gradient(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """grad_x y for y (B, Q, 1) computed pointwise from x (B, Q, 3): (B, Q, 3), graph kept."""
+    if y.shape[:-1] != x.shape[:-1] or y.shape[-1] != 1:
+        raise ValueError(f"y must have shape {tuple(x.shape[:-1]) + (1,)}, got {tuple(y.shape)}")
+    return torch.autograd.grad(y, x, torch.ones_like(y), create_graph=True)[0]
+
+
+def laplacian(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Delta_x y = div grad y (SIREN's convention), summed over the 3 coordinates: (B, Q, 1)."""
+    g = gradient(y, x)  # (B, Q, 3)
+    lap = torch.zeros_like(y)
+    if not g.requires_grad:  # y affine in x: the gradient is constant
+        return lap
+    for i in range(x.shape[-1]):
+        d2 = torch.autograd.grad(g[..., i], x, torch.ones_like(g[..., i]), create_graph=True, allow_unused=True)[0]
+        if d2 is not None:
+            lap = lap + d2[..., i:i + 1]  # d^2 y / dx_i^2
+    return lap
+
+
+# ------------------------------------------------------------------------------ Stage I losses
+def sdf_loss_terms(f_surface, grad_surface, normals, f_off, grad_off, cfg: Config) -> dict:
+    """The four weighted terms of Eq. (3); each integral is a mean over its query set.
+
+    f_surface (B, Q_s, 1), grad_surface / normals (B, Q_s, 3) on bar-Q; f_off (B, Q_o, 1),
+    grad_off (B, Q_o, 3) on Q \\ bar-Q. Weights: sdf_w_eikonal on | |grad f| - 1 | over all of Q,
+    sdf_w_value on |f| and sdf_w_normal on 1 - cos(grad f, n) over bar-Q, sdf_w_offsurface on
+    exp(-alpha |f|) over Q \\ bar-Q."""
+    grad_all = torch.cat([grad_surface.reshape(-1, 3), grad_off.reshape(-1, 3)])  # (|Q|, 3)
+    eikonal = (grad_all.norm(dim=-1) - 1.0).abs().mean()  # Eq. (3), first integral
+    value = f_surface.abs().mean()  # Eq. (3), second integral, |f|
+    normal = (1.0 - F.cosine_similarity(grad_surface, normals, dim=-1)).mean()  # Eq. (3), 1 - grad f . n
+    offsurface = torch.exp(-cfg.sdf_alpha * f_off.abs()).mean()  # Eq. (3), third integral
+    return {
+        "sdf_eikonal": cfg.sdf_w_eikonal * eikonal,
+        "sdf_value": cfg.sdf_w_value * value,
+        "sdf_normal": cfg.sdf_w_normal * normal,
+        "sdf_offsurface": cfg.sdf_w_offsurface * offsurface,
+    }
+
+
+def loss_sdf(f_surface, grad_surface, normals, f_off, grad_off, cfg: Config) -> torch.Tensor:
+    """L_SDF, Eq. (3): the sum of `sdf_loss_terms`."""
+    return sum(sdf_loss_terms(f_surface, grad_surface, normals, f_off, grad_off, cfg).values())
+
+
+def loss_skel(lap_medial: torch.Tensor, cfg: Config) -> torch.Tensor:
+    """L_skel, Eq. (4): mean over medial nodes of log(1 / max(Delta f, eps)), lap_medial (B, N_m, 1)."""
+    return -torch.log(lap_medial.clamp(min=cfg.skel_eps)).mean()  # Eq. (4)
+
+
+def loss_kl(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
+    """L_KL = -0.5 (log sigma^2 + 1 - mu^2 - sigma^2), summed over N_z, averaged over the batch."""
+    return (-0.5 * (logvar + 1.0 - mu.pow(2) - logvar.exp())).sum(dim=-1).mean()
+
+
+def loss_weight(theta: torch.Tensor) -> torch.Tensor:
+    """L_weight = ||theta||^2 / N_theta (SIREN's hypo-weight loss), averaged over the batch."""
+    return theta.pow(2).sum(dim=-1).mean() / theta.shape[-1]
+
+
+def loss_cns(z: torch.Tensor, z_bar: torch.Tensor) -> torch.Tensor:
+    """L_cns = ||z - z_bar||^2 / N_z, averaged over the batch (z, z_bar (B, N_z); z_bar detached)."""
+    return (z - z_bar).pow(2).sum(dim=-1).mean() / z.shape[-1]
+
+
+def total_loss(l_sdf, l_skel, l_kl, l_weight, l_cns, cfg: Config) -> torch.Tensor:
+    """Eq. (2): L = L_SDF + l1 L_skel + l2 L_KL + l3 L_weight + l4 L_cns."""
+    return (l_sdf + cfg.lambda_skel * l_skel + cfg.lambda_kl * l_kl
+            + cfg.lambda_weight * l_weight + cfg.lambda_cns * l_cns)  # Eq. (2)
+
+
+STAGE1_BATCH_KEYS = ("partial", "complete", "surface", "normals", "offsurface", "medial")
+
+
+def check_stage1_batch(batch: dict) -> None:
+    """ValueError unless batch holds the six (B, ., 3) finite tensors with a common B."""
+    missing = [k for k in STAGE1_BATCH_KEYS if k not in batch]
+    if missing:
+        raise ValueError(f"Stage I batch is missing {missing}")
+    for k in STAGE1_BATCH_KEYS:
+        check_points(batch[k], k)
+    sizes = {k: batch[k].shape[0] for k in STAGE1_BATCH_KEYS}
+    if len(set(sizes.values())) != 1:
+        raise ValueError(f"Stage I batch entries disagree on the batch size: {sizes}")
+    if batch["normals"].shape != batch["surface"].shape:
+        raise ValueError(f"normals {tuple(batch['normals'].shape)} must match surface {tuple(batch['surface'].shape)}")
+
+
+def stage1_losses(model: INR, batch: dict, cfg: Config, generator: torch.Generator | None = None) -> dict:
+    """Every Stage I loss (tensors with graph) for a batch; key 'total' is Eq. (2)."""
+    check_stage1_batch(batch)
+    z, mu, logvar = model.encode(batch["partial"], generator)  # (B, N_z) each
+    with torch.no_grad():
+        z_bar = model.embed(batch["complete"])  # embedding of the complete cloud, a detached target
+    theta = model.hyper(z)  # (B, N_theta)
+    surface = batch["surface"].detach().requires_grad_(True)
+    off = batch["offsurface"].detach().requires_grad_(True)
+    medial = batch["medial"].detach().requires_grad_(True)
+    Qs = surface.shape[1]
+    f = model.siren(torch.cat([surface, off], dim=1), z, theta)  # (B, Q_s + Q_o, 1)
+    f_surface, f_off = f[:, :Qs], f[:, Qs:]
+    grads = torch.autograd.grad(f, (surface, off), torch.ones_like(f), create_graph=True)
+    lap_medial = laplacian(model.siren(medial, z, theta), medial)  # (B, N_m, 1)
+    terms = sdf_loss_terms(f_surface, grads[0], batch["normals"], f_off, grads[1], cfg)
+    out = dict(terms)
+    out["sdf"] = sum(terms.values())  # Eq. (3)
+    out["skel"] = loss_skel(lap_medial, cfg)  # Eq. (4)
+    out["kl"] = loss_kl(mu, logvar)
+    out["weight"] = loss_weight(theta)
+    out["cns"] = loss_cns(mu, z_bar)  # on embeddings (posterior means), z_bar detached
+    out["total"] = total_loss(out["sdf"], out["skel"], out["kl"], out["weight"], out["cns"], cfg)  # Eq. (2)
+    return out
+
+
+def make_stage1_optimiser(model: INR, cfg: Config) -> torch.optim.Optimizer:
+    """Adam over all Stage I parameters (encoder and hypernetwork)."""
+    return torch.optim.Adam(model.parameters(), lr=cfg.stage1_lr, fused=True)  # fused: ~6x faster on CPU
+
+
+def pretrain_step(model: INR, optimiser: torch.optim.Optimizer, batch: dict, cfg: Config,
+                  generator: torch.Generator | None = None) -> dict:
+    """One Stage I optimiser step on `batch` (leaves the model in training mode).
+
+    Returns every loss of `stage1_losses` as a float, evaluated before the step."""
+    model.train()
+    losses = stage1_losses(model, batch, cfg, generator)
+    if not torch.isfinite(losses["total"]):
+        raise ValueError(f"Stage I loss is not finite: { {k: float(v) for k, v in losses.items()} }")
+    optimiser.zero_grad(set_to_none=True)
+    losses["total"].backward()
+    if cfg.stage1_grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.stage1_grad_clip)
+    optimiser.step()
+    return {k: float(v.detach()) for k, v in losses.items()}
+
+
+# ------------------------------------------------------------------------------ surface extraction
+def project_to_zero_level(model: INR, x: torch.Tensor, z: torch.Tensor, theta: torch.Tensor,
+                          cfg: Config) -> tuple[torch.Tensor, torch.Tensor]:
+    """Newton steps x <- x - f grad f / |grad f|^2 (= x - f grad f for a true SDF), x (1, C, 3).
+
+    Returns the projected points and their SDF values (1, C, 1), both detached."""
+    for _ in range(cfg.extract_iters):
+        x = x.detach().requires_grad_(True)
+        with torch.enable_grad():
+            f = model.siren(x, z, theta)  # (1, C, 1)
+            g = torch.autograd.grad(f, x, torch.ones_like(f))[0]  # (1, C, 3)
+        step = f.detach() * g / g.pow(2).sum(dim=-1, keepdim=True).clamp(min=1e-6)
+        x = (x.detach() - step).clamp(-cfg.extract_bound, cfg.extract_bound)
+    with torch.no_grad():
+        f = model.siren(x, z, theta)
+    return x.detach(), f
+
+
+def observed_components(level_points: np.ndarray, partial: np.ndarray, radius: float) -> np.ndarray:
+    """Mask of the level-set points whose connected component passes within `radius` of the cloud.
+
+    Components: the graph linking level-set points closer than `radius`. A short or imperfect fit
+    has spurious zero crossings far from the data (SIREN's far field is only eikonal-constrained);
+    the band itself is the component(s) the observation lies on."""
+    tree = cKDTree(level_points)
+    pairs = tree.query_pairs(radius, output_type="ndarray")  # (P, 2)
+    n = len(level_points)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    dist, nearest = tree.query(partial)  # nearest level-set point of every observed point
+    supported = np.unique(labels[nearest[dist < radius]])
+    return np.isin(labels, supported)
+
+
+def extract_surface_points(model: INR, partial, cfg: Config, n_points: int,
+                           rng: np.random.Generator) -> np.ndarray:
+    """Points on the zero level set of Omega(., Phi(partial)) (normalised frame), (n_points, 3).
+
+    Stands in for the paper's marching cubes (Sec. IV-A): n_points * extract_candidates points
+    uniform in [-extract_bound, extract_bound]^3 are projected onto the zero level set
+    (`project_to_zero_level`); those ending with |f| < extract_tol and on a level-set component
+    that touches the observed cloud (`observed_components`, extract_link_radius; 0 disables)
+    are kept, and n_points of them are drawn without replacement. `partial` (N, 3) or (1, N, 3),
+    normalised frame. Raises ValueError if fewer than n_points survive."""
+    if n_points < 1:
+        raise ValueError(f"n_points must be >= 1, got {n_points}")
+    partial = torch.as_tensor(partial, dtype=torch.float32)
+    if partial.ndim == 2:
+        partial = partial.unsqueeze(0)  # (1, N, 3)
+    check_points(partial, "partial point cloud")
+    if partial.shape[0] != 1:
+        raise ValueError(f"extract_surface_points takes one cloud, got a batch of {partial.shape[0]}")
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            z = model.embed(partial)  # mu, (1, N_z)
+            theta = model.hyper(z)  # (1, N_theta)
+        n_cand = n_points * cfg.extract_candidates
+        x = rng.uniform(-cfg.extract_bound, cfg.extract_bound, size=(1, n_cand, 3))
+        x, f = project_to_zero_level(model, torch.as_tensor(x, dtype=torch.float32), z, theta, cfg)
+    finally:
+        model.train(was_training)
+    pts = x[0].numpy()[(f[0, :, 0].abs() < cfg.extract_tol).numpy()].astype(float)  # (K, 3)
+    if len(pts) and cfg.extract_link_radius > 0:
+        pts = pts[observed_components(pts, partial[0].numpy().astype(float), cfg.extract_link_radius)]
+    if len(pts) < n_points:
+        raise ValueError(f"only {len(pts)} of {n_cand} candidates reached the observed zero level set "
+                         f"(|f| < {cfg.extract_tol}); {n_points} requested (raise extract_candidates)")
+    return pts[rng.choice(len(pts), size=n_points, replace=False)]
+
+
+# =============================================================================
+# 10. Stage II: SAC, contrastive key assignment and InfoNCE (Sec. III-C, IV-A)
+# =============================================================================
+# Stage II fine-tunes the Stage I encoder Phi while learning the manipulation
+# policy with soft actor-critic (SAC, Haarnoja et al. 2018) plus an auxiliary
+# InfoNCE loss (Eq. 6), following CURL (Laskin et al. 2020):
+#
+# - Observations are dicts {"proprio": (14,), "points": (N_p, 3)}; actions live
+#   in [-1, 1]^A. Actor and critics take x = concat(s^p, z), z = Phi(p).
+# - One encoder, owned by the critic: the critic loss and InfoNCE update it; the
+#   actor sees a detached z (CURL's recipe). A single EMA copy of the encoder,
+#   phi_key = m phi_key + (1 - m) phi, serves both as MoCo's key encoder (Eq. 6)
+#   and as the target critic's encoder (CURL does the same). The target Q heads
+#   follow the online ones by Polyak averaging with rate sac_tau.
+# - In the critic target, the next action is drawn from the actor on the online
+#   encoder's z' (no grad), and Q' is evaluated on the target encoder's z'
+#   (CURL). The actor update reuses the critic step's z, detached.
+# - Episodes are kept whole in the replay buffer (EpisodeReplay): an episode of
+#   T steps stores T + 1 observations o_0..o_T (the next observation of step t is
+#   o_{t+1}), T actions, rewards and terminated flags (only the last step may be
+#   terminal). Episodes become sampleable when they end.
+# - Key assignment (Sec. III-C): query (i, t) at random; rank the other buffered
+#   episodes by d_sg = z_1^i . z_1^j + z_T^i . z_T^j (larger = more similar) and
+#   keep the top M; the positive episode is the one with the smallest DTW
+#   distance over embedding sequences; t' is the lower median of the time steps
+#   that the DTW path matches to t. Negatives: K clouds drawn uniformly from the
+#   other episodes of the contrastive batch B' (the query episodes), never from i.
+#   Choice: the search uses L2-normalised key-encoder embeddings, so the dot
+#   product is a cosine and d_sg = 2 - (|z_1^i - z_1^j|^2 + |z_T^i - z_T^j|^2)/2,
+#   i.e. "largest dot product" and the paper's "minimal start-and-goal distance"
+#   agree (a raw dot product would favour large-norm embeddings instead).
+#   Sequences cover all T + 1 observations (z_1 = embedding of o_0, z_T of o_T).
+#   As in the paper (B' minus E^i), a negative may come from the positive's
+#   episode at another time step.
+# - EmbeddingCache keeps those sequences (computed by the key encoder) and the
+#   DTW matches, so an update does not re-encode the buffer: new episodes are
+#   embedded when they arrive, all episodes every cl_refresh_every updates
+#   (between refreshes the search mixes slightly stale embeddings, by design).
+# - The paper gives no momentum m; cl_momentum = 0.95 is CURL's encoder_tau 0.05
+#   (MoCo's 0.999 would freeze the target critic's encoder for too long).
+# - InfoNCE uses L2-normalised embeddings and tau = 0.1 (MoCo's convention).
+# - Option (Sec. IV-B, RLPD): half of each batch from demonstrations
+#   (sample_mixed); the update-to-data ratio is the caller's loop.
+# - encoder_factory=None gives a state-only agent (x = s^p) for testing SAC.
+# - Point clouds are stored as float32 by default (200 steps x 256 points x 3 x
+#   4 B = 600 KB per episode); replay_points_dtype = "float16" halves that.
+#   Samples are always returned as float32.
+
+# ----------------------------------------------------------------------------
+# Dynamic time warping and InfoNCE
+# ----------------------------------------------------------------------------
+def _check_sequence(x: np.ndarray, name: str) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 2 or x.shape[0] < 1 or x.shape[1] < 1:
+        raise ValueError(f"{name} must be a (T, D) sequence with T, D >= 1, got shape {x.shape}")
+    if not np.isfinite(x).all():
+        raise ValueError(f"{name} contains NaN or inf")
+    return x
+
+
+def dtw_accumulated_cost(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Accumulated DTW cost matrix (T_a, T_b) with squared Euclidean local cost.
+
+    D[i, j] = c[i, j] + min(D[i-1, j-1], D[i-1, j], D[i, j-1]). Each row is
+    vectorised: with tmp[j] = c[i, j] + min(D[i-1, j-1], D[i-1, j]) and the row's
+    prefix sums S[j] = sum_{l <= j} c[i, l], D[i, j] = S[j] + min_{k <= j}(tmp[k] - S[k]).
+    """
+    a = _check_sequence(a, "a")
+    b = _check_sequence(b, "b")
+    if a.shape[1] != b.shape[1]:
+        raise ValueError(f"a and b must have the same dimension D, got {a.shape[1]} and {b.shape[1]}")
+    cost = cdist(a, b, "sqeuclidean")  # (T_a, T_b)
+    acc = np.empty_like(cost)
+    acc[0] = np.cumsum(cost[0])
+    for i in range(1, cost.shape[0]):
+        prev = acc[i - 1]
+        tmp = cost[i].copy()
+        tmp[0] += prev[0]
+        tmp[1:] += np.minimum(prev[:-1], prev[1:])
+        prefix = np.cumsum(cost[i])
+        acc[i] = prefix + np.minimum.accumulate(tmp - prefix)
+    return acc
+
+
+def dtw_path(acc: np.ndarray) -> list[tuple[int, int]]:
+    """Back-track the optimal warping path from an accumulated cost matrix (tslearn's rule)."""
+    i, j = acc.shape[0] - 1, acc.shape[1] - 1
+    path = [(i, j)]
+    while i > 0 or j > 0:
+        if i == 0:
+            j -= 1
+        elif j == 0:
+            i -= 1
+        else:
+            step = int(np.argmin((acc[i - 1, j - 1], acc[i - 1, j], acc[i, j - 1])))
+            i, j = (i - 1, j - 1) if step == 0 else (i - 1, j) if step == 1 else (i, j - 1)
+        path.append((i, j))
+    return path[::-1]
+
+
+def dtw(a: np.ndarray, b: np.ndarray) -> tuple[float, list[tuple[int, int]]]:
+    """DTW of sequences a (T_a, D) and b (T_b, D), tslearn's convention.
+
+    Returns (sqrt of the minimal accumulated squared Euclidean cost, path), the path a list of
+    (i, j) from (0, 0) to (T_a - 1, T_b - 1) with steps (1, 0), (0, 1), (1, 1).
+    """
+    acc = dtw_accumulated_cost(a, b)
+    return math.sqrt(max(float(acc[-1, -1]), 0.0)), dtw_path(acc)
+
+
+def info_nce(q: torch.Tensor, k_pos: torch.Tensor, k_neg: torch.Tensor, tau: float) -> torch.Tensor:
+    """InfoNCE loss (Eq. 6) on L2-normalised embeddings, averaged over the batch.
+
+    q, k_pos: (B, D); k_neg: (B, K, D). Returns -mean_b log softmax of the positive logit.
+    """
+    if q.ndim != 2:
+        raise ValueError(f"q must be (B, D), got shape {tuple(q.shape)}")
+    if k_pos.shape != q.shape:
+        raise ValueError(f"k_pos must have q's shape {tuple(q.shape)}, got {tuple(k_pos.shape)}")
+    if k_neg.ndim != 3 or k_neg.shape[0] != q.shape[0] or k_neg.shape[2] != q.shape[1]:
+        raise ValueError(f"k_neg must be (B, K, D) = ({q.shape[0]}, K, {q.shape[1]}), got {tuple(k_neg.shape)}")
+    if k_neg.shape[1] < 1:
+        raise ValueError("k_neg needs at least one negative key (K >= 1)")
+    if not tau > 0:
+        raise ValueError(f"tau must be positive, got {tau}")
+    for name, x in (("q", q), ("k_pos", k_pos), ("k_neg", k_neg)):
+        if not torch.isfinite(x).all():
+            raise ValueError(f"{name} contains NaN or inf")
+    q, k_pos, k_neg = (F.normalize(x, dim=-1) for x in (q, k_pos, k_neg))
+    pos = (q * k_pos).sum(-1, keepdim=True)  # (B, 1)
+    neg = torch.einsum("bd,bkd->bk", q, k_neg)  # (B, K)
+    logits = torch.cat([pos, neg], dim=1) / tau  # (B, 1 + K)
+    target = torch.zeros(q.shape[0], dtype=torch.long, device=q.device)
+    return F.cross_entropy(logits, target)  # Eq. (6), negated and averaged
+
+
+@torch.no_grad()
+def ema_update(key_net: nn.Module, net: nn.Module, m: float) -> None:
+    """phi_key <- m phi_key + (1 - m) phi for parameters; buffers are copied (MoCo)."""
+    if not 0.0 <= m <= 1.0:
+        raise ValueError(f"momentum m must be in [0, 1], got {m}")
+    key_params, params = dict(key_net.named_parameters()), dict(net.named_parameters())
+    key_bufs, bufs = dict(key_net.named_buffers()), dict(net.named_buffers())
+    if key_params.keys() != params.keys() or key_bufs.keys() != bufs.keys():
+        raise ValueError("key_net and net must have the same parameter and buffer names")
+    for name, p in params.items():
+        if key_params[name].shape != p.shape:
+            raise ValueError(f"parameter {name}: shape {tuple(key_params[name].shape)} != {tuple(p.shape)}")
+        key_params[name].mul_(m).add_(p.detach(), alpha=1.0 - m)
+    for name, b in bufs.items():
+        key_bufs[name].copy_(b)
+
+
+# ----------------------------------------------------------------------------
+# Episode replay
+# ----------------------------------------------------------------------------
+class EpisodeRecorder:
+    """Collects one episode step by step; `arrays()` gives EpisodeReplay.add_episode's arguments."""
+
+    def __init__(self, obs0: dict):
+        self._has_points = "points" in obs0
+        self.proprio = [np.asarray(obs0["proprio"], dtype=np.float32)]
+        self.points = [np.asarray(obs0["points"], dtype=np.float32)] if self._has_points else []
+        self.actions: list[np.ndarray] = []
+        self.rewards: list[float] = []
+        self.terminated: list[bool] = []
+
+    def add(self, action: np.ndarray, reward: float, terminated: bool, next_obs: dict) -> None:
+        self.actions.append(np.asarray(action, dtype=np.float32))
+        self.rewards.append(float(reward))
+        self.terminated.append(bool(terminated))
+        self.proprio.append(np.asarray(next_obs["proprio"], dtype=np.float32))
+        if self._has_points:
+            self.points.append(np.asarray(next_obs["points"], dtype=np.float32))
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    def arrays(self) -> dict:
+        if not self.actions:
+            raise ValueError("an episode needs at least one step")
+        return {
+            "proprio": np.stack(self.proprio),  # (T + 1, P)
+            "points": np.stack(self.points) if self._has_points else None,  # (T + 1, N_p, 3)
+            "actions": np.stack(self.actions),  # (T, A)
+            "rewards": np.asarray(self.rewards, dtype=np.float32),  # (T,)
+            "terminated": np.asarray(self.terminated, dtype=bool),  # (T,)
+        }
+
+
+class EpisodeReplay:
+    """Replay buffer of whole episodes, at most `capacity_episodes` (the oldest is dropped).
+
+    Episode e of T steps holds proprio (T + 1, P), points (T + 1, N_p, 3) or none (state-only),
+    actions (T, A), rewards (T,), terminated (T,). Each episode gets a unique increasing id.
+    """
+
+    def __init__(self, capacity_episodes: int, proprio_dim: int, action_dim: int,
+                 n_points: int | None, points_dtype: str):
+        if capacity_episodes < 1:
+            raise ValueError(f"capacity_episodes must be >= 1, got {capacity_episodes}")
+        if points_dtype not in ("float32", "float16"):
+            raise ValueError(f"points_dtype must be 'float32' or 'float16', got {points_dtype!r}")
+        self.capacity = capacity_episodes
+        self.proprio_dim, self.action_dim, self.n_points = proprio_dim, action_dim, n_points
+        self.points_dtype = np.dtype(points_dtype)
+        self.episodes: list[dict] = []
+        self.episode_ids: list[int] = []
+        self._next_id = 0
+        self._starts = np.zeros(0, dtype=np.int64)  # first global transition index of each episode
+
+    @classmethod
+    def from_config(cls, cfg: Config, proprio_dim: int, action_dim: int, n_points: int | None):
+        return cls(cfg.replay_capacity_episodes, proprio_dim, action_dim, n_points, cfg.replay_points_dtype)
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    @property
+    def n_transitions(self) -> int:
+        return int(sum(len(e["actions"]) for e in self.episodes))
+
+    def add_episode(self, proprio, actions, rewards, terminated, points=None) -> int:
+        """Store one finished episode; returns its id."""
+        actions = np.asarray(actions, dtype=np.float32)
+        if actions.ndim != 2 or actions.shape[0] < 1 or actions.shape[1] != self.action_dim:
+            raise ValueError(f"actions must be (T, {self.action_dim}) with T >= 1, got {actions.shape}")
+        T = actions.shape[0]
+        proprio = np.asarray(proprio, dtype=np.float32)
+        rewards = np.asarray(rewards, dtype=np.float32)
+        terminated = np.asarray(terminated, dtype=bool)
+        if proprio.shape != (T + 1, self.proprio_dim):
+            raise ValueError(f"proprio must be (T + 1, P) = {(T + 1, self.proprio_dim)}, got {proprio.shape}")
+        if rewards.shape != (T,) or terminated.shape != (T,):
+            raise ValueError(f"rewards and terminated must be (T,) = ({T},), got {rewards.shape}, {terminated.shape}")
+        if terminated[:-1].any():
+            raise ValueError("only the last step of an episode may be terminal")
+        if np.abs(actions).max() > 1.0 + 1e-6:
+            raise ValueError("actions must lie in [-1, 1]")
+        for name, x in (("proprio", proprio), ("actions", actions), ("rewards", rewards)):
+            if not np.isfinite(x).all():
+                raise ValueError(f"{name} contains NaN or inf")
+        ep = {"proprio": proprio, "actions": actions, "rewards": rewards, "terminated": terminated}
+        if self.n_points is not None:
+            if points is None:
+                raise ValueError("this buffer stores point clouds: points is required")
+            points = np.asarray(points)
+            if points.shape != (T + 1, self.n_points, 3):
+                raise ValueError(f"points must be (T + 1, N_p, 3) = {(T + 1, self.n_points, 3)}, got {points.shape}")
+            if not np.isfinite(points).all():
+                raise ValueError("points contains NaN or inf")
+            ep["points"] = points.astype(self.points_dtype)
+        self.episodes.append(ep)
+        self.episode_ids.append(self._next_id)
+        self._next_id += 1
+        if len(self.episodes) > self.capacity:
+            self.episodes.pop(0)
+            self.episode_ids.pop(0)
+        self._starts = np.cumsum([0] + [len(e["actions"]) for e in self.episodes[:-1]]).astype(np.int64)
+        return self.episode_ids[-1]
+
+    def episode_length(self, pos: int) -> int:
+        """Number of steps T of the episode at buffer position pos (it has T + 1 observations)."""
+        return len(self.episodes[pos]["actions"])
+
+    def points_sequence(self, pos: int) -> np.ndarray:
+        """All T + 1 clouds of the episode at position pos, float32 (T + 1, N_p, 3)."""
+        if self.n_points is None:
+            raise ValueError("this buffer stores no point clouds")
+        return self.episodes[pos]["points"].astype(np.float32)
+
+    def gather_points(self, pos: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Clouds at (episode position, observation index) pairs, float32 (len, N_p, 3)."""
+        if self.n_points is None:
+            raise ValueError("this buffer stores no point clouds")
+        return np.stack([self.episodes[p]["points"][s] for p, s in zip(pos, t)]).astype(np.float32)
+
+    def sample_transitions(self, batch: int, rng: np.random.Generator) -> dict:
+        """Uniform sample of `batch` transitions (with replacement), float32 numpy arrays."""
+        if not self.episodes:
+            raise ValueError("cannot sample from an empty replay buffer")
+        if batch < 1:
+            raise ValueError(f"batch must be >= 1, got {batch}")
+        idx = rng.integers(self.n_transitions, size=batch)
+        pos = np.searchsorted(self._starts, idx, side="right") - 1
+        t = idx - self._starts[pos]
+        eps = [self.episodes[p] for p in pos]
+        out = {
+            "proprio": np.stack([e["proprio"][s] for e, s in zip(eps, t)]),  # (B, P)
+            "actions": np.stack([e["actions"][s] for e, s in zip(eps, t)]),  # (B, A)
+            "rewards": np.array([e["rewards"][s] for e, s in zip(eps, t)], dtype=np.float32),  # (B,)
+            "terminated": np.array([e["terminated"][s] for e, s in zip(eps, t)], dtype=np.float32),
+            "next_proprio": np.stack([e["proprio"][s + 1] for e, s in zip(eps, t)]),
+        }
+        if self.n_points is not None:
+            out["points"] = np.stack([e["points"][s] for e, s in zip(eps, t)]).astype(np.float32)
+            out["next_points"] = np.stack([e["points"][s + 1] for e, s in zip(eps, t)]).astype(np.float32)
+        return out
+
+
+def sample_mixed(online_buffer: EpisodeReplay, demo_buffer: EpisodeReplay, batch: int,
+                 rng: np.random.Generator, demo_fraction: float) -> dict:
+    """RLPD batch: round(demo_fraction * batch) transitions from demonstrations, the rest online."""
+    if not 0.0 <= demo_fraction <= 1.0:
+        raise ValueError(f"demo_fraction must be in [0, 1], got {demo_fraction}")
+    n_demo = round(demo_fraction * batch)
+    parts = [buf.sample_transitions(n, rng) for buf, n in ((demo_buffer, n_demo), (online_buffer, batch - n_demo))
+             if n > 0]
+    if len(parts) == 1:
+        return parts[0]
+    if parts[0].keys() != parts[1].keys():
+        raise ValueError("online and demonstration buffers must store the same fields")
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+# ----------------------------------------------------------------------------
+# Contrastive key assignment (Sec. III-C)
+# ----------------------------------------------------------------------------
+def start_goal_similarity(z_i: np.ndarray, first: np.ndarray, last: np.ndarray) -> np.ndarray:
+    """d_sg(E^i, E^j) = z_1^i . z_1^j + z_T^i . z_T^j for all j (Sec. III-C).
+
+    z_i: (T_i + 1, N_z) sequence of episode i; first, last: (n_ep, N_z). Returns (n_ep,).
+    """
+    return first @ z_i[0] + last @ z_i[-1]
+
+
+def dtw_time_map(path: list[tuple[int, int]], length: int) -> np.ndarray:
+    """For each t < length, the lower median of the j matched to t on a DTW path. (length,)"""
+    p = np.asarray(path, dtype=np.int64)  # (L, 2), p[:, 0] non-decreasing
+    t = np.arange(length)
+    lo = np.searchsorted(p[:, 0], t, side="left")
+    hi = np.searchsorted(p[:, 0], t, side="right") - 1
+    return p[(lo + hi) // 2, 1]
+
+
+class EmbeddingCache:
+    """Key-encoder embedding sequences of the buffered episodes, plus memoised DTW matches.
+
+    embed_fn maps clouds (T, N_p, 3) to embeddings (T, N_z); the cache stores them L2-normalised.
+    `sync(buffer, update_step)` drops episodes that left the buffer, embeds new ones, and
+    re-embeds all episodes when cl_refresh_every updates have passed since the last refresh.
+    Matches are valid until the embeddings or the set of episodes change.
+    """
+
+    def __init__(self, embed_fn: Callable[[np.ndarray], np.ndarray], refresh_every: int):
+        if refresh_every < 1:
+            raise ValueError(f"refresh_every must be >= 1, got {refresh_every}")
+        self.embed_fn = embed_fn
+        self.refresh_every = refresh_every
+        self.ids: list[int] = []
+        self._z: dict[int, np.ndarray] = {}
+        self._last_refresh: int | None = None
+        self._matches: dict[tuple[int, int], tuple[int, np.ndarray]] = {}
+        self._first = self._last = np.zeros((0, 0))
+        self.n_embedded = 0  # episodes embedded so far (for tests and logs)
+
+    def _embed(self, points: np.ndarray) -> np.ndarray:
+        z = np.asarray(self.embed_fn(points), dtype=np.float64)
+        if z.ndim != 2 or z.shape[0] != points.shape[0] or not np.isfinite(z).all():
+            raise ValueError(f"embed_fn must return finite (T, N_z) with T = {points.shape[0]}, got {z.shape}")
+        self.n_embedded += 1
+        return z / np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-12)
+
+    def sync(self, buffer: EpisodeReplay, update_step: int) -> None:
+        refresh = self._last_refresh is None or update_step - self._last_refresh >= self.refresh_every
+        if refresh:
+            self._last_refresh = update_step
+        ids = list(buffer.episode_ids)
+        changed = refresh or ids != self.ids
+        z = {}
+        for pos, eid in enumerate(ids):
+            z[eid] = self._embed(buffer.points_sequence(pos)) if refresh or eid not in self._z else self._z[eid]
+        self._z, self.ids = z, ids
+        if changed:
+            self._matches = {}
+            self._first = np.stack([z[e][0] for e in ids]) if ids else np.zeros((0, 0))
+            self._last = np.stack([z[e][-1] for e in ids]) if ids else np.zeros((0, 0))
+
+    def embeddings(self, episode_id: int) -> np.ndarray:
+        return self._z[episode_id]
+
+    def match(self, episode_id: int, top_m: int) -> tuple[int, np.ndarray]:
+        """Positive episode for episode_id and its time map t -> t' (Sec. III-C).
+
+        Top-M other episodes by d_sg, then the smallest DTW distance over embedding sequences.
+        """
+        key = (episode_id, top_m)
+        if key in self._matches:
+            return self._matches[key]
+        if len(self.ids) < 2:
+            raise ValueError("key assignment needs at least two episodes in the buffer")
+        i = self.ids.index(episode_id)
+        z_i = self._z[episode_id]
+        sim = start_goal_similarity(z_i, self._first, self._last)  # (n_ep,)
+        sim[i] = -np.inf
+        candidates = np.argsort(-sim, kind="stable")[:min(top_m, len(self.ids) - 1)]
+        best_acc, best_j = None, -1
+        for j in candidates:
+            acc = dtw_accumulated_cost(z_i, self._z[self.ids[j]])
+            if best_acc is None or acc[-1, -1] < best_acc[-1, -1]:
+                best_acc, best_j = acc, int(j)
+        result = (self.ids[best_j], dtw_time_map(dtw_path(best_acc), len(z_i)))
+        self._matches[key] = result
+        return result
+
+
+def assign_keys(buffer: EpisodeReplay, embed_cache: EmbeddingCache, rng: np.random.Generator,
+                cfg: Config) -> dict:
+    """Query, positive and negative clouds for one InfoNCE step (Sec. III-C, Eq. 6).
+
+    Draws cfg.cl_batch queries (episode uniform, observation index uniform); their episodes form
+    the batch B'. Returns float32 arrays "query" (B, N_p, 3), "positive" (B, N_p, 3), "negatives"
+    (B, K, N_p, 3) and the episode ids / observation indices of each ("query_episode", "query_t",
+    "positive_episode", "positive_t", "negative_episode" (B, K), "negative_t" (B, K)).
+    """
+    n = len(buffer)
+    if n < 2:
+        raise ValueError("key assignment needs at least two episodes in the buffer")
+    if embed_cache.ids != buffer.episode_ids:
+        raise ValueError("EmbeddingCache is out of sync with the buffer: call embed_cache.sync(buffer, step)")
+    B, K = cfg.cl_batch, cfg.cl_negatives
+    n_obs = np.array([buffer.episode_length(p) + 1 for p in range(n)])
+    q_pos = rng.integers(n, size=B)
+    q_t = (rng.random(B) * n_obs[q_pos]).astype(np.int64)
+    id_to_pos = {eid: p for p, eid in enumerate(buffer.episode_ids)}
+    p_pos, p_t = np.empty(B, dtype=np.int64), np.empty(B, dtype=np.int64)
+    for b in range(B):
+        match_id, t_map = embed_cache.match(buffer.episode_ids[q_pos[b]], cfg.cl_top_m)
+        p_pos[b], p_t[b] = id_to_pos[match_id], t_map[q_t[b]]
+    batch_eps = np.unique(q_pos)
+    n_pos = np.empty((B, K), dtype=np.int64)
+    for b in range(B):
+        others = batch_eps[batch_eps != q_pos[b]]
+        if others.size == 0:  # every query fell in one episode: use the rest of the buffer
+            others = np.delete(np.arange(n), q_pos[b])
+        n_pos[b] = rng.choice(others, size=K)
+    n_t = (rng.random((B, K)) * n_obs[n_pos]).astype(np.int64)
+    ids = np.asarray(buffer.episode_ids)
+    N = buffer.n_points
+    return {
+        "query": buffer.gather_points(q_pos, q_t),
+        "positive": buffer.gather_points(p_pos, p_t),
+        "negatives": buffer.gather_points(n_pos.ravel(), n_t.ravel()).reshape(B, K, N, 3),
+        "query_episode": ids[q_pos], "query_t": q_t,
+        "positive_episode": ids[p_pos], "positive_t": p_t,
+        "negative_episode": ids[n_pos], "negative_t": n_t,
+    }
+
+
+# ----------------------------------------------------------------------------
+# Soft actor-critic with an encoder (Sec. III-C)
+# ----------------------------------------------------------------------------
+def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for h in hidden:
+        layers += [nn.Linear(in_dim, h), nn.ReLU()]
+        in_dim = h
+    layers.append(nn.Linear(in_dim, out_dim))
+    return nn.Sequential(*layers)
+
+
+def embed_mean(encoder: nn.Module, points: torch.Tensor) -> torch.Tensor:
+    """z for Stage II: the encoder's output if a tensor; mu if it returns (z, mu, logvar)."""
+    out = encoder(points)
+    if isinstance(out, torch.Tensor):
+        return out
+    if isinstance(out, (tuple, list)) and len(out) == 3:
+        return out[1]
+    raise ValueError("encoder must return z (B, N_z) or a (z, mu, logvar) tuple")
+
+
+class Actor(nn.Module):
+    """Tanh-squashed Gaussian policy on x = concat(s^p, z)."""
+
+    def __init__(self, in_dim: int, action_dim: int, cfg: Config):
+        super().__init__()
+        self.net = mlp(in_dim, cfg.sac_hidden, 2 * action_dim)
+        self.log_std_min, self.log_std_max = cfg.sac_log_std_min, cfg.sac_log_std_max
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, raw = self.net(x).chunk(2, dim=-1)
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(raw) + 1)
+        return mean, log_std
+
+    def sample(self, x: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reparameterised action a = tanh(u) and log pi(a | x) with the tanh correction. (B, A), (B,)"""
+        mean, log_std = self(x)
+        eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+        u = mean + log_std.exp() * eps
+        log_gauss = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        log_det = (2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))).sum(-1)  # log(1 - tanh(u)^2)
+        return torch.tanh(u), log_gauss - log_det
+
+
+class TwinQ(nn.Module):
+    """Two Q heads on concat(x, a)."""
+
+    def __init__(self, in_dim: int, action_dim: int, cfg: Config):
+        super().__init__()
+        self.q1 = mlp(in_dim + action_dim, cfg.sac_hidden, 1)
+        self.q2 = mlp(in_dim + action_dim, cfg.sac_hidden, 1)
+
+    def forward(self, x: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        xa = torch.cat([x, a], dim=-1)
+        return self.q1(xa).squeeze(-1), self.q2(xa).squeeze(-1)
+
+
+class SACAgent:
+    """SAC on (s^p, z) with a critic-owned encoder, an EMA key/target encoder and InfoNCE.
+
+    encoder_factory() builds the encoder module (e.g. the Stage I PointNet-VAE with its weights);
+    embed(module, points (B, N_p, 3)) -> z (B, N_z). encoder_factory=None: state-only agent.
+    `seed` fixes the network initialisation and the policy noise (a private torch.Generator).
+    The encoders are used in whatever train/eval mode they are in (the agent never toggles it).
+    """
+
+    def __init__(self, proprio_dim: int, action_dim: int, cfg: Config,
+                 encoder_factory: Callable[[], nn.Module] | None = None,
+                 embed: Callable[[nn.Module, torch.Tensor], torch.Tensor] = embed_mean, *, seed: int):
+        self.cfg, self.proprio_dim, self.action_dim, self.embed = cfg, proprio_dim, action_dim, embed
+        self.has_encoder = encoder_factory is not None
+        in_dim = proprio_dim + (cfg.n_z if self.has_encoder else 0)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.encoder = encoder_factory() if self.has_encoder else None
+            self.actor = Actor(in_dim, action_dim, cfg)
+            self.critic = TwinQ(in_dim, action_dim, cfg)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.encoder_target = copy.deepcopy(self.encoder).requires_grad_(False) if self.has_encoder else None
+        critic_params = list(self.critic.parameters()) + (list(self.encoder.parameters()) if self.has_encoder else [])
+        self.critic_opt = torch.optim.Adam(critic_params, lr=cfg.sac_lr_critic)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.sac_lr_actor)
+        self.log_alpha = torch.tensor(math.log(cfg.sac_init_alpha), requires_grad=True)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.sac_lr_alpha)
+        self.target_entropy = -float(action_dim)  # -|A|
+        self.generator = torch.Generator().manual_seed(seed)
+        self.n_updates = 0
+
+    @property
+    def alpha(self) -> float:
+        return self.log_alpha.detach().exp().item()
+
+    def _z(self, encoder: nn.Module, points: torch.Tensor) -> torch.Tensor:
+        z = self.embed(encoder, points)
+        if z.ndim != 2 or z.shape != (points.shape[0], self.cfg.n_z):
+            raise ValueError(f"embed must return (B, n_z) = ({points.shape[0]}, {self.cfg.n_z}), got {tuple(z.shape)}")
+        return z
+
+    def _features(self, proprio: torch.Tensor, points: torch.Tensor | None, encoder: nn.Module | None):
+        if not self.has_encoder:
+            return proprio
+        return torch.cat([proprio, self._z(encoder, points)], dim=-1)  # (B, P + N_z)
+
+    @torch.no_grad()
+    def act(self, obs: dict, deterministic: bool) -> np.ndarray:
+        """Action (A,) in [-1, 1] for one observation; tanh(mean) if deterministic."""
+        proprio = torch.as_tensor(np.asarray(obs["proprio"], dtype=np.float32)).reshape(1, self.proprio_dim)
+        points = None
+        if self.has_encoder:
+            pts = np.asarray(obs["points"], dtype=np.float32)
+            if pts.ndim != 2 or pts.shape[1] != 3:
+                raise ValueError(f"obs['points'] must be (N_p, 3), got {pts.shape}")
+            points = torch.as_tensor(pts)[None]  # (1, N_p, 3)
+        if not torch.isfinite(proprio).all() or (points is not None and not torch.isfinite(points).all()):
+            raise ValueError("observation contains NaN or inf")
+        x = self._features(proprio, points, self.encoder)
+        if deterministic:
+            a = torch.tanh(self.actor(x)[0])
+        else:
+            a = self.actor.sample(x, self.generator)[0]
+        return a[0].numpy().astype(np.float32)
+
+    @torch.no_grad()
+    def key_embeddings(self, points: np.ndarray, chunk: int = 256) -> np.ndarray:
+        """Key-encoder embeddings of clouds (T, N_p, 3) -> (T, N_z), for EmbeddingCache."""
+        if not self.has_encoder:
+            raise ValueError("a state-only agent has no encoder")
+        pts = torch.as_tensor(np.asarray(points, dtype=np.float32))
+        return torch.cat([self._z(self.encoder_target, pts[s:s + chunk]) for s in range(0, len(pts), chunk)]).numpy()
+
+    def _tensors(self, batch: dict) -> dict:
+        keys = ["proprio", "actions", "rewards", "terminated", "next_proprio"]
+        keys += ["points", "next_points"] if self.has_encoder else []
+        missing = [k for k in keys if k not in batch]
+        if missing:
+            raise ValueError(f"batch lacks {missing}")
+        t = {k: torch.as_tensor(np.asarray(batch[k], dtype=np.float32)) for k in keys}
+        B = t["rewards"].shape[0]
+        shapes = {"proprio": (B, self.proprio_dim), "next_proprio": (B, self.proprio_dim),
+                  "actions": (B, self.action_dim), "rewards": (B,), "terminated": (B,)}
+        for k, shape in shapes.items():
+            if tuple(t[k].shape) != shape:
+                raise ValueError(f"batch[{k!r}] must have shape {shape}, got {tuple(t[k].shape)}")
+        for k, v in t.items():
+            if k in ("points", "next_points") and (v.ndim != 3 or v.shape[0] != B or v.shape[2] != 3):
+                raise ValueError(f"batch[{k!r}] must be (B, N_p, 3), got {tuple(v.shape)}")
+            if not torch.isfinite(v).all():
+                raise ValueError(f"batch[{k!r}] contains NaN or inf")
+        return t
+
+    def critic_loss(self, t: dict) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Soft Bellman loss of both Q heads; also returns z (B, N_z) of the online encoder."""
+        cfg = self.cfg
+        with torch.no_grad():
+            x2 = self._features(t["next_proprio"], t.get("next_points"), self.encoder)
+            a2, logp2 = self.actor.sample(x2, self.generator)
+            x2_target = self._features(t["next_proprio"], t.get("next_points"), self.encoder_target)
+            q2_target = torch.min(*self.critic_target(x2_target, a2)) - self.alpha * logp2
+            y = t["rewards"] + cfg.sac_gamma * (1.0 - t["terminated"]) * q2_target
+        z = self._z(self.encoder, t["points"]) if self.has_encoder else None
+        x = t["proprio"] if z is None else torch.cat([t["proprio"], z], dim=-1)
+        q1, q2 = self.critic(x, t["actions"])
+        return F.mse_loss(q1, y) + F.mse_loss(q2, y), z
+
+    def actor_loss(self, proprio: torch.Tensor, z: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """E[alpha log pi - min Q] on a detached z (the actor never updates the encoder)."""
+        x = proprio if z is None else torch.cat([proprio, z.detach()], dim=-1)
+        a, logp = self.actor.sample(x, self.generator)
+        q = torch.min(*self.critic(x, a))
+        return (self.alpha * logp - q).mean(), logp
+
+    def contrastive_loss(self, cb: dict) -> torch.Tensor:
+        """InfoNCE (Eq. 6): queries by the online encoder, keys by the EMA key encoder."""
+        query = torch.as_tensor(np.asarray(cb["query"], dtype=np.float32))
+        positive = torch.as_tensor(np.asarray(cb["positive"], dtype=np.float32))
+        negatives = torch.as_tensor(np.asarray(cb["negatives"], dtype=np.float32))
+        if query.ndim != 3 or positive.shape != query.shape or negatives.ndim != 4 \
+                or negatives.shape[0] != query.shape[0] or negatives.shape[2:] != query.shape[1:]:
+            raise ValueError(f"contrastive batch must be query/positive (B, N_p, 3) and negatives (B, K, N_p, 3), "
+                             f"got {tuple(query.shape)}, {tuple(positive.shape)}, {tuple(negatives.shape)}")
+        B, K = negatives.shape[:2]
+        z_q = self._z(self.encoder, query)
+        with torch.no_grad():
+            z_pos = self._z(self.encoder_target, positive)
+            z_neg = self._z(self.encoder_target, negatives.reshape(B * K, *negatives.shape[2:])).reshape(B, K, -1)
+        return info_nce(z_q, z_pos, z_neg, self.cfg.cl_tau)
+
+    def update(self, batch: dict, contrastive_batch: dict | None = None) -> dict:
+        """One SAC (+ InfoNCE) gradient step. Returns losses as floats ("infonce" only if given)."""
+        cfg = self.cfg
+        t = self._tensors(batch)
+        critic_loss, z = self.critic_loss(t)
+        loss, logs = critic_loss, {"critic_loss": critic_loss.item()}
+        if contrastive_batch is not None:
+            if not self.has_encoder:
+                raise ValueError("a state-only agent cannot take a contrastive batch")
+            nce = self.contrastive_loss(contrastive_batch)
+            loss = loss + cfg.cl_weight * nce
+            logs["infonce_loss"] = nce.item()
+        self.critic_opt.zero_grad()
+        loss.backward()
+        self.critic_opt.step()
+
+        actor_loss, logp = self.actor_loss(t["proprio"], z)
+        self.actor_opt.zero_grad()
+        actor_loss.backward()
+        self.actor_opt.step()
+
+        alpha_loss = (-self.log_alpha.exp() * (logp.detach() + self.target_entropy)).mean()
+        self.alpha_opt.zero_grad()
+        alpha_loss.backward()
+        self.alpha_opt.step()
+
+        ema_update(self.critic_target, self.critic, 1.0 - cfg.sac_tau)
+        if self.has_encoder:
+            ema_update(self.encoder_target, self.encoder, cfg.cl_momentum)
+        self.n_updates += 1
+        logs.update(actor_loss=actor_loss.item(), alpha_loss=alpha_loss.item(), alpha=self.alpha)
+        return logs
+
 # ==================================================================================================
-# 8. Benchmarks (a CLI mode, not a test): `python inr_dom.py --bench sim`
+# 11. Benchmarks (a CLI mode, not a test): `python inr_dom.py --bench sim`
 # ==================================================================================================
 
 

@@ -1,11 +1,16 @@
 """Tests of the INR-DOM reference: each asserts a real property against independent truth."""
 
+import copy
+import dataclasses
 import itertools
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
+from torch import nn
 
 import inr_dom as m
 from inr_dom import (
@@ -477,11 +482,11 @@ def test_hidden_band_and_too_few_pixels():
     cam = DepthCamera(CAM)
     c, r = ring(), 0.005
     lid = Obstacle("box", (0.0, 0.04), z_bottom=0.0, z_top=0.05, half_size=(0.1, 0.1))  # band inside a box
-    p, m = cam.observe(c, r, [lid], 128, return_visible_count=True)
-    assert m == 0 and p.shape == (128, 3) and not p.any()
+    p, visible = cam.observe(c, r, [lid], 128, return_visible_count=True)
+    assert visible == 0 and p.shape == (128, 3) and not p.any()
     seen, _ = cam.visible_points(c, r, [])
-    p, m = cam.observe(c, r, [], len(seen) + 50, return_visible_count=True)
-    assert m == len(seen) and p.shape == (len(seen) + 50, 3)
+    p, visible = cam.observe(c, r, [], len(seen) + 50, return_visible_count=True)
+    assert visible == len(seen) and p.shape == (len(seen) + 50, 3)
     assert np.array_equal(np.unique(p, axis=0), np.unique(seen, axis=0))
 
 
@@ -950,3 +955,846 @@ def test_disentanglement_expert_untwists_each_start(k):
 def test_random_policy_rarely_untangles():
     results, _ = m.run_episodes("disentanglement", m.random_policy, 2, CFG, seed=0)
     assert not any(r["success"] for r in results)
+
+
+# --------------------------------------------------------------------------------------------------
+# 9. Model and Stage I losses
+# --------------------------------------------------------------------------------------------------
+TORUS_R, TORUS_r = 0.5, 0.1  # ring and tube radius in the normalised frame
+
+
+def tiny_cfg(**kw) -> m.Config:
+    """A small model for fast structural tests."""
+    return m.Config(encoder_widths=(16, 32), hyper_hidden=32, siren_width=16, **kw)
+
+
+# ------------------------------------------------------------------------------ analytic torus
+def torus_surface(n: int, rng: np.random.Generator):
+    """Area-uniform points and outward normals on the torus (rejection on the area element)."""
+    out = []
+    while sum(len(o) for o in out) < n:
+        u, v = rng.uniform(0, 2 * np.pi, (2, 2 * n))
+        accept = rng.uniform(0, TORUS_R + TORUS_r, 2 * n) < TORUS_R + TORUS_r * np.cos(v)
+        out.append(np.stack([u[accept], v[accept]], 1))
+    u, v = np.concatenate(out)[:n].T
+    ring = TORUS_R + TORUS_r * np.cos(v)
+    p = np.stack([ring * np.cos(u), ring * np.sin(u), TORUS_r * np.sin(v)], 1)
+    normal = np.stack([np.cos(v) * np.cos(u), np.cos(v) * np.sin(u), np.sin(v)], 1)
+    return p, normal
+
+
+def torus_sdf(p: np.ndarray) -> np.ndarray:
+    q = np.hypot(p[:, 0], p[:, 1]) - TORUS_R
+    return np.hypot(q, p[:, 2]) - TORUS_r
+
+
+def torus_batch(rng: np.random.Generator, n_surface=512, n_near=256, n_uniform=256) -> dict:
+    surface, normals = torus_surface(n_surface, rng)
+    near = torus_surface(n_near, rng)[0] + rng.normal(0.0, 0.05, (n_near, 3))
+    uniform = rng.uniform(-1.0, 1.0, (n_uniform, 3))
+    complete = torus_surface(512, rng)[0]
+    partial = complete[complete[:, 2] > -0.03][:256]  # roughly the top, as a camera above sees it
+    t = np.linspace(0.0, 2 * np.pi, 128, endpoint=False)
+    medial = np.stack([TORUS_R * np.cos(t), TORUS_R * np.sin(t), 0 * t], 1)  # the centre circle
+
+    def tensor(a):
+        return torch.tensor(a, dtype=torch.float32)[None]
+
+    return {"partial": tensor(partial), "complete": tensor(complete), "surface": tensor(surface),
+            "normals": tensor(normals), "offsurface": tensor(np.concatenate([near, uniform])),
+            "medial": tensor(medial)}
+
+
+# ------------------------------------------------------------------------------ sizes and init
+def test_paper_config_has_paper_parameter_count():
+    assert m.INR(m.Config.paper()).n_theta == 41857  # Sec. III-B
+    assert m.HyperNetwork(m.Config.paper()).out.out_features == 41857
+    # 3 + 64 inputs, three hidden layers of w, scalar output
+    cfg = m.Config()
+    w = cfg.siren_width
+    assert m.INR(cfg).n_theta == 67 * w + w + 2 * (w * w + w) + w + 1
+
+
+def test_generated_siren_starts_at_siren_init():
+    cfg = m.Config()
+    hyper = m.HyperNetwork(cfg)
+    w, n_in = cfg.siren_width, 3 + cfg.n_z
+    theta0 = hyper.out.bias.detach()
+    (W1, b1), (W2, b2), (W3, _), (W4, _) = m.split_theta(theta0[None], m.siren_layer_shapes(cfg))
+    assert W1[0, :, :3].abs().max() <= 1 / 3 and W1[0, :, :3].abs().max() > 0.9 / 3
+    assert W1[0, :, 3:].abs().max() <= 1 / n_in and W1[0, :, 3:].abs().max() > 0.9 / n_in
+    bound = math.sqrt(6 / w) / cfg.siren_omega
+    for W in (W2, W3, W4):
+        assert W.abs().max() <= bound and W.abs().max() > 0.9 * bound
+    assert b1.abs().max() <= 1 / math.sqrt(n_in) and b2.abs().max() <= 1 / math.sqrt(w)
+    # theta = bias + 1e-2 * Kaiming(W) h: for the initial encoder's z the generated weights stay
+    # within a fraction of the hidden weights' own spread of SIREN's init
+    model = m.INR(cfg, seed=0)
+    pts = torch.rand(4, 200, 3, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    with torch.no_grad():
+        z = model.encode(pts, torch.Generator().manual_seed(1))[0]
+        delta = model.hyper(z) - model.hyper.out.bias
+    assert 0 < delta.std() < 0.5 * W2.std()
+
+
+# ------------------------------------------------------------------------------ encoder
+def test_encoder_samples_in_training_and_returns_mu_in_eval():
+    cfg = tiny_cfg()
+    model = m.INR(cfg, seed=0)
+    pts = torch.rand(2, 50, 3, generator=torch.Generator().manual_seed(1))
+    model.train()
+    z, mu, logvar = model.encode(pts, torch.Generator().manual_seed(2))
+    assert z.shape == mu.shape == logvar.shape == (2, cfg.n_z)
+    eps = torch.randn(mu.shape, generator=torch.Generator().manual_seed(2))
+    torch.testing.assert_close(z, mu + torch.exp(0.5 * logvar) * eps)
+    model.eval()
+    z_eval, mu_eval, _ = model.encode(pts)
+    assert torch.equal(z_eval, mu_eval) and torch.equal(mu_eval, mu)
+    torch.testing.assert_close(model.embed(pts), mu)
+    # max-pool: the embedding ignores point order
+    torch.testing.assert_close(model.embed(pts[:, torch.randperm(50)]), mu)
+
+
+@pytest.mark.parametrize("bad, message", [
+    (torch.zeros(2, 10, 2), "shape"),
+    (torch.zeros(10, 3), "shape"),
+    (torch.zeros(2, 0, 3), "shape"),
+    (torch.tensor([[[0.0, float("nan"), 0.0]]]), "NaN"),
+    (torch.tensor([[[0.0, float("inf"), 0.0]]]), "NaN"),
+])
+def test_bad_point_cloud_raises_value_error(bad, message):
+    model = m.INR(tiny_cfg(), seed=0)
+    with pytest.raises(ValueError, match=message):
+        model.encode(bad)
+
+
+def test_bad_batch_raises_value_error():
+    cfg = tiny_cfg()
+    model = m.INR(cfg, seed=0)
+    opt = m.make_stage1_optimiser(model, cfg)
+    batch = torus_batch(np.random.default_rng(0), 16, 8, 8)
+    with pytest.raises(ValueError, match="missing"):
+        m.pretrain_step(model, opt, {k: v for k, v in batch.items() if k != "medial"}, cfg)
+    with pytest.raises(ValueError, match="NaN"):
+        m.pretrain_step(model, opt, {**batch, "surface": batch["surface"] * float("nan")}, cfg)
+    with pytest.raises(ValueError, match="normals"):
+        m.pretrain_step(model, opt, {**batch, "normals": batch["normals"][:, :3]}, cfg)
+
+
+# ------------------------------------------------------------------------------ SIREN
+def test_batched_siren_equals_per_shape_loop():
+    cfg = tiny_cfg()
+    siren = m.ConditionedSiren(cfg)
+    g = torch.Generator().manual_seed(0)
+    B, Q = 3, 7
+    x = torch.rand(B, Q, 3, generator=g, dtype=torch.float64) * 2 - 1
+    z = torch.randn(B, cfg.n_z, generator=g, dtype=torch.float64)
+    theta = torch.randn(B, siren.n_theta, generator=g, dtype=torch.float64) * 0.05
+    out = siren(x, z, theta)
+    assert out.shape == (B, Q, 1)
+    for b in range(B):  # plain loop: unpack theta by hand, F.linear layer by layer
+        h = torch.cat([x[b], z[b].expand(Q, cfg.n_z)], dim=1)  # (Q, 67)
+        k = 0
+        shapes = [(16, 3 + cfg.n_z), (16, 16), (16, 16), (1, 16)]
+        for i, (o, n) in enumerate(shapes):
+            W = theta[b, k:k + o * n].reshape(o, n)
+            k += o * n
+            bias = theta[b, k:k + o]
+            k += o
+            h = F.linear(h, W, bias)
+            if i < len(shapes) - 1:
+                h = torch.sin(30.0 * h)
+        assert k == siren.n_theta
+        torch.testing.assert_close(out[b], h, rtol=1e-10, atol=1e-12)
+
+
+# ------------------------------------------------------------------------------ differential operators
+def random_points(n, lo, hi, seed):
+    """Points with radius (from the origin) in [lo, hi] in random directions, (1, n, 3)."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    p = d * rng.uniform(lo, hi, (n, 1))
+    return torch.tensor(p[None], dtype=torch.float64, requires_grad=True)
+
+
+def test_gradient_and_laplacian_of_sphere_sdf():
+    x = random_points(200, 0.1, 2.0, 0)
+    f = x.norm(dim=-1, keepdim=True) - 0.3  # exact SDF of a sphere of radius 0.3
+    g = m.gradient(f, x)
+    lap = m.laplacian(f, x)
+    r = x.detach().norm(dim=-1, keepdim=True)
+    torch.testing.assert_close(g.norm(dim=-1), torch.ones(1, 200, dtype=torch.float64))
+    torch.testing.assert_close(g, x.detach() / r)
+    torch.testing.assert_close(lap, 2.0 / r)  # Delta |x| = 2 / |x| in 3-D
+
+
+def test_gradient_and_laplacian_of_straight_tube_sdf():
+    x = random_points(200, 0.1, 2.0, 1)
+    rho = torch.sqrt(x[..., :1] ** 2 + x[..., 1:2] ** 2)  # distance to the z axis
+    keep = rho.detach()[0, :, 0] > 0.05
+    f = rho - 0.2  # exact SDF of an infinite tube of radius 0.2 around the z axis
+    g = m.gradient(f, x)
+    lap = m.laplacian(f, x)
+    torch.testing.assert_close(g.norm(dim=-1)[0, keep], torch.ones(int(keep.sum()), dtype=torch.float64))
+    assert torch.allclose(g[..., 2], torch.zeros_like(g[..., 2]))
+    torch.testing.assert_close(lap[0, keep], 1.0 / rho.detach()[0, keep])  # Delta rho = 1 / rho
+
+
+def test_gradient_of_linear_and_laplacian_of_quadratic():
+    x = random_points(20, 0.0, 1.0, 2)
+    a = torch.tensor([0.3, -1.2, 2.0], dtype=torch.float64)
+    f = (x * a).sum(-1, keepdim=True) + 0.7
+    torch.testing.assert_close(m.gradient(f, x), a.expand(1, 20, 3))
+    torch.testing.assert_close(m.laplacian(f, x), torch.zeros(1, 20, 1, dtype=torch.float64))
+    q = (x ** 2).sum(-1, keepdim=True)  # Delta |x|^2 = 6
+    torch.testing.assert_close(m.laplacian(q, x), torch.full((1, 20, 1), 6.0, dtype=torch.float64))
+
+
+def test_gradient_rejects_mismatched_shapes():
+    x = torch.zeros(1, 4, 3, requires_grad=True)
+    with pytest.raises(ValueError, match="shape"):
+        m.gradient(x.sum(-1), x)  # (1, 4) instead of (1, 4, 1)
+
+
+# ------------------------------------------------------------------------------ losses
+def linear_field(points, a=(0.0, 0.0, 2.0), b=0.0):
+    """f(x) = a . x + b on (1, Q, 3) points: values and autograd gradients (= a)."""
+    x = torch.tensor([points], dtype=torch.float64, requires_grad=True)
+    f = (x * torch.tensor(a, dtype=torch.float64)).sum(-1, keepdim=True) + b
+    return f, m.gradient(f, x)
+
+
+def test_loss_sdf_matches_hand_computation():
+    cfg = m.Config()
+    f_s, g_s = linear_field([[0, 0, 0.1], [0, 0, -0.05]])  # f = 0.2, -0.1, |grad f| = 2
+    normals = torch.tensor([[[0, 0, 1.0], [1.0, 0, 0]]], dtype=torch.float64)  # cos = 1, 0
+    f_o, g_o = linear_field([[0, 0, 0.005], [0, 0, 0.0]])  # f = 0.01, 0
+    terms = m.sdf_loss_terms(f_s, g_s, normals, f_o, g_o, cfg)
+    terms = {k: v.detach() for k, v in terms.items()}
+    assert float(terms["sdf_eikonal"]) == pytest.approx(50.0 * 1.0)  # mean | 2 - 1 | over 4
+    assert float(terms["sdf_value"]) == pytest.approx(3000.0 * 0.15)  # mean(0.2, 0.1)
+    assert float(terms["sdf_normal"]) == pytest.approx(100.0 * 0.5)  # mean(1 - 1, 1 - 0)
+    assert float(terms["sdf_offsurface"]) == pytest.approx(100.0 * (math.exp(-1.0) + 1.0) / 2)
+    total = m.loss_sdf(f_s, g_s, normals, f_o, g_o, cfg).detach()
+    assert float(total) == pytest.approx(50 + 450 + 50 + 50 * (1 + math.exp(-1.0)))
+
+
+def test_loss_sdf_vanishes_for_exact_sdf_far_off_surface():
+    cfg = m.Config()
+    surf = np.array([[0.3, 0, 0], [0, -0.3, 0], [0, 0, 0.3]])
+    off = np.array([[0.9, 0, 0], [0, 0, -1.0]])
+    x_s = torch.tensor(surf[None], requires_grad=True)
+    x_o = torch.tensor(off[None], requires_grad=True)
+    f_s = x_s.norm(dim=-1, keepdim=True) - 0.3  # sphere SDF; normals = x / |x|
+    f_o = x_o.norm(dim=-1, keepdim=True) - 0.3
+    normals = torch.tensor(surf[None] / 0.3)
+    loss = m.loss_sdf(f_s, m.gradient(f_s, x_s), normals, f_o, m.gradient(f_o, x_o), cfg)
+    # only exp(-100 * 0.6) and exp(-100 * 0.7) remain
+    assert float(loss.detach()) == pytest.approx(100 * (math.exp(-60) + math.exp(-70)) / 2, abs=1e-12)
+
+
+def test_loss_skel_matches_hand_computation():
+    cfg = m.Config(skel_eps=1e-3)
+    lap = torch.tensor([[[2.0], [-1.0]]])
+    assert float(m.loss_skel(lap, cfg)) == pytest.approx(-(math.log(2.0) + math.log(1e-3)) / 2)
+    x = random_points(5, 0.2, 1.0, 3)
+    q = (x ** 2).sum(-1, keepdim=True)  # Laplacian 6 everywhere
+    assert float(m.loss_skel(m.laplacian(q, x), cfg).detach()) == pytest.approx(-math.log(6.0))
+
+
+def test_loss_kl_matches_closed_form():
+    zero = torch.zeros(3, 64)
+    assert float(m.loss_kl(zero, zero)) == 0.0
+    mu = torch.tensor([[1.0, 0.0], [0.0, 0.0]])
+    logvar = torch.tensor([[0.0, math.log(2.0)], [0.0, 0.0]])
+    # row 0: 0.5 * 1 + (-0.5) * (log 2 + 1 - 2); row 1: 0; averaged over the batch
+    expected = (0.5 - 0.5 * (math.log(2.0) - 1.0)) / 2
+    assert float(m.loss_kl(mu, logvar)) == pytest.approx(expected)
+
+
+def test_loss_weight_cns_and_total_match_hand_computation():
+    theta = torch.tensor([[1.0, 2.0], [3.0, 4.0]])
+    assert float(m.loss_weight(theta)) == pytest.approx(((1 + 4) / 2 + (9 + 16) / 2) / 2)
+    z = torch.tensor([[1.0, 1.0, 0.0, 0.0]])
+    z_bar = torch.tensor([[0.0, 0.0, 0.0, 2.0]])
+    assert float(m.loss_cns(z, z_bar)) == pytest.approx((1 + 1 + 4) / 4)
+    cfg = m.Config(lambda_skel=2.0, lambda_kl=3.0, lambda_weight=5.0, lambda_cns=7.0)
+    parts = [torch.tensor(v) for v in (1.0, 10.0, 100.0, 1000.0, 10000.0)]
+    assert float(m.total_loss(*parts, cfg)) == pytest.approx(1 + 20 + 300 + 5000 + 70000)
+
+
+def test_stage1_losses_assemble_eq2_and_detach_the_complete_embedding():
+    cfg = tiny_cfg()
+    model = m.INR(cfg, seed=0)
+    batch = torus_batch(np.random.default_rng(0), 32, 16, 16)
+    out = m.stage1_losses(model, batch, cfg, torch.Generator().manual_seed(0))
+    expected = (out["sdf"] + cfg.lambda_skel * out["skel"] + cfg.lambda_kl * out["kl"]
+                + cfg.lambda_weight * out["weight"] + cfg.lambda_cns * out["cns"])
+    torch.testing.assert_close(out["total"], expected)
+    torch.testing.assert_close(out["sdf"], sum(out[k] for k in ("sdf_eikonal", "sdf_value", "sdf_normal",
+                                                                   "sdf_offsurface")))
+    # L_cns with partial == complete is identically 0 when both are the same mu
+    same = {**batch, "complete": batch["partial"]}
+    assert float(m.stage1_losses(model, same, cfg)["cns"].detach()) == 0.0
+    # z_bar is detached: d L_cns / d phi flows only through mu(partial) = (2 / N_z)(mu - z_bar) dmu/dphi
+    model.zero_grad()
+    out["cns"].backward()
+    head = model.encoder.mu_head
+    with torch.no_grad():
+        mu_p = model.embed(batch["partial"])
+        mu_c = model.embed(batch["complete"])
+        h = batch["partial"]
+        for layer in model.encoder.shared:
+            h = torch.relu(layer(h))
+        feat = h.max(dim=1).values  # (1, C)
+    expected_grad = (2.0 / cfg.n_z) * (mu_p - mu_c).T @ feat  # (N_z, C)
+    torch.testing.assert_close(head.weight.grad, expected_grad)
+
+
+# ------------------------------------------------------------------------------ learning and extraction
+def test_torus_fit_reduces_sdf_loss_and_recovers_the_surface():
+    cfg = m.Config()
+    model = m.INR(cfg, seed=0)
+    opt = m.make_stage1_optimiser(model, cfg)
+    rng = np.random.default_rng(0)
+    gen = torch.Generator().manual_seed(0)
+    history = [m.pretrain_step(model, opt, torus_batch(rng), cfg, gen)["sdf"] for _ in range(150)]
+    assert np.mean(history[-10:]) < history[0] / 5
+    partial = torus_batch(np.random.default_rng(123))["partial"][0].numpy()
+    pts = m.extract_surface_points(model, partial, cfg, 600, np.random.default_rng(1))
+    assert pts.shape == (600, 3) and np.isfinite(pts).all()
+    truth = torus_surface(4000, np.random.default_rng(5))[0]
+    accuracy = np.abs(torus_sdf(pts)).mean()  # extracted -> true surface (exact distance)
+    completeness = cKDTree(pts).query(truth)[0].mean()  # true surface -> extracted
+    chamfer = 0.5 * (accuracy + completeness)
+    assert accuracy < 0.015  # < 15 % of the tube radius, 1.5 % of the frame half-size
+    assert chamfer < 0.03  # 3 % of the frame half-size (9 mm at s = 0.3 m)
+
+
+def test_pretrain_steps_are_bit_for_bit_reproducible():
+    cfg = tiny_cfg()
+
+    def run():
+        model = m.INR(cfg, seed=3)
+        opt = m.make_stage1_optimiser(model, cfg)
+        rng, gen = np.random.default_rng(4), torch.Generator().manual_seed(5)
+        losses = [m.pretrain_step(model, opt, torus_batch(rng, 32, 16, 16), cfg, gen) for _ in range(4)]
+        return losses, [p.detach().clone() for p in model.parameters()]
+
+    torch.manual_seed(0)
+    losses_a, params_a = run()
+    torch.manual_seed(1)  # the global RNG must not matter
+    losses_b, params_b = run()
+    assert losses_a == losses_b
+    assert all(torch.equal(a, b) for a, b in zip(params_a, params_b, strict=True))
+    assert losses_a[0] != losses_a[-1]  # the steps did change the model
+
+
+def test_normalise_frame_round_trip_and_scaling():
+    p = np.array([[0.4, 0.1, 0.05], [0.1, -0.2, 0.0]])
+    n = m.normalise_frame(p, (0.1, 0.1, 0.0), 0.3)
+    np.testing.assert_allclose(n, [[1.0, 0.0, 1 / 6], [0.0, -1.0, 0.0]])
+    np.testing.assert_allclose(m.denormalise_frame(n, (0.1, 0.1, 0.0), 0.3), p)
+    t = m.normalise_frame(torch.tensor(p), (0.1, 0.1, 0.0), 0.3)
+    np.testing.assert_allclose(t.numpy(), n)
+    with pytest.raises(ValueError, match="positive"):
+        m.normalise_frame(p, (0, 0, 0), 0.0)
+
+
+def test_config_dataclass_replace_keeps_paper_overrides():
+    paper = m.Config.paper(n_z=64)
+    assert paper.siren_width == 128 and paper.encoder_widths[-1] == 1024
+    assert dataclasses.replace(paper, lambda_skel=0.0).lambda_skel == 0.0  # the "no L_skel" ablation
+
+
+# --------------------------------------------------------------------------------------------------
+# 10. Stage II: SAC, DTW, InfoNCE
+# --------------------------------------------------------------------------------------------------
+# ----------------------------------------------------------------------------
+# helpers
+# ----------------------------------------------------------------------------
+class TinyPointNet(nn.Module):
+    """Stand-in PointNet: shared per-point MLP + max-pool + linear head."""
+
+    def __init__(self, n_z: int, vae: bool = False):
+        super().__init__()
+        self.point_mlp = nn.Sequential(nn.Linear(3, 32), nn.ReLU(), nn.Linear(32, 32))
+        self.head = nn.Linear(32, n_z)
+        self.vae = vae
+
+    def forward(self, points):  # (B, N_p, 3)
+        mu = self.head(self.point_mlp(points).max(dim=1).values)  # (B, N_z)
+        if self.vae:
+            return mu + 1.0, mu, torch.zeros_like(mu)  # (z, mu, logvar): z is not mu on purpose
+        return mu
+
+
+class PointMass:
+    """Gymnasium-free 2-D point mass: obs = position, action = velocity in [-1, 1]^2, reward = -|x|."""
+
+    def __init__(self, seed: int, horizon: int = 25, speed: float = 0.1):
+        self.rng = np.random.default_rng(seed)
+        self.horizon, self.speed = horizon, speed
+
+    def reset(self):
+        self.x = self.rng.uniform(-1, 1, 2).astype(np.float32)
+        self.t = 0
+        return {"proprio": self.x.copy()}
+
+    def step(self, a):
+        self.x = np.clip(self.x + self.speed * np.clip(a, -1, 1), -2, 2).astype(np.float32)
+        self.t += 1
+        return {"proprio": self.x.copy()}, -float(np.linalg.norm(self.x)), False, self.t >= self.horizon
+
+
+def random_episode(rng, T, n_points=16, action_dim=2, proprio_dim=14):
+    """A drifting random cloud: the embedding sequence changes smoothly over time."""
+    base = rng.normal(size=(n_points, 3))
+    drift = np.cumsum(rng.normal(scale=0.3, size=(T + 1, 1, 3)), axis=0)
+    return {
+        "proprio": rng.normal(size=(T + 1, proprio_dim)).astype(np.float32),
+        "points": (base[None] + drift).astype(np.float32),
+        "actions": rng.uniform(-1, 1, size=(T, action_dim)).astype(np.float32),
+        "rewards": rng.normal(size=T).astype(np.float32),
+        "terminated": np.zeros(T, dtype=bool),
+    }
+
+
+def filled_buffer(rng, n_episodes, capacity=50, n_points=16):
+    buf = m.EpisodeReplay(capacity, 14, 2, n_points, "float32")
+    episodes = [random_episode(rng, int(rng.integers(6, 11)), n_points) for _ in range(n_episodes)]
+    for ep in episodes:
+        buf.add_episode(**ep)
+    return buf, episodes
+
+
+def encoder_embed_fn(encoder):
+    @torch.no_grad()
+    def embed(points):
+        return encoder(torch.as_tensor(points)).numpy()
+    return embed
+
+
+# ----------------------------------------------------------------------------
+# DTW
+# ----------------------------------------------------------------------------
+def brute_force_dtw(a, b):
+    """Minimum over all monotone paths, enumerated recursively; returns the squared cost."""
+    c = ((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)
+    best = [np.inf]
+
+    def walk(i, j, acc):
+        acc += c[i, j]
+        if (i, j) == (len(a) - 1, len(b) - 1):
+            best[0] = min(best[0], acc)
+            return
+        for di, dj in ((1, 0), (0, 1), (1, 1)):
+            if i + di < len(a) and j + dj < len(b):
+                walk(i + di, j + dj, acc)
+
+    walk(0, 0, 0.0)
+    return best[0]
+
+
+def test_dtw_matches_brute_force_over_monotone_paths():
+    rng = np.random.default_rng(0)
+    for ta, tb, d in itertools.product(range(1, 6), range(1, 6), (1, 3)):
+        a, b = rng.normal(size=(ta, d)), rng.normal(size=(tb, d))
+        cost, path = m.dtw(a, b)
+        assert cost == pytest.approx(np.sqrt(brute_force_dtw(a, b)), rel=1e-10, abs=1e-12)
+        assert path[0] == (0, 0) and path[-1] == (ta - 1, tb - 1)
+        steps = {(i2 - i1, j2 - j1) for (i1, j1), (i2, j2) in itertools.pairwise(path)}
+        assert steps <= {(1, 0), (0, 1), (1, 1)}
+        path_cost = sum(((a[i] - b[j]) ** 2).sum() for i, j in path)
+        assert np.sqrt(path_cost) == pytest.approx(cost, rel=1e-10, abs=1e-12)
+
+
+def test_dtw_zero_for_repeated_element():
+    a, b, c = np.array([0.0, 1.0]), np.array([2.0, -1.0]), np.array([3.0, 3.0])
+    cost, path = m.dtw(np.stack([a, b, b, c]), np.stack([a, b, c]))
+    assert cost == 0.0
+    assert path == [(0, 0), (1, 1), (2, 1), (3, 2)]
+    assert m.dtw_time_map(path, 4).tolist() == [0, 1, 1, 2]
+
+
+def test_dtw_time_map_takes_lower_median():
+    path = [(0, 0), (0, 1), (0, 2), (1, 3), (2, 3), (2, 4)]
+    assert m.dtw_time_map(path, 3).tolist() == [1, 3, 3]
+
+
+def test_dtw_rejects_bad_input():
+    with pytest.raises(ValueError, match="same dimension"):
+        m.dtw(np.zeros((3, 2)), np.zeros((3, 3)))
+    with pytest.raises(ValueError, match=r"\(T, D\)"):
+        m.dtw(np.zeros((3, 2, 1)), np.zeros((3, 2)))
+    with pytest.raises(ValueError, match=r"\(T, D\)"):
+        m.dtw(np.zeros((0, 2)), np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="NaN"):
+        m.dtw(np.array([[np.nan, 0.0]]), np.zeros((3, 2)))
+
+
+# ----------------------------------------------------------------------------
+# InfoNCE and EMA
+# ----------------------------------------------------------------------------
+def test_info_nce_matches_hand_computation():
+    rng = np.random.default_rng(1)
+    B, K, D, tau = 4, 5, 6, 0.1
+    q, kp, kn = rng.normal(size=(B, D)), rng.normal(size=(B, D)), rng.normal(size=(B, K, D))
+    expected = 0.0
+    for b in range(B):
+        qn = q[b] / np.sqrt((q[b] ** 2).sum())
+        pos = np.exp(qn @ (kp[b] / np.sqrt((kp[b] ** 2).sum())) / tau)
+        negs = sum(np.exp(qn @ (kn[b, k] / np.sqrt((kn[b, k] ** 2).sum())) / tau) for k in range(K))
+        expected += -np.log(pos / (pos + negs)) / B
+    got = m.info_nce(torch.tensor(q), torch.tensor(kp), torch.tensor(kn), tau)
+    assert got.item() == pytest.approx(expected, rel=1e-12)
+
+
+def test_info_nce_lower_for_true_positive():
+    g = torch.Generator().manual_seed(2)
+    q, kn = torch.randn(16, 8, generator=g), torch.randn(16, 10, 8, generator=g)
+    random_pos = torch.randn(16, 8, generator=g)
+    assert m.info_nce(q, q.clone(), kn, 0.1) < m.info_nce(q, random_pos, kn, 0.1)
+
+
+def test_info_nce_rejects_bad_shapes():
+    q = torch.zeros(4, 8)
+    with pytest.raises(ValueError, match="k_pos"):
+        m.info_nce(q, torch.zeros(4, 7), torch.zeros(4, 3, 8), 0.1)
+    with pytest.raises(ValueError, match="k_neg"):
+        m.info_nce(q, torch.zeros(4, 8), torch.zeros(4, 8), 0.1)
+    with pytest.raises(ValueError, match="k_neg"):
+        m.info_nce(q, torch.zeros(4, 8), torch.zeros(3, 2, 8), 0.1)
+    with pytest.raises(ValueError, match="q must be"):
+        m.info_nce(torch.zeros(8), torch.zeros(8), torch.zeros(1, 2, 8), 0.1)
+    with pytest.raises(ValueError, match="tau"):
+        m.info_nce(q, q, torch.zeros(4, 2, 8), 0.0)
+    with pytest.raises(ValueError, match="NaN"):
+        m.info_nce(torch.full((4, 8), float("nan")), q, torch.zeros(4, 2, 8), 0.1)
+
+
+def test_ema_moves_key_by_exactly_one_minus_m_of_gap():
+    torch.manual_seed(3)
+    net = nn.Sequential(nn.Linear(3, 5), nn.BatchNorm1d(5)).double()
+    key = copy.deepcopy(net)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(torch.randn_like(p))
+    net[1].running_mean.fill_(0.7)
+    net[1].num_batches_tracked.fill_(9)
+    old = {n: p.detach().clone() for n, p in key.named_parameters()}
+    momentum = 0.9
+    m.ema_update(key, net, momentum)
+    for name, p in net.named_parameters():
+        moved = dict(key.named_parameters())[name] - old[name]
+        torch.testing.assert_close(moved, (1 - momentum) * (p - old[name]), rtol=0, atol=1e-14)
+    assert torch.equal(key[1].running_mean, net[1].running_mean)
+    assert int(key[1].num_batches_tracked) == 9
+    with pytest.raises(ValueError, match="momentum"):
+        m.ema_update(key, net, 1.5)
+    with pytest.raises(ValueError, match="same parameter"):
+        m.ema_update(key, nn.Linear(3, 5).double(), 0.5)
+
+
+# ----------------------------------------------------------------------------
+# replay
+# ----------------------------------------------------------------------------
+def test_replay_drops_oldest_and_samples_consistent_transitions():
+    rng = np.random.default_rng(4)
+    buf, episodes = filled_buffer(rng, 5, capacity=3)
+    assert len(buf) == 3 and buf.episode_ids == [2, 3, 4]
+    kept = episodes[2:]
+    batch = buf.sample_transitions(500, np.random.default_rng(5))
+    assert batch["points"].dtype == np.float32 and batch["points"].shape == (500, 16, 3)
+    # every sampled transition is (o_t, a_t, r_t, o_{t+1}) of a kept episode
+    for b in range(500):
+        hits = [(e, t) for e in kept for t in range(len(e["actions"]))
+                if np.array_equal(e["actions"][t], batch["actions"][b])]
+        assert len(hits) == 1
+        e, t = hits[0]
+        assert np.array_equal(batch["proprio"][b], e["proprio"][t])
+        assert np.array_equal(batch["next_proprio"][b], e["proprio"][t + 1])
+        assert np.array_equal(batch["next_points"][b], e["points"][t + 1])
+        assert batch["rewards"][b] == e["rewards"][t]
+    # uniform over transitions: all of them appear
+    assert len({tuple(a) for a in batch["actions"]}) == sum(len(e["actions"]) for e in kept)
+
+
+def test_replay_float16_storage_and_terminal_flag():
+    rng = np.random.default_rng(6)
+    buf = m.EpisodeReplay(2, 14, 2, 16, "float16")
+    ep = random_episode(rng, 4)
+    ep["terminated"][-1] = True
+    buf.add_episode(**ep)
+    assert buf.episodes[0]["points"].dtype == np.float16
+    batch = buf.sample_transitions(200, rng)
+    assert batch["points"].dtype == np.float32
+    last = np.isclose(batch["rewards"], ep["rewards"][-1])
+    assert np.all(batch["terminated"][last] == 1.0) and np.all(batch["terminated"][~last] == 0.0)
+    np.testing.assert_allclose(buf.points_sequence(0), ep["points"], atol=1e-2)
+
+
+def test_replay_rejects_bad_episodes():
+    rng = np.random.default_rng(7)
+    buf = m.EpisodeReplay(2, 14, 2, 16, "float32")
+    ep = random_episode(rng, 4)
+    with pytest.raises(ValueError, match="proprio"):
+        buf.add_episode(**{**ep, "proprio": ep["proprio"][:-1]})
+    with pytest.raises(ValueError, match="points"):
+        buf.add_episode(**{**ep, "points": ep["points"][:, :8]})
+    with pytest.raises(ValueError, match="last step"):
+        buf.add_episode(**{**ep, "terminated": np.array([True, False, False, False])})
+    with pytest.raises(ValueError, match=r"\[-1, 1\]"):
+        buf.add_episode(**{**ep, "actions": 2 * ep["actions"]})
+    bad = ep["points"].copy()
+    bad[1, 2, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        buf.add_episode(**{**ep, "points": bad})
+    with pytest.raises(ValueError, match="empty"):
+        buf.sample_transitions(4, rng)
+
+
+def test_sample_mixed_takes_half_from_demonstrations():
+    rng = np.random.default_rng(8)
+    online, _ = filled_buffer(rng, 3)
+    demo = m.EpisodeReplay(5, 14, 2, 16, "float32")
+    ep = random_episode(rng, 5)
+    ep["rewards"][:] = 1000.0  # marks demonstration transitions
+    demo.add_episode(**ep)
+    batch = m.sample_mixed(online, demo, 64, rng, 0.5)
+    assert batch["actions"].shape == (64, 2)
+    assert (batch["rewards"] == 1000.0).sum() == 32
+
+
+# ----------------------------------------------------------------------------
+# key assignment
+# ----------------------------------------------------------------------------
+def naive_match(z_seqs, i, top_m):
+    """Independent re-implementation: cosine d_sg, top M, O(T^2) loop DTW, lower-median map."""
+    zn = [z / np.linalg.norm(z, axis=1, keepdims=True) for z in z_seqs]
+    sims = [(zn[i][0] @ zn[j][0] + zn[i][-1] @ zn[j][-1], j) for j in range(len(zn)) if j != i]
+    cands = [j for _, j in sorted(sims, key=lambda s: -s[0])[:top_m]]
+    best = None
+    for j in cands:
+        a, b = zn[i], zn[j]
+        acc = np.full((len(a) + 1, len(b) + 1), np.inf)
+        acc[0, 0] = 0.0
+        for r in range(1, len(a) + 1):
+            for c in range(1, len(b) + 1):
+                acc[r, c] = ((a[r - 1] - b[c - 1]) ** 2).sum() + min(acc[r - 1, c - 1], acc[r - 1, c], acc[r, c - 1])
+        if best is None or acc[-1, -1] < best[0]:
+            best = (acc[-1, -1], j, acc)
+    _, j, acc = best
+    r, c, path = len(zn[i]), len(zn[j]), []
+    while (r, c) != (0, 0):
+        path.append((r - 1, c - 1))
+        r, c = min(((r - 1, c - 1), (r - 1, c), (r, c - 1)), key=lambda rc: acc[rc])
+    path = path[::-1]
+    t_map = [sorted(jj for ii, jj in path if ii == t)[(len([1 for ii, _ in path if ii == t]) - 1) // 2]
+             for t in range(len(zn[i]))]
+    return j, t_map
+
+
+def test_match_agrees_with_naive_search():
+    rng = np.random.default_rng(9)
+    buf, _ = filled_buffer(rng, 8)
+    encoder = TinyPointNet(8)
+    cache = m.EmbeddingCache(encoder_embed_fn(encoder), refresh_every=100)
+    cache.sync(buf, 0)
+    z_seqs = [encoder_embed_fn(encoder)(buf.points_sequence(p)) for p in range(len(buf))]
+    for i in range(len(buf)):
+        j, t_map = naive_match(z_seqs, i, top_m=3)
+        got_id, got_map = cache.match(buf.episode_ids[i], 3)
+        assert got_id == buf.episode_ids[j]
+        assert got_map.tolist() == t_map
+
+
+def test_duplicate_episode_is_the_positive_at_the_same_time():
+    rng = np.random.default_rng(10)
+    buf, episodes = filled_buffer(rng, 6)
+    dup_id = buf.add_episode(**copy.deepcopy(episodes[2]))
+    orig_id = buf.episode_ids[2]
+    cache = m.EmbeddingCache(encoder_embed_fn(TinyPointNet(8)), refresh_every=100)
+    cache.sync(buf, 0)
+    T1 = len(episodes[2]["actions"]) + 1
+    for query, other in ((orig_id, dup_id), (dup_id, orig_id)):
+        match_id, t_map = cache.match(query, 3)
+        assert match_id == other and t_map.tolist() == list(range(T1))
+    cfg = replace(m.Config(), cl_batch=64, cl_negatives=5, cl_top_m=3)
+    keys = m.assign_keys(buf, cache, np.random.default_rng(11), cfg)
+    hit = np.isin(keys["query_episode"], [orig_id, dup_id])
+    assert hit.sum() > 0
+    assert np.all(keys["positive_episode"][hit] + keys["query_episode"][hit] == orig_id + dup_id)
+    assert np.array_equal(keys["positive_t"][hit], keys["query_t"][hit])
+    np.testing.assert_array_equal(keys["positive"][hit], keys["query"][hit])
+    # shapes, negatives never from the query's own episode, and always from the batch B'
+    assert keys["query"].shape == (64, 16, 3) and keys["negatives"].shape == (64, 5, 16, 3)
+    assert np.all(keys["negative_episode"] != keys["query_episode"][:, None])
+    assert set(keys["negative_episode"].ravel()) <= set(keys["query_episode"])
+    pos = {eid: p for p, eid in enumerate(buf.episode_ids)}
+    b, k = 7, 3
+    np.testing.assert_array_equal(
+        keys["negatives"][b, k],
+        buf.points_sequence(pos[keys["negative_episode"][b, k]])[keys["negative_t"][b, k]])
+
+
+def test_assign_keys_is_deterministic_and_checks_sync():
+    rng = np.random.default_rng(12)
+    buf, _ = filled_buffer(rng, 4)
+    cache = m.EmbeddingCache(encoder_embed_fn(TinyPointNet(8)), refresh_every=100)
+    cfg = replace(m.Config(), cl_batch=8, cl_negatives=3, cl_top_m=2)
+    with pytest.raises(ValueError, match="out of sync"):
+        m.assign_keys(buf, cache, np.random.default_rng(0), cfg)
+    cache.sync(buf, 0)
+    k1 = m.assign_keys(buf, cache, np.random.default_rng(0), cfg)
+    k2 = m.assign_keys(buf, cache, np.random.default_rng(0), cfg)
+    assert all(np.array_equal(k1[k], k2[k]) for k in k1)
+    single = m.EpisodeReplay(3, 14, 2, 16, "float32")
+    single.add_episode(**random_episode(rng, 4))
+    with pytest.raises(ValueError, match="two episodes"):
+        m.assign_keys(single, cache, np.random.default_rng(0), cfg)
+
+
+def test_embedding_cache_refresh_schedule():
+    rng = np.random.default_rng(13)
+    calls = []
+
+    def embed(points):
+        calls.append(len(points))
+        return points.reshape(len(points), -1)[:, :4] * scale[0]
+
+    scale = [1.0]
+    buf, _ = filled_buffer(rng, 3, capacity=4)
+    cache = m.EmbeddingCache(embed, refresh_every=10)
+    cache.sync(buf, 0)
+    assert len(calls) == 3
+    buf.add_episode(**random_episode(rng, 5))
+    cache.sync(buf, 5)
+    assert len(calls) == 4  # only the new episode
+    cache.sync(buf, 9)
+    assert len(calls) == 4  # nothing new, no refresh due
+    old = cache.embeddings(buf.episode_ids[0]).copy()
+    scale[0] = -1.0  # "the key encoder changed"
+    cache.sync(buf, 10)
+    assert len(calls) == 8  # full refresh
+    np.testing.assert_allclose(cache.embeddings(buf.episode_ids[0]), -old)
+    buf.add_episode(**random_episode(rng, 5))  # capacity 4: episode 0 leaves
+    cache.sync(buf, 11)
+    assert len(calls) == 9 and cache.ids == buf.episode_ids == [1, 2, 3, 4]
+    z = cache.embeddings(4)
+    np.testing.assert_allclose(np.linalg.norm(z, axis=1), 1.0)  # stored L2-normalised
+
+
+# ----------------------------------------------------------------------------
+# SAC
+# ----------------------------------------------------------------------------
+def rollout_final_distance(policy, seed, n_episodes=20):
+    env, dists = PointMass(seed), []
+    for _ in range(n_episodes):
+        obs, done = env.reset(), False
+        while not done:
+            obs, _, _, done = env.step(policy(obs))
+        dists.append(np.linalg.norm(obs["proprio"]))
+    return float(np.mean(dists))
+
+
+def test_sac_solves_point_mass():
+    cfg = replace(m.Config(), sac_hidden=(64, 64), sac_batch_size=64)
+    agent = m.SACAgent(2, 2, cfg, encoder_factory=None, seed=0)
+    env, rng = PointMass(0), np.random.default_rng(0)
+    buf = m.EpisodeReplay(1000, 2, 2, None, "float32")
+    steps, warmup, first_logs, logs = 0, 250, None, None
+    while steps < 2000:
+        obs, done = env.reset(), False
+        rec = m.EpisodeRecorder(obs)
+        while not done:
+            a = rng.uniform(-1, 1, 2).astype(np.float32) if steps < warmup else agent.act(obs, False)
+            obs, r, term, trunc = env.step(a)
+            rec.add(a, r, term, obs)
+            steps, done = steps + 1, term or trunc
+            if len(buf) and steps >= warmup:
+                logs = agent.update(buf.sample_transitions(cfg.sac_batch_size, rng))
+                first_logs = first_logs or logs
+        buf.add_episode(**rec.arrays())
+    assert set(logs) == {"critic_loss", "actor_loss", "alpha_loss", "alpha"}
+    assert all(np.isfinite(v) for v in logs.values())
+    assert logs["alpha"] < first_logs["alpha"]  # entropy temperature adapts
+    eval_rng = np.random.default_rng(99)
+    random_dist = rollout_final_distance(lambda o: eval_rng.uniform(-1, 1, 2), seed=1234)
+    trained_dist = rollout_final_distance(lambda o: agent.act(o, True), seed=1234)
+    assert random_dist > 0.5
+    assert trained_dist < 0.1
+
+
+def encoder_agent(seed=0, vae=False, **overrides):
+    cfg = replace(m.Config(), n_z=8, sac_hidden=(32, 32), cl_batch=16, cl_negatives=4, cl_top_m=2, **overrides)
+    return m.SACAgent(14, 2, cfg, encoder_factory=lambda: TinyPointNet(8, vae=vae), seed=seed), cfg
+
+
+def test_actor_loss_never_reaches_encoder_but_critic_loss_does():
+    rng = np.random.default_rng(14)
+    buf, _ = filled_buffer(rng, 3)
+    agent, _ = encoder_agent()
+    t = agent._tensors(buf.sample_transitions(32, rng))
+    critic_loss, z = agent.critic_loss(t)
+    actor_loss, _ = agent.actor_loss(t["proprio"], z)
+    actor_loss.backward(retain_graph=True)
+    assert all(p.grad is None for p in agent.encoder.parameters())
+    critic_loss.backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in agent.encoder.parameters())
+
+
+def test_update_trains_infonce_and_keeps_key_encoder_an_ema():
+    rng = np.random.default_rng(15)
+    buf, _ = filled_buffer(rng, 6)
+    agent, cfg = encoder_agent(sac_lr_critic=1e-3)
+    cache = m.EmbeddingCache(agent.key_embeddings, cfg.cl_refresh_every)
+    cache.sync(buf, agent.n_updates)
+    keys = m.assign_keys(buf, cache, rng, cfg)
+    batch = buf.sample_transitions(32, rng)
+    losses = []
+    for _ in range(40):
+        key_old = [p.clone() for p in agent.encoder_target.parameters()]
+        logs = agent.update(batch, keys)
+        losses.append(logs["infonce_loss"])
+    for k_new, k_old, p in zip(agent.encoder_target.parameters(), key_old, agent.encoder.parameters()):
+        torch.testing.assert_close(k_new, cfg.cl_momentum * k_old + (1 - cfg.cl_momentum) * p)
+    assert losses[-1] < 0.7 * losses[0]
+    assert agent.n_updates == 40
+
+
+def test_agent_is_deterministic_and_uses_mu_of_a_vae():
+    rng = np.random.default_rng(16)
+    buf, _ = filled_buffer(rng, 3)
+    batch = buf.sample_transitions(16, rng)
+    obs = {"proprio": batch["proprio"][0], "points": batch["points"][0]}
+    runs = []
+    for _ in range(2):
+        agent, _ = encoder_agent(seed=3, vae=True)
+        runs.append((agent.act(obs, False), agent.update(batch), agent.act(obs, True)))
+    assert np.array_equal(runs[0][0], runs[1][0]) and runs[0][1] == runs[1][1]
+    assert np.array_equal(runs[0][2], runs[1][2])
+    assert np.all(np.abs(runs[0][0]) <= 1.0)
+    agent, _ = encoder_agent(seed=3, vae=True)
+    with torch.no_grad():
+        z = agent._z(agent.encoder, torch.as_tensor(batch["points"][:2]))
+        torch.testing.assert_close(z, agent.encoder(torch.as_tensor(batch["points"][:2]))[1])
+
+
+def test_agent_rejects_bad_input():
+    rng = np.random.default_rng(17)
+    buf, _ = filled_buffer(rng, 2)
+    agent, _ = encoder_agent()
+    batch = buf.sample_transitions(8, rng)
+    with pytest.raises(ValueError, match="NaN"):
+        agent.update({**batch, "rewards": np.full(8, np.nan, dtype=np.float32)})
+    with pytest.raises(ValueError, match="actions"):
+        agent.update({**batch, "actions": batch["actions"][:, :1]})
+    with pytest.raises(ValueError, match="lacks"):
+        agent.update({k: v for k, v in batch.items() if k != "next_points"})
+    with pytest.raises(ValueError, match=r"\(N_p, 3\)"):
+        agent.act({"proprio": batch["proprio"][0], "points": batch["points"][0, :, :2]}, True)
+    wrong_nz = m.SACAgent(14, 2, replace(m.Config(), n_z=5, sac_hidden=(8,)), lambda: TinyPointNet(8), seed=0)
+    with pytest.raises(ValueError, match="n_z"):
+        wrong_nz.act({"proprio": batch["proprio"][0], "points": batch["points"][0]}, True)

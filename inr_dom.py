@@ -155,6 +155,14 @@ class Config:
     replay_capacity_episodes: int = 200  # whole episodes kept; the oldest is dropped
     replay_points_dtype: str = "float32"  # storage dtype of point clouds ("float16" halves memory)
     rlpd_demo_fraction: float = 0.5  # share of each batch drawn from demonstrations (RLPD)
+    ft_steps: int = 15_000  # environment steps of Stage II fine-tuning (CPU budget)
+    ft_warmup: int = 1_000  # random-action steps before the first update
+    ft_demos: int = 20  # scripted-expert demonstrations mixed into batches (RLPD; 0 = pure SAC)
+    ft_demo_seed: int = 50_000  # seeds of the demonstration episodes
+    ft_eval_episodes: int = 100  # fresh seeded test episodes (paper: 100)
+    eval_seed: int = 90_000  # first seed of the test episodes (disjoint from training seeds)
+    checkpoint_every_episodes: int = 10  # Stage II checkpoint period
+    log_every_s: float = 10.0  # seconds between progress lines
     # ----------------------------------------------------------------------------------------------
     seed: int = 0  # master seed
 
@@ -3152,7 +3160,225 @@ class SACAgent:
         return logs
 
 # ==================================================================================================
-# 11. Benchmarks (a CLI mode, not a test): `python inr_dom.py --bench sim`
+# 11. Stage II fine-tuning and evaluation: the end-to-end pipeline (Sec. III-C, IV-A)
+# ==================================================================================================
+# `python inr_dom.py --task sealing` runs: Stage I pre-training (or reuse of the cached checkpoint)
+# -> SAC fine-tuning of the pre-trained encoder with InfoNCE on DTW-assigned keys -> evaluation of
+# the deterministic policy on fresh seeded episodes (paper: 100). The encoder sees clouds in
+# metres; `FramedEncoder` maps them into Stage I's normalised frame first. Ablations (Table I):
+#   none            INR-DOM
+#   no-pretrain     INR-DOM -p: the same encoder, randomly initialised
+#   no-contrastive  INR-DOM -cl: no InfoNCE term
+# Option (Sec. IV-B): `demos` scripted-expert episodes, mixed into half of each batch (RLPD).
+# Episodes are seeded by index, so a run is reproducible and `--resume` continues from the last
+# checkpoint (saved at episode boundaries; Ctrl-C saves and exits, dropping the partial episode).
+
+ABLATIONS = ("none", "no-pretrain", "no-contrastive")
+
+
+class FramedEncoder(nn.Module):
+    """Phi on clouds in metres: normalise into the Stage I frame, then the PointNet-VAE."""
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        self.phi = PointNetVAE(cfg)
+        self.center, self.half_size = cfg.frame_center, cfg.frame_half_size
+
+    def forward(self, points: torch.Tensor):
+        return self.phi(normalise_frame(points, self.center, self.half_size))
+
+
+def record_episode(env, policy: Callable, seed: int):
+    """Roll out one seeded episode; returns (EpisodeRecorder, final info, return)."""
+    obs, info = env.reset(seed=seed)
+    rec, ret = EpisodeRecorder(obs), 0.0
+    while True:
+        action = policy(obs)
+        obs, reward, terminated, truncated, info = env.step(action)
+        rec.add(action, reward, terminated, obs)
+        ret += reward
+        if terminated or truncated:
+            return rec, info, ret
+
+
+def evaluate_policy(task: str, policy_factory: Callable, cfg: Config, episodes: int, seed: int) -> dict:
+    """Success rate and mean return over `episodes` fresh seeded episodes (Sec. IV-A)."""
+    results, _ = run_episodes(task, policy_factory, episodes, cfg, seed=seed)
+    return {"success": float(np.mean([r["success"] for r in results])),
+            "return": float(np.mean([r["return"] for r in results])),
+            "length": float(np.mean([r["steps"] for r in results]))}
+
+
+class Progress:
+    """Progress lines (step, rate, ETA, metrics) at most every `every` seconds."""
+
+    def __init__(self, total: int, every: float, log: Callable = print, start: int = 0):
+        self.total, self.every, self.log = total, every, log
+        self.t0, self.start, self.last = time.perf_counter(), start, -1e9
+
+    def __call__(self, step: int, force: bool = False, **metrics):
+        now = time.perf_counter()
+        if not force and now - self.last < self.every:
+            return
+        self.last = now
+        rate = (step - self.start) / max(now - self.t0, 1e-9)
+        eta = (self.total - step) / rate if rate > 0 else float("inf")
+        shown = " ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in metrics.items())
+        self.log(f"step {step}/{self.total} | {rate:.1f}/s | ETA {eta / 60:.1f} min | {shown}")
+
+
+def save_checkpoint(path: str, state: dict) -> None:
+    """Write atomically (a crash mid-write never leaves a corrupt checkpoint behind)."""
+    import os
+
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    torch.save(state, path + ".tmp")
+    os.replace(path + ".tmp", path)
+
+
+def load_checkpoint(path: str, cfg: Config, kind: str) -> dict:
+    """Load a checkpoint of `kind` written with this same config, or raise a clear ValueError."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as error:  # noqa: BLE001  (any unreadable file is the same user error)
+        raise ValueError(f"checkpoint {path} is corrupt or not a checkpoint ({error})") from None
+    if not isinstance(state, dict) or state.get("kind") != kind:
+        raise ValueError(f"checkpoint {path} is not a {kind} checkpoint")
+    if state.get("config") != config_dict(cfg):
+        theirs = state.get("config") or {}
+        diff = sorted(k for k in set(theirs) | set(config_dict(cfg)) if theirs.get(k) != config_dict(cfg).get(k))
+        raise ValueError(f"checkpoint {path} was written with another config (differs in {diff[:6]})")
+    return state
+
+
+def config_dict(cfg: Config) -> dict:
+    return {f.name: getattr(cfg, f.name) for f in fields(cfg)}
+
+
+def agent_state(agent: SACAgent) -> dict:
+    modules = {"actor": agent.actor, "critic": agent.critic, "critic_target": agent.critic_target}
+    if agent.has_encoder:
+        modules.update(encoder=agent.encoder, encoder_target=agent.encoder_target)
+    return {"modules": {k: v.state_dict() for k, v in modules.items()},
+            "optims": {k: getattr(agent, k).state_dict() for k in ("critic_opt", "actor_opt", "alpha_opt")},
+            "log_alpha": agent.log_alpha.detach().clone(), "generator": agent.generator.get_state(),
+            "n_updates": agent.n_updates}
+
+
+def load_agent_state(agent: SACAgent, state: dict) -> None:
+    for k, sd in state["modules"].items():
+        getattr(agent, k).load_state_dict(sd)
+    for k, sd in state["optims"].items():
+        getattr(agent, k).load_state_dict(sd)
+    with torch.no_grad():
+        agent.log_alpha.copy_(state["log_alpha"])
+    agent.generator.set_state(state["generator"])
+    agent.n_updates = state["n_updates"]
+
+
+def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "runs",
+              encoder_state: dict | None = None, resume: bool = False, log: Callable = print) -> dict:
+    """Stage II: SAC + InfoNCE fine-tuning on `task` for cfg.ft_steps environment steps, then the
+    evaluation. Returns the metrics; writes metrics.jsonl and checkpoint.pt under out_dir."""
+    import json
+    import os
+
+    if ablation not in ABLATIONS:
+        raise ValueError(f"unknown ablation {ablation!r}; valid: {', '.join(ABLATIONS)}")
+    if cfg.ft_steps < 1 or cfg.ft_eval_episodes < 1 or cfg.ft_demos < 0 or cfg.sac_utd_ratio < 1:
+        raise ValueError("ft_steps, ft_eval_episodes and sac_utd_ratio must be >= 1, ft_demos >= 0")
+    if ablation != "no-pretrain" and encoder_state is None:
+        raise ValueError("fine-tuning with pre-training needs the Stage I encoder state")
+    torch.manual_seed(cfg.seed)
+    env = make_env(task, cfg)
+    action_dim = env.action_space.shape[0]
+
+    def encoder_factory():
+        encoder = FramedEncoder(cfg)
+        if ablation != "no-pretrain":
+            encoder.phi.load_state_dict(encoder_state)
+        return encoder.eval()  # embeddings are the posterior means (Sec. III-B)
+
+    agent = SACAgent(PROPRIO_DIM, action_dim, cfg, encoder_factory, seed=cfg.seed)
+    online = EpisodeReplay.from_config(cfg, PROPRIO_DIM, action_dim, cfg.n_points)
+    demos = EpisodeReplay.from_config(cfg, PROPRIO_DIM, action_dim, cfg.n_points)
+    for d in range(cfg.ft_demos):  # RLPD prior data from the scripted expert
+        demo_env = make_env(task, cfg)
+        rec, _, _ = record_episode(demo_env, expert_policy(demo_env), seed=cfg.ft_demo_seed + d)
+        demos.add_episode(**rec.arrays())
+    cache = EmbeddingCache(agent.key_embeddings, cfg.cl_refresh_every)
+    rng = np.random.default_rng(cfg.seed)
+    step, episode = 0, 0
+    os.makedirs(out_dir, exist_ok=True)
+    ckpt_path, metrics_path = os.path.join(out_dir, "checkpoint.pt"), os.path.join(out_dir, "metrics.jsonl")
+    if resume and os.path.exists(ckpt_path):
+        state = load_checkpoint(ckpt_path, cfg, kind=f"stage2-{task}-{ablation}")
+        load_agent_state(agent, state["agent"])
+        online.__dict__.update(state["online"])
+        rng.bit_generator.state = state["rng"]
+        step, episode = state["step"], state["episode"]
+        log(f"resumed from {ckpt_path} at step {step}, episode {episode}")
+    elif os.path.exists(metrics_path):
+        os.remove(metrics_path)
+
+    def checkpoint():
+        save_checkpoint(ckpt_path, {"kind": f"stage2-{task}-{ablation}", "config": config_dict(cfg),
+                                    "agent": agent_state(agent), "online": dict(online.__dict__),
+                                    "rng": rng.bit_generator.state, "step": step, "episode": episode})
+
+    progress = Progress(cfg.ft_steps, cfg.log_every_s, log, start=step)
+    use_cl = ablation != "no-contrastive"
+    logs, recent = {}, []
+    try:
+        while step < cfg.ft_steps:
+            obs, info = env.reset(seed=cfg.seed * 100_000 + episode)
+            rec, ret = EpisodeRecorder(obs), 0.0
+            while True:
+                if step < cfg.ft_warmup:
+                    action = rng.uniform(-1, 1, action_dim).astype(np.float32)
+                else:
+                    action = agent.act(obs, deterministic=False)
+                obs, reward, terminated, truncated, info = env.step(action)
+                rec.add(action, reward, terminated, obs)
+                ret, step = ret + reward, step + 1
+                if step >= cfg.ft_warmup and len(online) >= 1:
+                    for _ in range(cfg.sac_utd_ratio):
+                        batch = (sample_mixed(online, demos, cfg.sac_batch_size, rng, cfg.rlpd_demo_fraction)
+                                 if len(demos) else online.sample_transitions(cfg.sac_batch_size, rng))
+                        keys = None
+                        if use_cl and len(online) >= 2:
+                            cache.sync(online, agent.n_updates)
+                            keys = assign_keys(online, cache, rng, cfg)
+                        logs = agent.update(batch, keys)
+                progress(step, success=float(np.mean(recent[-10:])) if recent else 0.0, **logs)
+                if terminated or truncated or step >= cfg.ft_steps:
+                    break
+            online.add_episode(**rec.arrays())
+            recent.append(float(info["success"]))
+            episode += 1
+            with open(metrics_path, "a") as f:
+                f.write(json.dumps({"step": step, "episode": episode, "return": ret,
+                                    "success": bool(info["success"]), "cd": info["cd"], **logs}) + "\n")
+            if episode % cfg.checkpoint_every_episodes == 0:
+                checkpoint()
+    except KeyboardInterrupt:
+        checkpoint()
+        log(f"interrupted: checkpoint saved at step {step} ({ckpt_path}); rerun with --resume")
+        raise
+    checkpoint()
+    progress(step, force=True, success=float(np.mean(recent[-10:])) if recent else 0.0, **logs)
+    result = evaluate_policy(task, lambda e: (lambda o: agent.act(o, deterministic=True)), cfg,
+                             cfg.ft_eval_episodes, seed=cfg.eval_seed)
+    result.update(task=task, ablation=ablation, steps=step, updates=agent.n_updates)
+    with open(os.path.join(out_dir, "result.json"), "w") as f:
+        json.dump(result, f, indent=1)
+    log(f"{task} [{ablation}]: success {result['success']:.2f} over {cfg.ft_eval_episodes} "
+        f"fresh seeded episodes (mean return {result['return']:.1f})")
+    return result
+
+
+# ==================================================================================================
+# 12. Benchmarks (a CLI mode, not a test): `python inr_dom.py --bench sim`
 # ==================================================================================================
 
 

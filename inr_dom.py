@@ -19,12 +19,20 @@ from __future__ import annotations
 
 import argparse
 import copy
+import hashlib
 import itertools
+import json
 import math
+import os
+import pickle
+import signal
 import sys
+import threading
 import time
+import zipfile
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
@@ -133,6 +141,38 @@ class Config:
     extract_tol: float = 2e-3  # keep projected points with |f| below this (normalised units)
     extract_bound: float = 1.0  # candidates are drawn uniformly in [-bound, bound]^3
     extract_link_radius: float = 0.05  # level-set points closer than this are one component
+    # --- Stage I data set (Sec. IV-A "Occlusion recovery") -----------------------------------------
+    data_pairs_per_type: int = 64  # (partial, complete) pairs per band type (paper: 10,000)
+    data_seed: int = 0  # seed of the data set (fixed across training seeds)
+    data_cache_dir: str = "runs/data"  # one .npz per band type, keyed by the config
+    data_max_half_twists: int = 1  # |k| <= this many half twists (paper: one twist each way)
+    data_max_stretch: float = 2.0  # stretch s ~ U[1, this]; final stretch above it is rejected
+    data_free_fraction: float = 0.25  # share of samples without poles (stretch 1, free on the table)
+    data_pole_radius: tuple = (0.01, 0.02)  # pole radius ~ U[lo, hi] [m]; lo sets particle_count
+    data_pole_height: float = 0.03  # pole height [m] (the disentanglement task's poles)
+    data_lobe_clearance: float = 0.003  # lobe radius = pole radius + r + this [m]
+    data_translation: float = 0.05  # max translation of the band per table axis [m]
+    data_max_pulls: int = 2  # random gripper pulls per sample: 0..this
+    data_pull_steps: int = 5  # control steps per pull: 1..this (10 Hz, v_max)
+    data_settle_steps: int = 2  # control steps of settling after opening the jaws
+    data_max_attempts: int = 20  # draws per requested pair before giving up (ValueError)
+    data_n_surface: int = 256  # on-surface queries per shape, bar-Q (paper: 1024)
+    data_n_near: int = 256  # near-surface queries per shape (paper: 1024)
+    data_n_uniform: int = 256  # uniform off-surface queries per shape (paper: 1024)
+    data_near_sigma: float = 0.005  # std of the near-surface offsets, per axis [m]
+    data_box_margin: float = 0.05  # uniform queries: bounding box of p-bar +- this [m] ...
+    data_uniform_frame_fraction: float = 0.5  # ... except this share, uniform in the whole frame cube
+    # --- Stage I pre-training loop ------------------------------------------------------------------
+    pretrain_steps: int = 300  # optimiser steps of `pretrain` (CPU budget; the paper does not say)
+    pretrain_batch: int = 8  # shapes per batch (drawn without replacement within a batch)
+    pretrain_resample_queries: bool = True  # fresh queries per batch from the stored p-bar
+    pretrain_log_every: int = 25  # progress line + metrics record every this many steps
+    pretrain_ckpt_every: int = 100  # checkpoint every this many steps (and at the end / Ctrl-C)
+    # --- reconstruction evaluation (Sec. IV-A, Fig. occlusion recovery) -----------------------------
+    eval_points: int = 128  # both sets subsampled to this many points for CD / EMD (<= N_p)
+    eval_samples: int = 32  # held-out shapes evaluated per band type (0: all)
+    eval_extract_attempts: int = 3  # surface extraction tries, 4x extract_candidates each retry
+    loo_dir: str = "runs/loo"  # output directory of the leave-one-out study
     # --- Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A) ---------------------------
     sac_hidden: tuple[int, ...] = (256, 128, 64)  # actor and critic MLP widths, ReLU (Sec. IV-A)
     sac_gamma: float = 0.99  # discount factor
@@ -172,7 +212,9 @@ class Config:
         N_p = 1024 (with an image large enough to show that many band pixels), PointNet
         64-64-64-128-1024 and SIREN width 128 (N_theta = 41,857)."""
         values = {"n_points": 1024, "cam_width": 384, "cam_height": 384,
-                  "encoder_widths": (64, 64, 64, 128, 1024), "siren_width": 128}
+                  "encoder_widths": (64, 64, 64, 128, 1024), "siren_width": 128,
+                  "data_pairs_per_type": 10_000, "data_n_surface": 1024, "data_n_near": 1024,
+                  "data_n_uniform": 1024}
         return cls(**{**values, **overrides})
 
     def replace(self, **changes) -> Config:
@@ -2001,7 +2043,7 @@ def report_rollouts(task: str, policy: str, episodes: int, cfg: Config, out_dir:
 
 
 # =====================================================================================
-# 9. Model and Stage I losses: PointNet-VAE encoder, hypernetwork, z-conditioned SIREN
+# 8. Model and Stage I losses: PointNet-VAE encoder, hypernetwork, z-conditioned SIREN
 #    (Sec. III-B, Eq. (1)-(4))
 # =====================================================================================
 # Stage I learns an occlusion-tolerant embedding z of a partial point cloud p by decoding it into
@@ -2489,8 +2531,744 @@ def extract_surface_points(model: INR, partial, cfg: Config, n_points: int,
     return pts[rng.choice(len(pts), size=n_points, replace=False)]
 
 
+# =====================================================================================
+# 9. Stage I data: the random-manipulation data set (Sec. IV-A "Occlusion recovery")
+# =====================================================================================
+# The paper twists and stretches each of the nine bands at random in IsaacSim and records 10,000
+# (partial, complete) point-cloud pairs per band type, "a maximum of one twist in each direction,
+# and a maximum stretch of twice the original length". Here one pair is drawn as follows.
+#   1. Shape: a band looped around two poles (`looped_centres`) with k half twists, k uniform in
+#      {-1, 0, +1} (data_max_half_twists), lobe radius rho = pole radius + r + clearance, and a
+#      stretch s ~ U[1, data_max_stretch]: the half gap is solved (secant steps) so that the x-y
+#      centre-line length is s times the rest length L0 = pi (d_ID + d_CSD). s is measured as the
+#      simulator measures it (x-y length, `BandSim.band_length`), the springs being planar.
+#   2. Poles hold the stretch. A stretched band with nothing inside it contracts to its rest circle
+#      within one control step, so a stretched state needs something to hold it: each looped
+#      sample keeps its two poles (radius ~ U[data_pole_radius], height data_pole_height), and the
+#      poles are rendered as occluders (thin poles in front of a strand hide it, as in the
+#      disentanglement task). A fraction data_free_fraction of the samples has no poles and
+#      stretch 1 (a free, possibly twisted band, as the sealing task sees it).
+#   3. Pose: a uniform rotation about z (it keeps crossing signs, T = k) and a translation of at
+#      most data_translation per axis, clipped so that the band's box plus data_box_margin stays
+#      in the normalised workspace frame of the model (frame_center, frame_half_size).
+#   4. Physics: `BandSim(band, poles, cfg, centres=...)` derives the physical heights (strands
+#      resting on strands) from the geometric start; then 0..data_max_pulls random pulls: the open
+#      tip is placed on a random particle (as `bench_sim` places it), closes, and moves at a random
+#      velocity (random horizontal direction, upward component) for 1..data_pull_steps control
+#      steps through `gripper.command` + `sim.step()`. Between pulls the jaws open and the band
+#      settles data_settle_steps steps; after the last pull the band stays held (lifted) or is
+#      released, with equal probability.
+#   5. Rejection: a draw is skipped (and tallied, the tallies stored with the data) when the
+#      start is invalid (a particle inside a pole: lobes wider than the gap, twisted lobes crowding
+#      a pole; the twist count not k), a step returns a truncation reason, the final stretch
+#      exceeds data_max_stretch, nothing is visible, or the band leaves the frame. So the thick
+#      short bands (ID6-CSD3) have their twisted samples at larger stretches, where they fit.
+#   6. Observation: the depth camera's partial cloud p (N_p points, FPS), the complete cloud p-bar
+#      (n_complete points with outward unit normals), its FPS subset of N_p points (the complete
+#      view the encoder sees for L_cns: PointNet's max-pool depends on the point count, so the
+#      two views are compared at the same N_p), the 128 medial-axis nodes, and one stored query
+#      set: data_n_near near-surface points (complete points + N(0, data_near_sigma^2) per axis)
+#      and data_n_uniform uniform points: half (data_uniform_frame_fraction) in the whole frame
+#      cube, half in the band's box (bounding box of p-bar +- data_box_margin, clipped to the
+#      cube). Box points resolve the space around the band; cube points put the eikonal and
+#      off-surface terms on the far field, which the surface extraction samples (SIREN samples its
+#      whole domain). Measured: at the CPU budget this did not clean the far field; with or
+#      without cube points, after 300 steps 55-85 % of the extraction's Newton candidates
+#      converged onto spurious zero sets (|f| ~ 0.1 normalised over most of the cube, where the
+#      true SDF is 0.3-1). Everything is stored in metres; the model's frame is applied when a
+#      batch is built.
+# Queries: training draws fresh surface/near/uniform queries for every batch from the stored
+# complete cloud and normals (`sample_queries`, the same function that made the stored set;
+# pretrain_resample_queries = False uses the stored set and the first data_n_surface complete
+# points instead). With 64 pairs per type a fixed query set would be seen hundreds of times.
+# Seeds: one np.random.Generator per (data_seed, band type), consumed in order, so the same seed
+# and config give the same arrays bit for bit. Cache: one .npz per band type in data_cache_dir,
+# named by the band and a hash of everything that can change the arrays: the band, the number of
+# pairs, the seed, a format version and every Config field except those that cannot (model,
+# losses, training, evaluation, paths: `_NOT_DATA_FIELD_PREFIXES`). An unknown field is thus part
+# of the key: a new field regenerates rather than reuses a stale set. The key is stored in the
+# file and checked on load; a file that fails to load or to match is regenerated.
+
+DATA_FORMAT_VERSION = 1  # bump when the generator below changes what it produces
+# Config fields that cannot change the data set (model, losses, optimiser, training loop,
+# evaluation, paths, the master seed). Every other field is part of the cache key.
+_NOT_DATA_FIELD_PREFIXES = ("n_z", "encoder_", "hyper_", "siren_", "frame_", "sdf_", "skel_",
+                            "lambda_", "stage1_", "extract_", "pretrain_", "eval_", "loo_",
+                            "data_cache_dir", "seed", "control_hz", "watchdog_s",
+                            # tasks and Stage II
+                            "max_episode_steps", "delta_", "reward_", "random_band_prob", "seal_",
+                            "groove_", "install_", "cylinder_", "pole_", "loop_stretch", "sac_",
+                            "cl_", "replay_", "rlpd_", "ft_", "checkpoint_every", "log_every")
+
+
+# ------------------------------------------------------------------------------ one random state
+def loop_length_xy(centres: np.ndarray) -> float:
+    """x-y length of the closed centre line (n, 3): the length the simulator's springs see."""
+    xy = centres[:, :2]
+    return float(np.linalg.norm(np.roll(xy, -1, axis=0) - xy, axis=1).sum())
+
+
+def stretched_loop(band: BandType, n: int, stretch: float, lobe_radius: float, half_twists: int):
+    """`looped_centres` whose x-y length is `stretch` x the rest length: (centres (n, 3), half_gap).
+
+    The length grows almost linearly with the half gap (4 per unit: two strands of 2 h), so a few
+    secant steps from the untwisted estimate (L - 2 pi rho) / 4 reach it to < 1e-9 relative.
+    Returns (None, h) when the lobes alone are longer than the band (h <= 0)."""
+    target = stretch * band.rest_length
+    h = (target - 2.0 * np.pi * lobe_radius) / 4.0
+    if h <= 0.0:
+        return None, h
+    h_prev, err_prev = None, None
+    for _ in range(8):
+        c = looped_centres(n, h, lobe_radius, half_twists)
+        err = loop_length_xy(c) - target
+        if abs(err) < 1e-9 * target:
+            break
+        slope = 4.0 if h_prev is None or h == h_prev else (err - err_prev) / (h - h_prev)
+        h_prev, err_prev = h, err
+        h = h - err / slope
+        if h <= 0.0:
+            return None, h
+    return c, h
+
+
+def _rotation_z(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s], [s, c]])
+
+
+def _translation(xy: np.ndarray, r: float, cfg: Config, rng: np.random.Generator) -> np.ndarray:
+    """A random x-y shift (2,), |t_i| <= data_translation, keeping the band's box + margin in the
+    frame; a band too large for that is centred in the frame instead."""
+    c = np.asarray(cfg.frame_center[:2], dtype=float)
+    room = cfg.frame_half_size - cfg.data_box_margin
+    lo = (c - room) - (xy.min(axis=0) - r)  # smallest shift keeping the box inside
+    hi = (c + room) - (xy.max(axis=0) + r)
+    a, b = np.maximum(lo, -cfg.data_translation), np.minimum(hi, cfg.data_translation)
+    t = np.where(a <= b, rng.uniform(a, np.maximum(a, b)), np.clip(0.0, lo, hi))
+    return np.where(lo > hi, 0.5 * (lo + hi), t)  # too large to move: centred in the frame
+
+
+def _pull(sim: BandSim, cfg: Config, rng: np.random.Generator) -> str | None:
+    """One random pull: the open tip placed on a random particle closes and moves at a random
+    velocity for 1..data_pull_steps control steps. Returns a truncation reason or None."""
+    i = int(rng.integers(sim.n))
+    xy = sim.xy()
+    sim.gripper.position[:] = [xy[i, 0], xy[i, 1], sim.z[i]]  # place the tip (as bench_sim does)
+    sim.gripper.body.position = (float(xy[i, 0]), float(xy[i, 1]))
+    sim.gripper.command(np.zeros(3), np.zeros(3), True)
+    if not sim.held.any():
+        return "grasp: no particle between the jaws"
+    heading = rng.uniform(0.0, 2.0 * np.pi)
+    speed = cfg.v_max * rng.uniform(0.3, 1.0)
+    v = speed * np.array([math.cos(heading), math.sin(heading), rng.uniform(0.0, 1.0)])
+    for _ in range(int(rng.integers(1, cfg.data_pull_steps + 1))):
+        sim.gripper.command(v, np.zeros(3), True)
+        reason = sim.step()
+        if reason:
+            return reason
+    sim.gripper.command(np.zeros(3), np.zeros(3), True)
+    return None
+
+
+def _release(sim: BandSim, cfg: Config) -> str | None:
+    sim.gripper.command(np.zeros(3), np.zeros(3), False)
+    for _ in range(cfg.data_settle_steps):
+        reason = sim.step()
+        if reason:
+            return reason
+    return None
+
+
+def random_band_state(band: BandType, cfg: Config, rng: np.random.Generator):
+    """One random manipulated state: (dict, None) or (None, rejection reason).
+
+    dict: centres (n, 3), obstacles (list of Obstacle), poles (2, 3) rows (x, y, radius) (zeros
+    when free), twist, stretch, free, pulls, held."""
+    n = particle_count(band, cfg, cfg.data_pole_radius[0])
+    free = bool(rng.random() < cfg.data_free_fraction)
+    k = int(rng.integers(-cfg.data_max_half_twists, cfg.data_max_half_twists + 1))
+    stretch = 1.0 if free else float(rng.uniform(1.0, cfg.data_max_stretch))
+    pole_r = float(rng.uniform(*cfg.data_pole_radius))
+    rho = pole_r + band.r + cfg.data_lobe_clearance
+    centres, h = stretched_loop(band, n, stretch, rho, k)
+    if centres is None:
+        return None, "shape: lobes longer than the band"
+    rot = _rotation_z(rng.uniform(0.0, 2.0 * np.pi))
+    xy = centres[:, :2] @ rot.T
+    t = _translation(xy, band.r, cfg, rng)
+    centres = np.column_stack([xy + t, centres[:, 2]])
+    pole_xy = np.array([[-h, 0.0], [h, 0.0]]) @ rot.T + t  # (2, 2)
+    obstacles = [] if free else [Obstacle("cylinder", (float(x), float(y)), radius=pole_r,
+                                          z_top=cfg.data_pole_height) for x, y in pole_xy]
+    try:
+        sim = BandSim(band, obstacles, cfg, centres=centres)
+    except ValueError as e:
+        return None, f"start: {e}"
+    if sim.truncation:
+        return None, f"start: {sim.truncation}"
+    if sim.twist() != k:
+        return None, "start: twist count differs from the half twists drawn"
+    pulls = int(rng.integers(0, cfg.data_max_pulls + 1))
+    for p in range(pulls):
+        reason = _pull(sim, cfg, rng)
+        if reason is None and (p < pulls - 1 or rng.random() < 0.5):
+            reason = _release(sim, cfg)
+        if reason:
+            return None, reason.split(":")[0] if ":" in reason else reason
+    final_stretch = sim.band_length() / band.rest_length
+    if final_stretch > cfg.data_max_stretch + 1e-6:
+        return None, "stretch: pulled beyond data_max_stretch"
+    if sim.twist() != k:
+        return None, "twist: changed during the pulls"
+    poles = np.zeros((2, 3))
+    if not free:
+        poles[:, :2], poles[:, 2] = pole_xy, pole_r
+    return {"centres": sim.centres(), "obstacles": obstacles, "poles": poles, "twist": k,
+            "stretch": final_stretch, "free": free, "pulls": pulls,
+            "held": bool(sim.gripper.closed and sim.held.any())}, None
+
+
+# ------------------------------------------------------------------------------ queries
+def query_box(complete: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """The uniform-query box (lo (3,), hi (3,)): bounding box of p-bar +- margin, in the frame cube."""
+    c = np.asarray(cfg.frame_center, dtype=float)
+    lo = np.maximum(complete.min(axis=0) - cfg.data_box_margin, c - cfg.frame_half_size)
+    hi = np.minimum(complete.max(axis=0) + cfg.data_box_margin, c + cfg.frame_half_size)
+    return lo, hi
+
+
+def sample_queries(complete, normals, box_lo, box_hi, cfg: Config, rng: np.random.Generator) -> dict:
+    """Fresh query set of one shape (metres): surface (Q_s, 3) + normals (Q_s, 3), a subset of p-bar
+    (bar-Q of Eq. (3)); near (Q_n, 3) = p-bar points + N(0, sigma^2); uniform (Q_u, 3): a share
+    data_uniform_frame_fraction uniform in the whole frame cube, the rest uniform in the box."""
+    m = len(complete)
+    centre, half = np.asarray(cfg.frame_center, dtype=float), cfg.frame_half_size
+    n_frame = round(cfg.data_uniform_frame_fraction * cfg.data_n_uniform)
+    n_box = cfg.data_n_uniform - n_frame
+    if cfg.data_n_surface > m:
+        raise ValueError(f"data_n_surface ({cfg.data_n_surface}) exceeds the complete cloud ({m} points)")
+    s = rng.choice(m, size=cfg.data_n_surface, replace=False)
+    near = rng.choice(m, size=cfg.data_n_near, replace=cfg.data_n_near > m)
+    return {
+        "surface": complete[s],
+        "normals": normals[s],
+        "near": complete[near] + cfg.data_near_sigma * rng.standard_normal((cfg.data_n_near, 3)),
+        "uniform": np.concatenate([rng.uniform(centre - half, centre + half, size=(n_frame, 3)),  # far field
+                                   rng.uniform(box_lo, box_hi, size=(n_box, 3))]),
+    }
+
+
+# ------------------------------------------------------------------------------ the data set
+def check_data_config(cfg: Config) -> None:
+    """ValueError naming the first data-set field out of its range."""
+    lo, hi = cfg.data_pole_radius
+    checks = [
+        (cfg.data_max_stretch >= 1.0, f"data_max_stretch must be >= 1, got {cfg.data_max_stretch}"),
+        (0 < lo <= hi, f"data_pole_radius must be (lo, hi) with 0 < lo <= hi, got {cfg.data_pole_radius}"),
+        (0.0 <= cfg.data_free_fraction <= 1.0, f"data_free_fraction must be in [0, 1], got {cfg.data_free_fraction}"),
+        (0.0 <= cfg.data_uniform_frame_fraction <= 1.0,
+         f"data_uniform_frame_fraction must be in [0, 1], got {cfg.data_uniform_frame_fraction}"),
+        (min(cfg.data_n_surface, cfg.data_n_near, cfg.data_n_uniform) >= 1,
+         "data_n_surface, data_n_near and data_n_uniform must be >= 1"),
+        (cfg.data_n_surface <= cfg.n_complete,
+         f"data_n_surface ({cfg.data_n_surface}) exceeds n_complete ({cfg.n_complete})"),
+        (cfg.data_max_half_twists >= 0 and cfg.data_max_pulls >= 0 and cfg.data_pull_steps >= 1,
+         "data_max_half_twists, data_max_pulls must be >= 0 and data_pull_steps >= 1"),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise ValueError(message)
+
+
+def _band_rng(band: BandType, seed: int) -> np.random.Generator:
+    return np.random.default_rng([int(seed), round(band.d_id * 1e4), round(band.d_csd * 1e4)])
+
+
+def generate_pairs(band: BandType, cfg: Config, n_pairs: int, seed: int, log=None) -> dict:
+    """n_pairs (partial, complete) pairs of one band type with everything the losses need.
+
+    Arrays (N = n_pairs, metres): partial (N, N_p, 3), visible (N,) band pixels seen,
+    complete (N, n_complete, 3), normals (N, n_complete, 3), complete_np (N, N_p, 3) its FPS subset,
+    medial (N, n_medial, 3), near (N, Q_n, 3), uniform (N, Q_u, 3), box_lo / box_hi (N, 3),
+    centres (N, n, 3), poles (N, 2, 3), twist (N,), stretch (N,), free (N,), pulls (N,), held (N,);
+    rejections: JSON of the rejected draws by reason."""
+    n_pairs = int(n_pairs)
+    if n_pairs < 1:
+        raise ValueError(f"n_pairs must be >= 1, got {n_pairs}")
+    check_data_config(cfg)
+    rng = _band_rng(band, seed)
+    camera = DepthCamera(cfg)
+    rows, rejected, attempts = [], {}, 0
+    t0 = time.perf_counter()
+    while len(rows) < n_pairs:
+        attempts += 1
+        if attempts > cfg.data_max_attempts * n_pairs:
+            raise ValueError(f"{band}: only {len(rows)} of {n_pairs} pairs after {attempts - 1} draws; "
+                             f"rejections {rejected}")
+        state, reason = random_band_state(band, cfg, rng)
+        if state is not None:
+            c = state["centres"]
+            partial, visible = camera.observe(c, band.r, state["obstacles"], cfg.n_points, rng=rng,
+                                              return_visible_count=True)
+            if visible == 0:
+                state, reason = None, "camera: band entirely hidden"
+        if state is None:
+            rejected[reason] = rejected.get(reason, 0) + 1
+            continue
+        complete, normals = complete_cloud(c, band.r, cfg.n_complete, rng)
+        if np.abs(normalise_frame(complete, cfg.frame_center, cfg.frame_half_size)).max() > 1.0:
+            reason = "frame: band leaves the workspace frame"
+            rejected[reason] = rejected.get(reason, 0) + 1
+            continue
+        lo, hi = query_box(complete, cfg)
+        q = sample_queries(complete, normals, lo, hi, cfg, rng)
+        rows.append({
+            "partial": partial, "visible": visible, "complete": complete, "normals": normals,
+            "complete_np": complete[farthest_point_sampling(complete, cfg.n_points)],
+            "medial": medial_axis(c, cfg.n_medial), "near": q["near"], "uniform": q["uniform"],
+            "box_lo": lo, "box_hi": hi, "centres": c, "poles": state["poles"],
+            "twist": state["twist"], "stretch": state["stretch"], "free": state["free"],
+            "pulls": state["pulls"], "held": state["held"]})
+    data = {k: np.stack([np.asarray(r[k]) for r in rows]) for k in rows[0]}
+    data["rejections"] = np.array(json.dumps(rejected, sort_keys=True))
+    if log:
+        log(f"[data] {band}: {n_pairs} pairs in {time.perf_counter() - t0:.1f} s "
+            f"({attempts - n_pairs} draws rejected: {rejected})")
+    return data
+
+
+def data_config_dict(cfg: Config) -> dict:
+    """The Config fields that can change the data set (the cache key's config part)."""
+    return {f.name: getattr(cfg, f.name) for f in fields(cfg)
+            if not f.name.startswith(_NOT_DATA_FIELD_PREFIXES)}
+
+
+def dataset_cache_key(band: BandType, cfg: Config, n_pairs: int, seed: int) -> tuple[str, str]:
+    """(canonical JSON of everything the data depend on, its 16-hex-digit SHA-256 prefix)."""
+    key = json.dumps({"version": DATA_FORMAT_VERSION, "band": [band.d_id, band.d_csd],
+                      "n_pairs": int(n_pairs), "seed": int(seed), "config": data_config_dict(cfg)},
+                     sort_keys=True, default=list)
+    return key, hashlib.sha256(key.encode()).hexdigest()[:16]
+
+
+def load_or_generate_dataset(band: BandType, cfg: Config, n_pairs: int | None = None,
+                             seed: int | None = None, cache_dir=None, log=print) -> dict:
+    """The data set of one band type: loaded from `cache_dir/<band>-<key>.npz` when present and
+    matching, else generated (`generate_pairs`) and written there atomically."""
+    n_pairs = cfg.data_pairs_per_type if n_pairs is None else int(n_pairs)
+    seed = cfg.data_seed if seed is None else int(seed)
+    key, digest = dataset_cache_key(band, cfg, n_pairs, seed)
+    path = Path(cfg.data_cache_dir if cache_dir is None else cache_dir) / f"{band}-{digest}.npz"
+    if path.exists():
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                data = {k: f[k] for k in f.files}
+            if str(data.pop("cache_key")) == key:
+                return data
+            reason = "its key differs"
+        except (OSError, ValueError, KeyError, EOFError) as e:
+            reason = f"it is unreadable ({e})"
+        if log:
+            log(f"[data] regenerating {path}: {reason}")
+    data = generate_pairs(band, cfg, n_pairs, seed, log=log)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}.npz")
+    np.savez(tmp, cache_key=np.array(key), **data)
+    os.replace(tmp, path)
+    return data
+
+
+# =====================================================================================
+# 10. Stage I pre-training loop: batches, progress, checkpoints, resumption (Sec. III-B)
+# =====================================================================================
+# `pretrain` trains INR with `pretrain_step` (Eq. (2)) on the data sets of the given band types.
+# - A batch: pretrain_batch shapes drawn uniformly without replacement (within the batch) from
+#   all pairs of all types; per shape fresh queries (`sample_queries`); all point sets mapped into
+#   the model's frame (`normalise_frame`), float32. Keys as `stage1_losses` expects them:
+#   partial = p, complete = the N_p-point FPS subset of p-bar, surface/normals = bar-Q,
+#   offsurface = near + uniform, medial = the 128 medial nodes.
+# - Randomness: one np.random.Generator (batches, queries) and one torch.Generator (the VAE's
+#   reparameterisation), both seeded from `seed`; the model is `INR(cfg, seed)`.
+# - Output (out_dir): `stage1.pt`, the last checkpoint (model, optimiser, completed steps, both
+#   generator states, the config dict, band types, seed), written atomically every
+#   pretrain_ckpt_every steps, at the end and on Ctrl-C; `stage1_metrics.jsonl`, one record per
+#   pretrain_log_every steps (step, elapsed s, it/s, and each loss averaged over the window).
+# - Resumption: with resume=True an existing checkpoint is loaded and training continues the same
+#   sequence (same batches, same noise): a resumed run ends with the same parameters, bit for
+#   bit, as an uninterrupted one (tested). Metrics records past the checkpoint are dropped first.
+#   A checkpoint written with another config (any field that changes the trajectory; the output
+#   cadence, paths and the step budget may differ), other band types or another seed raises a
+#   ValueError naming the differences; an unreadable file raises a ValueError too.
+# - Ctrl-C: in the main thread SIGINT is deferred to the end of the current step, which is then
+#   checkpointed and KeyboardInterrupt re-raised; a second Ctrl-C stops at once. A
+#   KeyboardInterrupt that arrives inside a step some other way (another thread, the second
+#   Ctrl-C) leaves the last periodic checkpoint in place: a half-applied step is never saved.
+CHECKPOINT_FORMAT = "inr-dom-stage1-checkpoint-v1"
+CHECKPOINT_NAME, METRICS_NAME = "stage1.pt", "stage1_metrics.jsonl"
+_RESUME_FREE_FIELDS = frozenset({"pretrain_steps", "pretrain_log_every", "pretrain_ckpt_every",
+                                 "data_cache_dir", "eval_points", "eval_samples",
+                                 "eval_extract_attempts", "loo_dir",
+                                 "extract_candidates", "extract_iters", "extract_tol",
+                                 "extract_bound", "extract_link_radius"})
+_TRAIN_KEYS = ("partial", "complete", "normals", "complete_np", "medial", "near", "uniform",
+               "box_lo", "box_hi")
+
+
+def stage1_training_data(cfg: Config, band_types, log=print) -> dict:
+    """The training arrays of all `band_types`, concatenated along the pair axis (metres)."""
+    band_types = list(band_types)
+    if not band_types:
+        raise ValueError("pretrain needs at least one band type")
+    sets = [load_or_generate_dataset(b, cfg, log=log) for b in band_types]
+    return {k: np.concatenate([s[k] for s in sets]) for k in _TRAIN_KEYS}
+
+
+def make_batch(data: dict, idx, cfg: Config, rng: np.random.Generator, resample: bool = True) -> dict:
+    """A Stage I batch (dict of float32 tensors (B, ., 3), normalised frame) of the pairs `idx`."""
+    parts = {k: [] for k in STAGE1_BATCH_KEYS}
+    for i in idx:
+        if resample:
+            q = sample_queries(data["complete"][i], data["normals"][i], data["box_lo"][i],
+                               data["box_hi"][i], cfg, rng)
+        else:
+            q = {"surface": data["complete"][i][: cfg.data_n_surface],
+                 "normals": data["normals"][i][: cfg.data_n_surface],
+                 "near": data["near"][i], "uniform": data["uniform"][i]}
+        parts["partial"].append(data["partial"][i])
+        parts["complete"].append(data["complete_np"][i])
+        parts["surface"].append(q["surface"])
+        parts["normals"].append(q["normals"])
+        parts["offsurface"].append(np.concatenate([q["near"], q["uniform"]]))  # Q \ bar-Q
+        parts["medial"].append(data["medial"][i])
+    batch = {}
+    for k, v in parts.items():
+        a = np.stack(v)  # (B, ., 3)
+        if k != "normals":  # normals are directions: the frame map (shift + scale) keeps them
+            a = normalise_frame(a, cfg.frame_center, cfg.frame_half_size)
+        batch[k] = torch.as_tensor(a, dtype=torch.float32)
+    return batch
+
+
+def _band_list(band_types) -> list:
+    return [[float(b.d_id), float(b.d_csd)] for b in band_types]
+
+
+def save_stage1_checkpoint(path, model, optimiser, step, rng, generator, cfg, band_types, seed,
+                    window=None) -> None:
+    """Write the checkpoint atomically (a temporary file renamed over `path`). `window`: the
+    losses of the steps since the last metrics record (so a resumed run averages the same steps)."""
+    path = Path(path)
+    ckpt = {"format": CHECKPOINT_FORMAT, "step": int(step), "window": dict(window or {}),
+            "model": model.state_dict(),
+            "optimiser": optimiser.state_dict(), "numpy_rng": rng.bit_generator.state,
+            "torch_rng": generator.get_state(), "config": asdict(cfg),
+            "band_types": _band_list(band_types), "seed": int(seed)}
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    torch.save(ckpt, tmp)
+    os.replace(tmp, path)
+
+
+def read_stage1_checkpoint(path) -> dict:
+    """Load a checkpoint dict, or ValueError if the file is not a readable Stage I checkpoint."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, pickle.UnpicklingError, EOFError, OSError, ValueError, KeyError,
+            TypeError, AttributeError, zipfile.BadZipFile) as e:  # what torch raises on bad files
+        raise ValueError(f"checkpoint {path} is unreadable (corrupt or not a checkpoint): "
+                         f"{type(e).__name__}: {e}") from None
+    need = ("format", "step", "model", "optimiser", "numpy_rng", "torch_rng", "config",
+            "band_types", "seed")
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT or any(k not in ckpt for k in need):
+        raise ValueError(f"checkpoint {path} is not an {CHECKPOINT_FORMAT} file")
+    return ckpt
+
+
+def check_checkpoint_matches(ckpt: dict, path, cfg: Config, band_types, seed: int) -> None:
+    """ValueError naming every difference between the checkpoint's run and this one."""
+    now, then = asdict(cfg), ckpt["config"]
+    diffs = [f"{k}: checkpoint {then.get(k, '<absent>')!r}, now {now.get(k, '<absent>')!r}"
+             for k in sorted(set(now) | set(then))
+             if k not in _RESUME_FREE_FIELDS and then.get(k, "<absent>") != now.get(k, "<absent>")]
+    if ckpt["band_types"] != _band_list(band_types):
+        diffs.append(f"band types: checkpoint {ckpt['band_types']}, now {_band_list(band_types)}")
+    if ckpt["seed"] != int(seed):
+        diffs.append(f"seed: checkpoint {ckpt['seed']}, now {seed}")
+    if diffs:
+        raise ValueError(f"checkpoint {path} belongs to a different run ({len(diffs)} difference(s): "
+                         + "; ".join(diffs) + "); use another out_dir or resume=False")
+
+
+def _restore(ckpt: dict, path, model, optimiser, rng, generator) -> None:
+    try:
+        model.load_state_dict(ckpt["model"])
+        optimiser.load_state_dict(ckpt["optimiser"])
+        rng.bit_generator.state = ckpt["numpy_rng"]
+        generator.set_state(ckpt["torch_rng"])
+    except (RuntimeError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"checkpoint {path} does not fit this model: {e}") from None
+
+
+class _DeferredInterrupt:
+    """Within the block, the first SIGINT only sets `pending` (main thread only)."""
+
+    def __enter__(self):
+        self.pending, self._old = False, None
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def _handler(self, signum, frame):
+        if self.pending:  # second Ctrl-C: stop now
+            raise KeyboardInterrupt
+        self.pending = True
+
+    def __exit__(self, *exc):
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+        return False
+
+
+def _format_eta(seconds: float) -> str:
+    seconds = round(seconds)
+    return f"{seconds // 3600:d}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    if not path.exists():
+        return
+    keep = [line for line in path.read_text().splitlines()
+            if line.strip() and json.loads(line)["step"] <= step]
+    path.write_text("".join(line + "\n" for line in keep))
+
+
+def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: int | None = None,
+             seed: int | None = None, resume: bool = True, log=print):
+    """Stage I pre-training (Sec. III-B) on the data sets of `band_types`.
+
+    Returns (model, records): the INR after `steps` optimiser steps (eval mode) and the metrics
+    records of the whole run (read back from out_dir/stage1_metrics.jsonl)."""
+    steps = cfg.pretrain_steps if steps is None else int(steps)
+    seed = cfg.seed if seed is None else int(seed)
+    band_types = list(band_types)
+    if steps < 0:
+        raise ValueError(f"steps must be >= 0, got {steps}")
+    if cfg.pretrain_batch < 1 or cfg.pretrain_log_every < 1 or cfg.pretrain_ckpt_every < 1:
+        raise ValueError("pretrain_batch, pretrain_log_every and pretrain_ckpt_every must be >= 1")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path, metrics_path = out / CHECKPOINT_NAME, out / METRICS_NAME
+    data = stage1_training_data(cfg, band_types, log=log)
+    n_data = len(data["partial"])
+    if cfg.pretrain_batch > n_data:
+        raise ValueError(f"pretrain_batch ({cfg.pretrain_batch}) exceeds the data set ({n_data} pairs)")
+    model = INR(cfg, seed)
+    optimiser = make_stage1_optimiser(model, cfg)
+    rng = np.random.default_rng(seed)
+    generator = torch.Generator().manual_seed(seed)
+    step, window = 0, {}
+    if resume and ckpt_path.exists():
+        ckpt = read_stage1_checkpoint(ckpt_path)
+        check_checkpoint_matches(ckpt, ckpt_path, cfg, band_types, seed)
+        _restore(ckpt, ckpt_path, model, optimiser, rng, generator)
+        step, window = ckpt["step"], {k: list(v) for k, v in ckpt.get("window", {}).items()}
+        _truncate_metrics(metrics_path, step)
+        log(f"[stage1] resumed from {ckpt_path} at step {step}")
+    elif metrics_path.exists():
+        metrics_path.unlink()
+    if step > steps:
+        log(f"[stage1] checkpoint is at step {step} > requested {steps}: returning it as is")
+
+    def save():
+        save_stage1_checkpoint(ckpt_path, model, optimiser, step, rng, generator, cfg, band_types, seed,
+                        window)
+
+    t_start, step0, in_step = time.perf_counter(), step, False
+    try:
+        with _DeferredInterrupt() as interrupt, open(metrics_path, "a") as metrics:
+            while step < steps:
+                in_step = True
+                idx = rng.choice(n_data, size=cfg.pretrain_batch, replace=False)
+                batch = make_batch(data, idx, cfg, rng, resample=cfg.pretrain_resample_queries)
+                losses = pretrain_step(model, optimiser, batch, cfg, generator)
+                step += 1
+                in_step = False
+                for k, v in losses.items():
+                    window.setdefault(k, []).append(v)
+                if step % cfg.pretrain_log_every == 0 or step == steps:
+                    elapsed = time.perf_counter() - t_start
+                    rate = (step - step0) / max(elapsed, 1e-9)
+                    rec = {"step": step, "elapsed_s": round(elapsed, 3), "it_per_s": round(rate, 3),
+                           **{k: float(np.mean(v)) for k, v in window.items()}}
+                    metrics.write(json.dumps(rec) + "\n")
+                    metrics.flush()
+                    window = {}
+                    log(f"[stage1] step {step}/{steps}  {rate:.2f} it/s  ETA "
+                        f"{_format_eta((steps - step) / max(rate, 1e-9))}  loss {rec['total']:.2f} "
+                        f"(sdf {rec['sdf']:.2f} skel {rec['skel']:.3f} kl {rec['kl']:.2f} "
+                        f"weight {rec['weight']:.4f} cns {rec['cns']:.4f})")
+                if step % cfg.pretrain_ckpt_every == 0 or step == steps:
+                    save()
+                if interrupt.pending:
+                    raise KeyboardInterrupt
+            if step == step0 and not ckpt_path.exists():
+                save()
+    except KeyboardInterrupt:
+        if in_step:
+            log(f"[stage1] interrupted inside step {step + 1}; the last checkpoint is kept")
+        else:
+            save()
+            log(f"[stage1] interrupted: checkpoint at step {step} in {ckpt_path}; rerun to resume")
+        raise
+    model.eval()
+    records = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
+    return model, records
+
+
+# =====================================================================================
+# 11. Reconstruction evaluation and the leave-one-out study (Sec. IV-A, Fig. occlusion recovery)
+# =====================================================================================
+# The paper reconstructs the held-out band type from its partial cloud and scores the surface
+# points against the complete cloud with CD and EMD, in leave-one-out cross-validation over the
+# nine types, for INR-DOM and INR-DOM -skel (lambda_1 = 0).
+# - Reconstruction: `extract_surface_points` (Newton projection onto the zero level set, the
+#   components the observed cloud lies on; it stands in for marching cubes) of the SDF decoded
+#   from z = mu(p), converted back to metres.
+# - Scores: both sets have eval_points points: the reconstruction is extracted at that size, the
+#   complete cloud is a uniform random subset of p-bar (its points are uniform by area). CD is
+#   PCN's L1 Chamfer distance, EMD the exact assignment, both in metres (the table shows mm).
+# - The honest floor: "copy the partial input", i.e. score p itself against p-bar at the same
+#   sizes. p lies exactly on the surface, so its p -> p-bar half of CD is ~0 and the score
+#   measures only what is missing; a reconstruction that does not beat it has learned nothing
+#   the camera did not already give. A shape whose extraction finds too few zero-level points
+#   after eval_extract_attempts tries (extract_candidates x 1, 4, 16: a short fit leaves spurious
+#   zero sets that capture most Newton candidates, so finding N points on the observed component
+#   can need many candidates; measured after 1,500 steps: 50-100 of 4,096 candidates, 32 per
+#   point, landed on it) is counted as a failure and left out of the means (the count is reported
+#   in the table, never hidden).
+# - Randomness: sample i uses np.random.default_rng([seed, i]) for its subsets and candidates.
+# Measured (2 shared cores, CPU default: 64 pairs per type, 300 steps of batch 8, ~10 it/s): a
+# fold (two trainings of 300 steps on 8 x 64 pairs + scoring 32 held-out shapes twice) takes
+# ~100 s once the data are cached (generating all nine types takes ~35 s once), so the
+# nine-fold study takes ~15 min. Held out ID6-CSD1 / ID6-CSD2, CD in mm: INR-DOM 49.7 / 50.5,
+# -skel 56.8 / 41.3, copy-input 4.7 / 7.4 (EMD 99 / 107, 114 / 86, 10.6 / 13.8). At this budget
+# the reconstruction is ~10x worse than copying the input: the extracted component includes
+# the spurious zero sets of the short fit that touch the band. 1,500 steps did not change that
+# (CD 48 mm held out, 53 mm on a seen type).
+def _subsample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    if len(points) < n:
+        raise ValueError(f"cannot subsample {len(points)} points to {n} (eval_points too large)")
+    return points if len(points) == n else points[rng.choice(len(points), size=n, replace=False)]
+
+
+def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int | None = None,
+                            seed: int | None = None) -> dict:
+    """Mean CD / EMD (metres) of the INR reconstruction and of the copy-input floor on `data`.
+
+    Returns {"cd", "emd", "copy_cd", "copy_emd"} (means; the INR means over successful
+    extractions), "failed" (extractions that found too few points), "n" (shapes scored) and the
+    per-shape arrays "cd_each", "emd_each" (NaN where failed), "copy_cd_each", "copy_emd_each"."""
+    for k in ("partial", "complete"):
+        if k not in data:
+            raise ValueError(f"evaluation data are missing {k!r}")
+    seed = cfg.seed if seed is None else int(seed)
+    n_samples = cfg.eval_samples if n_samples is None else int(n_samples)
+    total = len(data["partial"])
+    n = total if n_samples <= 0 else min(n_samples, total)
+    m = int(cfg.eval_points)
+    if m < 1:
+        raise ValueError(f"eval_points must be >= 1, got {m}")
+    out = {k: np.full(n, np.nan) for k in ("cd_each", "emd_each", "copy_cd_each", "copy_emd_each")}
+    for i in range(n):
+        rng = np.random.default_rng([seed, i])
+        partial = np.asarray(data["partial"][i], dtype=float)
+        target = _subsample(np.asarray(data["complete"][i], dtype=float), m, rng)
+        copy = _subsample(partial, m, rng)
+        out["copy_cd_each"][i] = chamfer_distance(copy, target)
+        out["copy_emd_each"][i] = earth_movers_distance(copy, target)
+        if model is None:
+            continue
+        p_n = normalise_frame(partial, cfg.frame_center, cfg.frame_half_size)
+        rec = None
+        for attempt in range(cfg.eval_extract_attempts):  # 4x the candidates on each retry
+            c = cfg.replace(extract_candidates=cfg.extract_candidates * 4 ** attempt)
+            try:
+                rec = extract_surface_points(model, p_n, c, m, rng)
+                break
+            except ValueError:
+                continue
+        if rec is None:
+            continue  # too few zero-level points on the observed component: a failure
+        rec = denormalise_frame(rec, cfg.frame_center, cfg.frame_half_size)
+        out["cd_each"][i] = chamfer_distance(rec, target)
+        out["emd_each"][i] = earth_movers_distance(rec, target)
+    ok = np.isfinite(out["cd_each"])
+    out.update(n=n, failed=int(n - ok.sum()) if model is not None else 0,
+               cd=float(out["cd_each"][ok].mean()) if ok.any() else float("nan"),
+               emd=float(out["emd_each"][ok].mean()) if ok.any() else float("nan"),
+               copy_cd=float(out["copy_cd_each"].mean()), copy_emd=float(out["copy_emd_each"].mean()))
+    return out
+
+
+def _mm(x: float, failed: int = 0) -> str:
+    s = "n/a" if not np.isfinite(x) else f"{1e3 * x:.2f}"
+    return s + (f" ({failed} failed)" if failed else "")
+
+
+def loo_table_markdown(rows: list) -> str:
+    """Markdown table of the leave-one-out rows (CD / EMD in mm) plus the column means."""
+    head = ("| held-out type | INR-DOM CD | INR-DOM EMD | INR-DOM -skel CD | INR-DOM -skel EMD "
+            "| copy-input CD | copy-input EMD |\n|---|---|---|---|---|---|---|\n")
+    cols = ("cd", "emd", "noskel_cd", "noskel_emd", "copy_cd", "copy_emd")
+    fails = {"cd": "failed", "emd": "failed", "noskel_cd": "noskel_failed", "noskel_emd": "noskel_failed"}
+    body = "".join(f"| {r['band']} | " + " | ".join(_mm(r[c], r.get(fails.get(c), 0)) for c in cols)
+                   + " |\n" for r in rows)
+    def mean(c):  # over the types with a score (NaN: every extraction of that type failed)
+        v = np.array([r[c] for r in rows], dtype=float)
+        return float(v[np.isfinite(v)].mean()) if np.isfinite(v).any() else float("nan")
+
+    means = [mean(c) for c in cols]
+    return head + body + "| **mean** | " + " | ".join(_mm(v) for v in means) + " |\n"
+
+
+def leave_one_out(cfg: Config, band_types=BAND_TYPES, held_out=None, steps: int | None = None,
+                  seed: int | None = None, out_dir=None, log=print) -> dict:
+    """Leave-one-out over band types (Sec. IV-A): for each held-out type (default: every type),
+    pre-train INR-DOM and INR-DOM -skel (lambda_skel = 0) on the others for `steps` steps and score
+    both, and the copy-input floor, on the held-out type's pairs.
+
+    Returns {"rows": [...], "table": Markdown}; each fold's runs live in out_dir/<type>/{full,
+    noskel} (resumable: a finished fold is loaded, not retrained)."""
+    band_types = list(band_types)
+    held_out = band_types if held_out is None else list(held_out)
+    out_dir = Path(cfg.loo_dir if out_dir is None else out_dir)
+    steps = cfg.pretrain_steps if steps is None else int(steps)
+    rows = []
+    for band in held_out:
+        if band not in band_types:
+            raise ValueError(f"held-out type {band} is not among the band types")
+        t0 = time.perf_counter()
+        train = [b for b in band_types if b != band]
+        test = load_or_generate_dataset(band, cfg, log=log)
+        row = {"band": str(band)}
+        for name, c in (("", cfg), ("noskel_", cfg.replace(lambda_skel=0.0))):
+            model, _ = pretrain(c, train, out_dir / str(band) / (name.rstrip("_") or "full"), steps,
+                                seed, resume=True, log=log)
+            ev = evaluate_reconstruction(model, test, c, seed=seed)
+            row.update({f"{name}cd": ev["cd"], f"{name}emd": ev["emd"], f"{name}failed": ev["failed"]})
+        row.update(copy_cd=ev["copy_cd"], copy_emd=ev["copy_emd"], n=ev["n"],
+                   seconds=time.perf_counter() - t0)
+        rows.append(row)
+        log(f"[loo] {band}: CD {_mm(row['cd'])} / -skel {_mm(row['noskel_cd'])} / copy "
+            f"{_mm(row['copy_cd'])} mm; EMD {_mm(row['emd'])} / {_mm(row['noskel_emd'])} / "
+            f"{_mm(row['copy_emd'])} mm ({row['seconds']:.0f} s)")
+    table = loo_table_markdown(rows)
+    log(table)
+    return {"rows": rows, "table": table}
+
+
 # =============================================================================
-# 10. Stage II: SAC, contrastive key assignment and InfoNCE (Sec. III-C, IV-A)
+# 12. Stage II: SAC, contrastive key assignment and InfoNCE (Sec. III-C, IV-A)
 # =============================================================================
 # Stage II fine-tunes the Stage I encoder Phi while learning the manipulation
 # policy with soft actor-critic (SAC, Haarnoja et al. 2018) plus an auxiliary
@@ -3160,7 +3938,7 @@ class SACAgent:
         return logs
 
 # ==================================================================================================
-# 11. Stage II fine-tuning and evaluation: the end-to-end pipeline (Sec. III-C, IV-A)
+# 13. Stage II fine-tuning and evaluation: the end-to-end pipeline (Sec. III-C, IV-A)
 # ==================================================================================================
 # `python inr_dom.py --task sealing` runs: Stage I pre-training (or reuse of the cached checkpoint)
 # -> SAC fine-tuning of the pre-trained encoder with InfoNCE on DTW-assigned keys -> evaluation of
@@ -3378,7 +4156,7 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
 
 
 # ==================================================================================================
-# 12. Benchmarks (a CLI mode, not a test): `python inr_dom.py --bench sim`
+# 14. Benchmarks (a CLI mode, not a test): `python inr_dom.py --bench sim`
 # ==================================================================================================
 
 

@@ -3,7 +3,10 @@
 import copy
 import dataclasses
 import itertools
+import json
 import math
+import os
+import signal
 from dataclasses import replace
 
 import numpy as np
@@ -1798,3 +1801,328 @@ def test_agent_rejects_bad_input():
     wrong_nz = m.SACAgent(14, 2, replace(m.Config(), n_z=5, sac_hidden=(8,)), lambda: TinyPointNet(8), seed=0)
     with pytest.raises(ValueError, match="n_z"):
         wrong_nz.act({"proprio": batch["proprio"][0], "points": batch["points"][0]}, True)
+
+
+# --------------------------------------------------------------------------------------------------
+# 9. Stage I data, pre-training, reconstruction evaluation
+# --------------------------------------------------------------------------------------------------
+BAND = m.BandType(0.10, 0.02)
+
+
+def tiny_data_cfg(cache_dir, **kw) -> m.Config:
+    """Small camera, clouds, queries and model: every test here runs in about a second."""
+    values = {"n_points": 32, "n_complete": 64, "n_medial": 16, "cam_width": 64, "cam_height": 64,
+              "data_pairs_per_type": 4, "data_n_surface": 32, "data_n_near": 32,
+              "data_n_uniform": 32, "encoder_widths": (16, 32), "hyper_hidden": 32,
+              "siren_width": 16, "n_z": 16, "pretrain_batch": 2, "pretrain_log_every": 1,
+              "pretrain_ckpt_every": 2, "eval_points": 32, "eval_samples": 2,
+              "data_cache_dir": str(cache_dir)}
+    values.update(kw)
+    return m.Config(**values)
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("data")
+
+
+@pytest.fixture(scope="module")
+def data(cache):
+    return m.load_or_generate_dataset(BAND, tiny_data_cfg(cache), log=None)
+
+
+def quiet(message):
+    """A log callback that drops the progress lines."""
+
+
+def params(model):
+    return {k: v.clone() for k, v in model.state_dict().items()}
+
+
+def assert_same_params(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+# ------------------------------------------------------------------------------ 9. data set
+@pytest.mark.parametrize("k", [-1, 0, 1])
+def test_stretched_loop_has_the_requested_length(k):
+    n = m.particle_count(BAND, m.Config(), 0.01)
+    for s in (1.0, 1.37, 2.0):
+        c, h = m.stretched_loop(BAND, n, s, 0.028, k)
+        closed = np.vstack([c, c[:1]])[:, :2]
+        length = np.linalg.norm(np.diff(closed, axis=0), axis=1).sum()  # independent x-y length
+        assert length == pytest.approx(s * BAND.rest_length, rel=1e-8)
+        assert h > 0
+
+
+def test_dataset_shapes_and_geometry(data):
+    cfg = tiny_data_cfg("unused")
+    n, r = 4, BAND.r
+    n_particles = m.particle_count(BAND, cfg, cfg.data_pole_radius[0])
+    shapes = {"partial": (n, 32, 3), "complete": (n, 64, 3), "normals": (n, 64, 3),
+              "complete_np": (n, 32, 3), "medial": (n, 16, 3), "near": (n, 32, 3),
+              "uniform": (n, 32, 3), "box_lo": (n, 3), "box_hi": (n, 3),
+              "centres": (n, n_particles, 3), "poles": (n, 2, 3), "twist": (n,), "stretch": (n,)}
+    for key, shape in shapes.items():
+        assert data[key].shape == shape, key
+        assert np.isfinite(data[key]).all(), key
+    for i in range(n):
+        c = data["centres"][i]
+        assert np.abs(tube_sdf(data["partial"][i], c, r)).max() < 1e-9  # camera sees the tube
+        assert np.abs(tube_sdf(data["complete"][i], c, r)).max() < 1e-9
+        np.testing.assert_allclose(tube_sdf(data["medial"][i], c, r), -r, atol=1e-12)
+        np.testing.assert_allclose(np.linalg.norm(data["normals"][i], axis=1), 1.0, atol=1e-12)
+        # normals = SDF gradient (central differences of the exact SDF)
+        p, eps = data["complete"][i], 1e-6
+        grad = np.stack([(tube_sdf(p + e, c, r) - tube_sdf(p - e, c, r)) / (2 * eps)
+                         for e in np.eye(3) * eps], axis=1)
+        np.testing.assert_allclose(grad, data["normals"][i], atol=1e-4)
+        # the FPS subset is made of complete-cloud points
+        d = np.linalg.norm(data["complete_np"][i][:, None] - data["complete"][i][None], axis=2)
+        assert d.min(axis=1).max() == 0.0
+        lo, hi = data["box_lo"][i], data["box_hi"][i]
+        assert (data["complete"][i] >= lo).all() and (data["complete"][i] <= hi).all()
+        u = data["uniform"][i]
+        n_frame = round(cfg.data_uniform_frame_fraction * cfg.data_n_uniform)
+        assert (u[n_frame:] >= lo).all() and (u[n_frame:] <= hi).all()
+        assert (np.abs(u) <= cfg.frame_half_size).all()  # frame centred at the origin
+        # the stored stretch is the x-y length over the rest length, at most 2
+        xy = c[:, :2]
+        length = np.linalg.norm(np.roll(xy, -1, axis=0) - xy, axis=1).sum()
+        assert data["stretch"][i] == pytest.approx(length / BAND.rest_length, rel=1e-9)
+        assert data["stretch"][i] <= cfg.data_max_stretch + 1e-6
+        assert data["twist"][i] in (-1, 0, 1)
+        assert (c[:, 2] >= r - 1e-9).all()  # nothing below the table
+
+
+def test_near_queries_are_near_the_surface(cache):
+    """Offsets N(0, sigma^2 I) from a surface point: on a nearly flat surface (tube radius and
+    loop radius >> sigma) the distance to the surface is |normal component| ~ |N(0, sigma^2)|."""
+    cfg = tiny_data_cfg(cache, data_near_sigma=0.002, data_n_near=4000)
+    rng = np.random.default_rng(0)
+    t = 2 * np.pi * np.arange(200) / 200
+    c = np.stack([0.15 * np.cos(t), 0.15 * np.sin(t), 0 * t], 1)  # loop radius 15 cm
+    complete, normals = m.complete_cloud(c, 0.1, 400, rng)  # tube radius 10 cm
+    lo, hi = m.query_box(complete, cfg)
+    q = m.sample_queries(complete, normals, lo, hi, cfg, rng)
+    d = tube_sdf(q["near"], c, 0.1)
+    assert np.abs(d).mean() == pytest.approx(0.002 * np.sqrt(2 / np.pi), rel=0.05)
+    assert abs(d.mean()) < 0.1 * 0.002  # as often outside as inside
+    assert (np.abs(q["uniform"]) <= cfg.frame_half_size).all()
+
+
+def test_same_seed_same_arrays_and_other_seed_differs(cache):
+    cfg = tiny_data_cfg(cache)
+    a = m.generate_pairs(BAND, cfg, 2, seed=5)
+    b = m.generate_pairs(BAND, cfg, 2, seed=5)
+    c = m.generate_pairs(BAND, cfg, 2, seed=6)
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+    assert not np.array_equal(a["partial"], c["partial"])
+
+
+def test_cache_loads_and_a_changed_field_regenerates(tmp_path, monkeypatch):
+    calls = []
+    real = m.generate_pairs
+
+    def counting(*args, **kw):
+        calls.append(1)
+        return real(*args, **kw)
+
+    monkeypatch.setattr(m, "generate_pairs", counting)
+    cfg = tiny_data_cfg(tmp_path, data_pairs_per_type=2)
+    first = m.load_or_generate_dataset(BAND, cfg, log=None)
+    second = m.load_or_generate_dataset(BAND, cfg, log=None)
+    assert len(calls) == 1  # loaded, not regenerated
+    for k in first:
+        np.testing.assert_array_equal(first[k], second[k])
+    m.load_or_generate_dataset(BAND, cfg.replace(stage1_lr=1e-2, siren_width=8), log=None)
+    assert len(calls) == 1  # training-only fields do not touch the data set
+    m.load_or_generate_dataset(BAND, cfg.replace(data_near_sigma=0.004), log=None)
+    assert len(calls) == 2
+    m.load_or_generate_dataset(BAND, cfg.replace(cam_width=48), log=None)
+    assert len(calls) == 3
+    assert len(list(tmp_path.glob("*.npz"))) == 3
+    # a corrupt cache file is regenerated, not trusted
+    path = next(p for p in tmp_path.glob("*.npz") if m.dataset_cache_key(BAND, cfg, 2, 0)[1] in p.name)
+    path.write_bytes(b"not an npz")
+    again = m.load_or_generate_dataset(BAND, cfg, log=None)
+    assert len(calls) == 4
+    np.testing.assert_array_equal(again["partial"], first["partial"])
+
+
+# ------------------------------------------------------------------------------ 10. pre-training
+def test_make_batch_is_in_the_model_frame(data):
+    cfg = tiny_data_cfg("unused")
+    batch = m.make_batch(data, [1, 3], cfg, np.random.default_rng(0))
+    assert set(batch) == set(m.STAGE1_BATCH_KEYS)
+    s = cfg.frame_half_size
+    torch.testing.assert_close(batch["partial"][1], torch.tensor(data["partial"][3] / s, dtype=torch.float32))
+    torch.testing.assert_close(batch["medial"][0], torch.tensor(data["medial"][1] / s, dtype=torch.float32))
+    assert batch["offsurface"].shape == (2, 64, 3) and batch["surface"].shape == (2, 32, 3)
+    torch.testing.assert_close(batch["normals"].norm(dim=-1), torch.ones(2, 32))
+
+
+def test_pretraining_reduces_the_loss_and_is_reproducible(cache, data, tmp_path):
+    cfg = tiny_data_cfg(cache, stage1_lr=1e-3, pretrain_ckpt_every=100)
+    m1, rec1 = m.pretrain(cfg, [BAND], tmp_path / "a", steps=40, seed=3, log=quiet)
+    m2, rec2 = m.pretrain(cfg, [BAND], tmp_path / "b", steps=40, seed=3, log=quiet)
+    assert_same_params(params(m1), params(m2))
+    total = [r["total"] for r in rec1]
+    assert [r["total"] for r in rec2] == total
+    assert [r["step"] for r in rec1] == list(range(1, 41))
+    assert np.mean(total[-5:]) < 0.8 * np.mean(total[:5])
+
+
+def test_resumed_and_interrupted_training_equal_uninterrupted(cache, data, tmp_path, monkeypatch):
+    cfg = tiny_data_cfg(cache, pretrain_log_every=4)  # records at steps 4 and 6
+    ref, ref_rec = m.pretrain(cfg, [BAND], tmp_path / "ref", steps=6, seed=1, log=quiet)
+    assert [r["step"] for r in ref_rec] == [4, 6]
+    # stopped after 3 steps, then continued to 6
+    m.pretrain(cfg, [BAND], tmp_path / "split", steps=3, seed=1, log=quiet)
+    assert torch.load(tmp_path / "split" / m.CHECKPOINT_NAME, weights_only=True)["step"] == 3
+    resumed, _ = m.pretrain(cfg, [BAND], tmp_path / "split", steps=6, seed=1, log=quiet)
+    assert_same_params(params(ref), params(resumed))
+    # Ctrl-C (a real SIGINT) during step 3: the step finishes, is checkpointed, training stops
+    real, calls = m.pretrain_step, []
+
+    def step_with_sigint(*args, **kw):
+        calls.append(1)
+        if len(calls) == 3:
+            os.kill(os.getpid(), signal.SIGINT)
+        return real(*args, **kw)
+
+    monkeypatch.setattr(m, "pretrain_step", step_with_sigint)
+    with pytest.raises(KeyboardInterrupt):
+        m.pretrain(cfg, [BAND], tmp_path / "int", steps=6, seed=1, log=quiet)
+    assert len(calls) == 3
+    assert torch.load(tmp_path / "int" / m.CHECKPOINT_NAME, weights_only=True)["step"] == 3
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
+    monkeypatch.setattr(m, "pretrain_step", real)
+    resumed, rec = m.pretrain(cfg, [BAND], tmp_path / "int", steps=6, seed=1, log=quiet)
+    assert_same_params(params(ref), params(resumed))
+    # the same records: the step-4 record averages steps 1-4 across the interruption
+    assert [{k: v for k, v in r.items() if k not in ("elapsed_s", "it_per_s")} for r in rec] == \
+        [{k: v for k, v in r.items() if k not in ("elapsed_s", "it_per_s")} for r in ref_rec]
+
+
+def test_checkpoint_of_another_config_or_corrupt_raises_value_error(cache, data, tmp_path):
+    cfg = tiny_data_cfg(cache)
+    m.pretrain(cfg, [BAND], tmp_path, steps=2, seed=0, log=quiet)
+    with pytest.raises(ValueError, match=r"different run.*siren_width: checkpoint 16, now 8"):
+        m.pretrain(cfg.replace(siren_width=8), [BAND], tmp_path, steps=4, seed=0, log=quiet)
+    with pytest.raises(ValueError, match="seed: checkpoint 0, now 1"):
+        m.pretrain(cfg, [BAND], tmp_path, steps=4, seed=1, log=quiet)
+    # output cadence and the step budget may change: this resumes
+    m.pretrain(cfg.replace(pretrain_log_every=2), [BAND], tmp_path, steps=3, seed=0, log=quiet)
+    path = tmp_path / m.CHECKPOINT_NAME
+    blob = path.read_bytes()
+    path.write_bytes(blob[: len(blob) // 2])  # truncated
+    with pytest.raises(ValueError, match="unreadable"):
+        m.pretrain(cfg, [BAND], tmp_path, steps=4, seed=0, log=quiet)
+    path.write_bytes(b"\x00garbage" * 10)
+    with pytest.raises(ValueError, match="unreadable"):
+        m.pretrain(cfg, [BAND], tmp_path, steps=4, seed=0, log=quiet)
+    torch.save({"something": 1}, path)
+    with pytest.raises(ValueError, match="not an"):
+        m.pretrain(cfg, [BAND], tmp_path, steps=4, seed=0, log=quiet)
+
+
+# ------------------------------------------------------------------------------ 11. evaluation
+def test_copy_input_baseline_equals_direct_computation(data):
+    cfg = tiny_data_cfg("unused", eval_points=32, n_complete=64)
+    ev = m.evaluate_reconstruction(None, data, cfg, n_samples=0, seed=4)
+    assert ev["n"] == 4
+    for i in range(4):  # the same subsets, drawn independently: complete first, then partial
+        rng = np.random.default_rng([4, i])
+        target = data["complete"][i][rng.choice(64, size=32, replace=False)]
+        copy = data["partial"][i]  # already 32 points: used as is
+        assert ev["copy_cd_each"][i] == chamfer_distance(copy, target)
+        assert ev["copy_emd_each"][i] == earth_movers_distance(copy, target)
+    assert ev["copy_cd"] == pytest.approx(np.mean(ev["copy_cd_each"]))
+    # equal sizes without subsampling: the direct formulas on the stored arrays
+    cfg = tiny_data_cfg("unused", eval_points=32)
+    small = {"partial": data["partial"], "complete": data["complete_np"]}  # 32 points each
+    ev = m.evaluate_reconstruction(None, small, cfg, n_samples=0)
+    direct_cd = np.mean([chamfer_distance(p, c) for p, c in zip(data["partial"], data["complete_np"])])
+    direct_emd = np.mean([earth_movers_distance(p, c) for p, c in zip(data["partial"], data["complete_np"])])
+    assert ev["copy_cd"] == pytest.approx(direct_cd, rel=1e-12)
+    assert ev["copy_emd"] == pytest.approx(direct_emd, rel=1e-12)
+    assert 0 < ev["copy_cd"] < ev["copy_emd"] + 1e-12  # CD <= EMD for equal-size sets
+
+
+def test_perfect_reconstruction_scores_zero(data, monkeypatch):
+    """With an extractor returning the true complete cloud (normalised), CD = EMD = 0: the frame
+    round trip, subsets and metric plumbing are right."""
+    cfg = tiny_data_cfg("unused", eval_points=32)
+    small = {"partial": data["partial"], "complete": data["complete_np"]}
+    lookup = {m.normalise_frame(p, cfg.frame_center, cfg.frame_half_size).tobytes(): c
+              for p, c in zip(data["partial"], data["complete_np"])}
+
+    def oracle(model, partial, cfg_, n, rng):
+        return m.normalise_frame(lookup[np.asarray(partial).tobytes()], cfg_.frame_center,
+                                  cfg_.frame_half_size)
+
+    monkeypatch.setattr(m, "extract_surface_points", oracle)
+    ev = m.evaluate_reconstruction(object(), small, cfg, n_samples=0)
+    assert ev["failed"] == 0
+    assert ev["cd"] < 1e-12 and ev["emd"] < 1e-12
+    assert ev["copy_cd"] > 1e-3  # the floor is far from perfect
+
+
+def test_extraction_retries_with_more_candidates(data, monkeypatch):
+    cfg = tiny_data_cfg("unused", eval_points=32)
+    small = {"partial": data["partial"], "complete": data["complete_np"]}
+    tried = []
+
+    def needs_16x(model, partial, cfg_, n, rng):
+        tried.append(cfg_.extract_candidates)
+        if cfg_.extract_candidates < 16 * cfg.extract_candidates:
+            raise ValueError("only 3 of ... candidates reached the observed zero level set")
+        return np.asarray(partial)[:n]
+
+    monkeypatch.setattr(m, "extract_surface_points", needs_16x)
+    ev = m.evaluate_reconstruction(object(), small, cfg, n_samples=2)
+    assert ev["failed"] == 0 and tried == [32, 128, 512] * 2
+    np.testing.assert_allclose(ev["cd_each"], ev["copy_cd_each"], rtol=1e-12)  # it returned p
+    ev = m.evaluate_reconstruction(object(), small, cfg.replace(eval_extract_attempts=2), n_samples=2)
+    assert ev["failed"] == 2 and np.isnan(ev["cd"]) and np.isfinite(ev["copy_cd"])
+
+
+def test_leave_one_out_table(cache, tmp_path):
+    cfg = tiny_data_cfg(cache, data_pairs_per_type=2, eval_extract_attempts=1)
+    types = [BAND, m.BandType(0.06, 0.01)]
+    res = m.leave_one_out(cfg, band_types=types, steps=2, seed=0, out_dir=tmp_path, log=quiet)
+    assert [r["band"] for r in res["rows"]] == ["ID10-CSD2", "ID6-CSD1"]
+    lines = res["table"].strip().splitlines()
+    assert lines[0].startswith("| held-out type | INR-DOM CD") and len(lines) == 2 + 2 + 1
+    assert lines[-1].startswith("| **mean** |")
+    mean_copy = np.mean([r["copy_cd"] for r in res["rows"]])
+    assert f"{1e3 * mean_copy:.2f}" in lines[-1]
+    assert json.loads(json.dumps(res["rows"], default=float))  # plain numbers, CLI-printable
+    for b in types:  # each fold trained both variants on the other type only
+        for variant in ("full", "noskel"):
+            ck = torch.load(tmp_path / str(b) / variant / m.CHECKPOINT_NAME, weights_only=True)
+            assert ck["band_types"] == [[o.d_id, o.d_csd] for o in types if o != b]
+            assert ck["config"]["lambda_skel"] == (0.0 if variant == "noskel" else cfg.lambda_skel)
+
+
+def test_loo_table_means_by_hand():
+    rows = [{"band": "A", "cd": 0.001, "emd": 0.002, "noskel_cd": 0.003, "noskel_emd": 0.004,
+             "copy_cd": 0.005, "copy_emd": 0.006, "failed": 0, "noskel_failed": 1},
+            {"band": "B", "cd": 0.003, "emd": 0.004, "noskel_cd": float("nan"), "noskel_emd": float("nan"),
+             "copy_cd": 0.007, "copy_emd": 0.008, "failed": 0, "noskel_failed": 4}]
+    table = m.loo_table_markdown(rows)
+    assert "| A | 1.00 | 2.00 | 3.00 (1 failed) | 4.00 (1 failed) | 5.00 | 6.00 |" in table
+    assert "| B | 3.00 | 4.00 | n/a (4 failed) | n/a (4 failed) | 7.00 | 8.00 |" in table
+    assert "| **mean** | 2.00 | 3.00 | 3.00 | 4.00 | 6.00 | 7.00 |" in table
+
+
+def test_config_replace_rejects_unknown_fields():
+    with pytest.raises(ValueError, match="unknown config field"):
+        m.Config().replace(no_such_field=1)
+    assert m.Config.paper().data_pairs_per_type == 10_000
+    assert m.Config.paper().siren_width == 128 and m.Config.paper().n_points == 1024

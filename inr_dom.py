@@ -2592,13 +2592,14 @@ def extract_surface_points(model: INR, partial, cfg: Config, n_points: int,
 DATA_FORMAT_VERSION = 1  # bump when the generator below changes what it produces
 # Config fields that cannot change the data set (model, losses, optimiser, training loop,
 # evaluation, paths, the master seed). Every other field is part of the cache key.
+# Fields of the tasks and of Stage II: they change neither the data set nor Stage I.
+TASK_AND_STAGE2_PREFIXES = ("max_episode_steps", "delta_", "reward_", "random_band_prob", "seal_",
+                            "groove_", "install_", "cylinder_", "pole_", "loop_stretch", "sac_",
+                            "cl_", "replay_", "rlpd_", "ft_", "checkpoint_every", "log_every")
 _NOT_DATA_FIELD_PREFIXES = ("n_z", "encoder_", "hyper_", "siren_", "frame_", "sdf_", "skel_",
                             "lambda_", "stage1_", "extract_", "pretrain_", "eval_", "loo_",
                             "data_cache_dir", "seed", "control_hz", "watchdog_s",
-                            # tasks and Stage II
-                            "max_episode_steps", "delta_", "reward_", "random_band_prob", "seal_",
-                            "groove_", "install_", "cylinder_", "pole_", "loop_stretch", "sac_",
-                            "cl_", "replay_", "rlpd_", "ft_", "checkpoint_every", "log_every")
+                            *TASK_AND_STAGE2_PREFIXES)
 
 
 # ------------------------------------------------------------------------------ one random state
@@ -4022,11 +4023,17 @@ def load_checkpoint(path: str, cfg: Config, kind: str) -> dict:
         raise ValueError(f"checkpoint {path} is corrupt or not a checkpoint ({error})") from None
     if not isinstance(state, dict) or state.get("kind") != kind:
         raise ValueError(f"checkpoint {path} is not a {kind} checkpoint")
-    if state.get("config") != config_dict(cfg):
-        theirs = state.get("config") or {}
-        diff = sorted(k for k in set(theirs) | set(config_dict(cfg)) if theirs.get(k) != config_dict(cfg).get(k))
+    theirs, ours = state.get("config") or {}, config_dict(cfg)
+    diff = sorted(k for k in set(theirs) | set(ours)
+                  if k not in STAGE2_RESUME_FREE_FIELDS and theirs.get(k) != ours.get(k))
+    if diff:
         raise ValueError(f"checkpoint {path} was written with another config (differs in {diff[:6]})")
     return state
+
+
+# A resumed run may extend its budget or change how often it reports; nothing else.
+STAGE2_RESUME_FREE_FIELDS = frozenset({"ft_steps", "ft_eval_episodes", "eval_seed", "log_every_s",
+                                       "checkpoint_every_episodes"})
 
 
 def config_dict(cfg: Config) -> dict:
@@ -4217,11 +4224,58 @@ def print_bench_sim(cfg: Config):
 # ==================================================================================================
 
 
+SMOKE = {  # `--smoke`: every stage at a tiny size, end to end in well under a minute
+    "n_points": 32, "cam_width": 64, "cam_height": 64, "n_complete": 64, "n_medial": 16,
+    "data_pairs_per_type": 2, "data_n_surface": 32, "data_n_near": 32, "data_n_uniform": 32,
+    "encoder_widths": (16, 32), "hyper_hidden": 32, "siren_width": 16, "pretrain_steps": 4,
+    "pretrain_batch": 2, "pretrain_log_every": 2, "pretrain_ckpt_every": 2, "eval_points": 32,
+    "eval_samples": 2, "ft_steps": 60, "ft_warmup": 20, "ft_demos": 1, "ft_eval_episodes": 2,
+    "max_episode_steps": 20, "sac_batch_size": 16, "cl_batch": 4, "cl_negatives": 2, "cl_top_m": 2,
+    "replay_capacity_episodes": 10, "log_every_s": 1.0, "data_cache_dir": "runs/smoke/data"}
+
+
+def stage1_dir(cfg: Config, root: str = "runs") -> str:
+    """Where the Stage I checkpoint of this config lives: one directory per Stage I config, so a
+    second `--task` run reuses it (fields of the tasks and of Stage II do not count)."""
+    keep = {k: v for k, v in config_dict(cfg).items() if not k.startswith(TASK_AND_STAGE2_PREFIXES)}
+    digest = hashlib.sha1(json.dumps(keep, sort_keys=True, default=str).encode()).hexdigest()[:10]
+    return os.path.join(root, f"stage1-{digest}")
+
+
+def run_pipeline(task: str, cfg: Config, ablation: str, out_dir: str, resume: bool,
+                 log: Callable = print) -> dict:
+    """`python inr_dom.py --task TASK`: Stage I (or its cached checkpoint), Stage II, evaluation."""
+    encoder_state = None
+    if ablation != "no-pretrain":
+        log(f"[stage I] pre-training on the nine band types ({cfg.pretrain_steps} steps; "
+            "reused when cached)")
+        model, _ = pretrain(cfg, BAND_TYPES, stage1_dir(cfg), resume=True, log=log)
+        encoder_state = model.encoder.state_dict()
+    log(f"[stage II] fine-tuning on {task} ({cfg.ft_steps} env steps, ablation {ablation})")
+    return fine_tune(task, cfg, ablation, out_dir, encoder_state, resume=resume, log=log)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="inr_dom.py", description="INR-DOM reference: 2.5D elastic-band simulator, tasks, "
-        "Stage I pre-training and Stage II fine-tuning at CPU scale.")
-    p.add_argument("--task", choices=TASKS, help="the task to run")
+        prog="inr_dom.py", description="INR-DOM reference at CPU scale. `--task TASK` alone runs "
+        "the whole pipeline: Stage I pre-training (cached), Stage II fine-tuning, evaluation.")
+    p.add_argument("--task", choices=TASKS, help="the task to train, or to roll out with --expert")
+    p.add_argument("--ablation", choices=ABLATIONS, default="none",
+                   help="none = INR-DOM, no-pretrain = INR-DOM -p, no-contrastive = INR-DOM -cl")
+    p.add_argument("--stage", choices=["pretrain"], help="run only Stage I pre-training")
+    p.add_argument("--experiment", choices=["recon"], help="recon: the leave-one-out "
+                   "reconstruction table (INR-DOM, -skel, copy-the-input floor)")
+    p.add_argument("--steps", type=int, default=Config.ft_steps, help="Stage II environment steps")
+    p.add_argument("--pretrain-steps", type=int, default=Config.pretrain_steps,
+                   help="Stage I optimiser steps")
+    p.add_argument("--demos", type=int, default=Config.ft_demos,
+                   help="expert demonstrations in half of each batch (RLPD); 0 = pure SAC")
+    p.add_argument("--utd", type=int, default=Config.sac_utd_ratio, help="updates per env step")
+    p.add_argument("--eval-episodes", type=int, default=Config.ft_eval_episodes,
+                   help="fresh seeded test episodes")
+    p.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
+    p.add_argument("--smoke", action="store_true", help="every stage at a tiny size (< 1 min)")
+    p.add_argument("--out", default=None, help="output directory (default runs/TASK-ABLATION-sSEED)")
     p.add_argument("--expert", type=int, metavar="N", help="run the scripted expert for N seeded "
                    "episodes of --task and print its success rate")
     p.add_argument("--random", type=int, metavar="N", help="the same for a uniform random policy")
@@ -4230,15 +4284,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bench", choices=["sim"], help="print a benchmark and exit")
     p.add_argument("--seed", type=int, default=Config.seed, help="master seed")
     p.add_argument("--n-points", type=int, default=Config.n_points, help="N_p, points per cloud")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     return p
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    cfg = Config(seed=args.seed, n_points=args.n_points)
-    if args.n_points < 1:
-        print(f"error: --n-points must be positive, got {args.n_points}", file=sys.stderr)
+    for name in ("steps", "pretrain_steps", "eval_episodes", "utd", "n_points", "threads"):
+        if getattr(args, name) < 1:
+            print(f"error: --{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}",
+                  file=sys.stderr)
+            return 2
+    if args.demos < 0:
+        print(f"error: --demos must be >= 0, got {args.demos}", file=sys.stderr)
         return 2
+    torch.set_num_threads(args.threads)
+    cfg = Config(seed=args.seed, n_points=args.n_points, ft_steps=args.steps,
+                 pretrain_steps=args.pretrain_steps, ft_demos=args.demos,
+                 sac_utd_ratio=args.utd, ft_eval_episodes=args.eval_episodes)
+    if args.smoke:
+        cfg = cfg.replace(**SMOKE)
     if args.bench == "sim":
         print_bench_sim(cfg)
         return 0
@@ -4250,6 +4315,30 @@ def main(argv=None) -> int:
                 return 2
             report_rollouts(args.task, flag, n, cfg, render=args.render)
             return 0
+    try:
+        if args.stage == "pretrain":
+            pretrain(cfg, BAND_TYPES, stage1_dir(cfg), resume=True)
+            return 0
+        if args.experiment == "recon":
+            result = leave_one_out(cfg, BAND_TYPES)
+            os.makedirs("runs", exist_ok=True)
+            with open("runs/recon.md", "w") as f:
+                f.write(result["table"] + "\n")
+            with open("runs/recon.json", "w") as f:
+                json.dump(result["rows"], f, indent=1)
+            print("wrote runs/recon.md and runs/recon.json")
+            return 0
+        if args.task is not None:
+            out = args.out or os.path.join("runs", ("smoke-" if args.smoke else "")
+                                           + f"{args.task}-{args.ablation}-s{args.seed}")
+            run_pipeline(args.task, cfg, args.ablation, out, args.resume)
+            return 0
+    except KeyboardInterrupt:
+        print("interrupted; the last checkpoint is kept (rerun with --resume)", file=sys.stderr)
+        return 130
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     build_parser().print_help()
     return 0
 

@@ -2126,3 +2126,71 @@ def test_config_replace_rejects_unknown_fields():
         m.Config().replace(no_such_field=1)
     assert m.Config.paper().data_pairs_per_type == 10_000
     assert m.Config.paper().siren_width == 128 and m.Config.paper().n_points == 1024
+
+
+# --------------------------------------------------------------------------------------------------
+# 13. The end-to-end pipeline
+# --------------------------------------------------------------------------------------------------
+
+def smoke_cfg(tmp_path, **kw):
+    return m.Config().replace(**{**m.SMOKE, "data_cache_dir": str(tmp_path / "data"), **kw})
+
+
+@pytest.mark.parametrize("task", m.TASKS)
+def test_smoke_pipeline_end_to_end(task, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # runs/ of the pipeline lands in the temporary directory
+    cfg = smoke_cfg(tmp_path)
+    result = m.run_pipeline(task, cfg, "none", str(tmp_path / "run"), resume=False, log=lambda s: None)
+    assert set(result) >= {"success", "return", "length"} and 0.0 <= result["success"] <= 1.0
+    lines = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
+    assert lines and all(np.isfinite(json.loads(line)["return"]) for line in lines)
+    assert "infonce_loss" in json.loads(lines[-1])  # the contrastive term ran
+    assert (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_fixed_seed_gives_identical_metrics_twice(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    cfg = smoke_cfg(tmp_path)
+    runs = []
+    for name in ("a", "b"):
+        m.run_pipeline("disentanglement", cfg, "none", str(tmp_path / name), resume=False,
+                       log=lambda s: None)
+        runs.append((tmp_path / name / "metrics.jsonl").read_text())
+    assert runs[0] == runs[1]
+
+
+def test_ablations_and_bad_budgets_give_clear_errors(tmp_path, capsys):
+    cfg = smoke_cfg(tmp_path)
+    with pytest.raises(ValueError, match="unknown ablation"):
+        m.fine_tune("sealing", cfg, "no-skill", str(tmp_path / "x"))
+    with pytest.raises(ValueError, match="ft_steps"):
+        m.fine_tune("sealing", cfg.replace(ft_steps=0), "no-pretrain", str(tmp_path / "x"))
+    assert m.main(["--task", "sealing", "--steps", "-5"]) == 2
+    assert "--steps must be >= 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        m.main(["--task", "sealing", "--ablation", "no-skill"])
+
+
+def test_checkpoint_from_another_config_or_corrupt_is_a_clear_error(tmp_path):
+    cfg = smoke_cfg(tmp_path)
+    m.fine_tune("sealing", cfg, "no-pretrain", str(tmp_path / "run"), log=lambda s: None)
+    path = str(tmp_path / "run" / "checkpoint.pt")
+    with pytest.raises(ValueError, match="another config"):
+        m.load_checkpoint(path, cfg.replace(sac_gamma=0.9), kind="stage2-sealing-no-pretrain")
+    with pytest.raises(ValueError, match="another config"):
+        m.fine_tune("sealing", cfg.replace(sac_gamma=0.9), "no-pretrain", str(tmp_path / "run"),
+                    resume=True, log=lambda s: None)
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="corrupt"):
+        m.load_checkpoint(str(tmp_path / "bad.pt"), cfg, kind="stage2-sealing-no-pretrain")
+
+
+def test_resume_continues_from_the_checkpoint(tmp_path):
+    cfg = smoke_cfg(tmp_path, checkpoint_every_episodes=1)
+    logs = []
+    m.fine_tune("sealing", cfg.replace(ft_steps=40), "no-pretrain", str(tmp_path / "run"),
+                log=logs.append)
+    resumed = m.fine_tune("sealing", cfg, "no-pretrain", str(tmp_path / "run"), resume=True,
+                          log=logs.append)
+    assert any("resumed from" in line and "step 40" in line for line in logs)
+    assert resumed["steps"] == cfg.ft_steps

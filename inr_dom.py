@@ -100,7 +100,7 @@ class Config:
     # --- tasks (Sec. IV-A; DESIGN Sec. 4) ----------------------------------------------------------
     max_episode_steps: int = 200  # the paper's episode length
     delta_sealing: float = 0.005  # delta of Eq. (5) per task: CD to the goal cloud that counts ...
-    delta_installation: float = 0.005  # ... as success [m], set between the CD of solved states ...
+    delta_installation: float = 0.006  # ... as success [m], set between the CD of solved states ...
     delta_disentanglement: float = 0.006  # ... and of unsolved ones (measured by --expert runs)
     reward_alpha: float = 100.0  # alpha of Eq. (5) [1/m]
     random_band_prob: float = 0.3  # share of random band sizes (30 of the paper's 100 test bands)
@@ -108,6 +108,11 @@ class Config:
     groove_height: float = 0.015  # height of the groove's inner block [m] (outer walls: twice)
     install_stretch: float = 1.2  # ring around the cylinder / ring at rest (cylinder is wider)
     cylinder_height: float = 0.03  # [m]
+    install_hover: float = 0.03  # installation expert: hover height above the cylinder's top [m]
+    install_clearance: float = 0.005  # ... its arch's height above the top at the rim [m]
+    install_arch_gain: float = 1.2  # ... arch height above that / distance to the rim in y
+    install_arch_points: int = 12  # ... way-points along the arch
+    install_overshoot: float = 0.03  # ... how far beyond the far base it lowers the ring [m]
     pole_radius: float = 0.01  # disentanglement poles [m]
     pole_height: float = 0.03  # [m]
     loop_stretch: float = 1.15  # band length around the poles / rest length
@@ -494,6 +499,8 @@ def cross2(u, v):
 # whose bottom rises above an obstacle's top becomes HIGH for that obstacle's height class (its
 # shape filter stops colliding with it, in C) and becomes LOW again only once it overlaps no such
 # obstacle in x-y (hysteresis: a contact re-enabled mid-overlap would pop particles through walls).
+# One exception, for an obstacle with a rounded top rim (the O-ring cylinder's lead-in): a particle
+# resting on it whose centre has passed the edge tips off, outward (LOW, pushed out radially).
 #
 # Crossings make the projected knot diagram honest. Band particles collide with each other, except
 # chain neighbours, through one `pre_solve` callback. On first contact of a pair (i, j) it decides:
@@ -555,6 +562,7 @@ class Obstacle:
     half_size: tuple = (0.0, 0.0)  # box half extents (hx, hy) [m]
     z_bottom: float = 0.0
     z_top: float = 0.05
+    rounded_rim: bool = False  # a resting particle whose centre passes the top's edge rolls off
 
     def __post_init__(self):
         if self.kind not in ("cylinder", "box"):
@@ -662,6 +670,7 @@ class BandSim:
         self.obstacle_class = np.array([heights.index(o.z_top) for o in self.obstacles], dtype=int)
         self.class_top = np.array(heights)
         self._class_onehot = (self.obstacle_class[:, None] == np.arange(len(heights))).astype(float)
+        self._rounded = np.array([o.rounded_rim for o in self.obstacles], dtype=bool)
         all_obstacle_bits = 0
         for o, c in zip(self.obstacles, self.obstacle_class):
             body = space.static_body
@@ -825,6 +834,13 @@ class BandSim:
     def _update_heights(self, xy: np.ndarray, seg: np.ndarray):
         """Derive z for every particle: support, held, tent (DESIGN Sec. 1, 'Heights')."""
         overlap = self._obstacle_overlap(xy)
+        if self._rounded.any():
+            # A rounded top rim (the O-ring cylinder's lead-in) holds nothing whose centre has
+            # passed its edge: the particle's weight on the rounded edge tips it off, outward. It
+            # loses the top's support and turns LOW with its centre outside the footprint, so the
+            # re-enabled contact pushes it outward (radially, for a cylinder), never through.
+            past_edge = np.stack([o.footprint_distance(xy) > 0.0 for o in self.obstacles], 1)
+            overlap &= ~(self._rounded[None, :] & past_edge)
         floor = np.full(self.n, self.r)  # resting on the table
         if self.obstacles:
             high_over = overlap & self.high[:, self.obstacle_class]  # HIGH over an obstacle
@@ -1539,7 +1555,9 @@ class DepthCamera:
 #     random offset and angle; a particle pulled off the edge over the channel drops in, and the
 #     walls hold it there (LOW) until it is lifted.
 #   installation: an O-ring beside a cylinder wider than the ring (by `install_stretch`) on the
-#     x axis; it must be drawn over the cylinder and seat around its base.
+#     x axis; it must be drawn over the cylinder and seat around its base. The cylinder's top rim
+#     is rounded (a lead-in, as O-ring handbooks ask of a shaft): a strand resting on the rim
+#     with its centre past the edge tips off it.
 #   disentanglement: a band looped around two poles with |T| in {1, 2} half twists either way;
 #     the goal is T = 0 around both poles.
 
@@ -1749,7 +1767,8 @@ class InstallationEnv(BandTaskEnv):
         band = sample_band(rng, self.cfg)
         ring_radius = band.rest_length / (2 * np.pi)
         radius = self.cfg.install_stretch * ring_radius - band.r  # ring around it: stretched
-        cylinder = Obstacle("cylinder", (0.0, 0.0), radius=radius, z_top=self.cfg.cylinder_height)
+        cylinder = Obstacle("cylinder", (0.0, 0.0), radius=radius, z_top=self.cfg.cylinder_height,
+                            rounded_rim=True)
         n = particle_count(band, self.cfg, radius)
         gap = rng.uniform(0.002, 0.01)  # the ring lies beside the cylinder on the +x axis
         centre = (radius + ring_radius + band.r + gap, float(rng.uniform(-0.005, 0.005)))
@@ -1915,9 +1934,16 @@ def middle_of_longest_run(mask: np.ndarray) -> int:
 
 
 class InstallationExpert(ScriptedExpert):
-    """One-sided contact: grasp the ring at its far point and push it against the cylinder, so its
-    two sides part round the cylinder's wall; then lift the grasped point over the cylinder's top
-    to the other side, lower it to the base and let go: the ring closes round the base."""
+    """One-sided contact: grasp the ring at its point nearest the cylinder and carry that point
+    over the top to the far base along an arch, then lower it beyond the base and let go.
+
+    Only the strand near the jaws rides over the top: the arch keeps the grasp
+    `install_arch_gain` x the distance to the rim (in y) above the top, so the tent lifts just
+    the arc that spans the top; the rest of the ring stays LOW, its two sides meet the cylinder
+    wall obliquely and slide round it, one each way, while the wall holds the ring's far side
+    (the one-sided contact). Lowered `install_overshoot` beyond the far base the ring is opened
+    wider than the cylinder; the last strands on the rim tip off its rounded edge, and released,
+    the ring contracts onto the base."""
 
     def action(self, v, close, yaw):
         return np.clip(np.r_[v[0], v[2], 0.0, 1.0 if close else -1.0], -1, 1).astype(np.float32)
@@ -1925,19 +1951,23 @@ class InstallationExpert(ScriptedExpert):
     def replan(self, sim):
         cfg = self.env.cfg
         cyl = sim.obstacles[0]
-        xy = sim.xy()
         here = sim.gripper.position
-        if self.env.task_state()["encircles"] or sim.gripper.closed:
-            return [move([here[0], 0.0, here[2]], False),
-                    move([here[0], 0.0, cfg.cylinder_height + 0.03], False)]
-        i = int(np.argmax(xy[:, 0]))
-        over = cfg.cylinder_height + sim.r + 0.015
-        near = cyl.radius + 3 * sim.d_csd if hasattr(sim, "d_csd") else cyl.radius + 3 * sim.band.d_csd
-        far = -(cyl.radius + sim.r + 0.012)
-        return [move([xy[i, 0], 0.0, over + 0.02], False), move([xy[i, 0], 0.0, sim.r], False),
-                move([xy[i, 0], 0.0, sim.r], True), move([near, 0.0, sim.r], True),
-                move([near, 0.0, over], True), move([far, 0.0, over], True),
-                move([far, 0.0, sim.r], True), move([far, 0.0, sim.r], False)]
+        hover = cyl.z_top + sim.r + cfg.install_hover
+        if sim.gripper.closed:  # let go where the jaws are, then clear the ring
+            return [move(here, False), move([here[0], 0.0, hover], False)]
+        if self.env.task_state()["encircles"]:  # installed: wait above for the ring to settle
+            return [move([here[0], 0.0, hover], False)]
+        xy = sim.xy()
+        i = int(np.argmin(np.abs(xy[:, 1]) + cyl.footprint_distance(xy)))  # nearest, on the x axis
+        x0, rim = float(xy[i, 0]), cyl.radius + sim.r
+        x1 = -(rim + cfg.install_overshoot)
+        xs = np.linspace(x0, x1, cfg.install_arch_points)
+        zs = cyl.z_top + sim.r + cfg.install_clearance \
+            + cfg.install_arch_gain * np.sqrt(np.maximum(rim ** 2 - xs ** 2, 0.0))
+        arch = [move([x, 0.0, z], True) for x, z in zip(xs, zs)]
+        return [move([x0, 0.0, hover], False), move([x0, 0.0, sim.r], False),
+                move([x0, 0.0, sim.r], True), *arch, move([x1, 0.0, sim.r], True),
+                move([x1, 0.0, sim.r], False), move([x1, 0.0, hover], False)]
 
 
 class DisentanglementExpert(ScriptedExpert):

@@ -2128,6 +2128,54 @@ def test_config_replace_rejects_unknown_fields():
     assert m.Config.paper().siren_width == 128 and m.Config.paper().n_points == 1024
 
 
+def _ring_on_rim(rounded: bool):
+    """An ID6-CSD1 ring whose leftmost particle rests on a cylinder's top with its centre half a
+    radius past the edge; returns the sim and that particle's index."""
+    cfg = m.Config()
+    band = m.BandType(0.06, 0.01)
+    n = m.particle_count(band, cfg)
+    cyl_r, top, r = 0.03, 0.03, band.r
+    ring = m.circle_centres(band, n)
+    i = int(np.argmin(ring[:, 0]))
+    ring[:, 0] += cyl_r + 0.5 * r - ring[i, 0]  # centre 0.5 r outside the footprint
+    cyl = m.Obstacle("cylinder", (0.0, 0.0), radius=cyl_r, z_top=top, rounded_rim=rounded)
+    d = cyl.footprint_distance(ring)
+    z = np.where(d < r, top + r, r)  # overlapping particles rest on the top
+    return m.BandSim(band, [cyl], cfg, centres=np.column_stack([ring, z])), i, cyl
+
+
+def test_rounded_rim_tips_off_a_particle_past_its_edge():
+    for rounded in (False, True):
+        sim, i, cyl = _ring_on_rim(rounded)
+        for _ in range(40):
+            sim.physics_step()
+        d = cyl.footprint_distance(sim.xy()[i:i + 1])[0]
+        if rounded:  # tipped off: LOW on the table and pushed out of the footprint
+            assert not sim.high[i, 0] and abs(sim.z[i] - sim.r) < 1e-12
+            assert d > sim.r - 2e-3
+        else:  # a square edge keeps holding it (hysteresis)
+            assert sim.high[i, 0] and abs(sim.z[i] - (cyl.z_top + sim.r)) < 1e-12
+            assert d < sim.r
+
+
+def test_installation_expert_seats_the_ring_and_random_actions_do_not():
+    cfg = m.Config()
+    res, _ = m.run_episodes("installation", m.expert_policy, 3, cfg, seed=0)
+    for r in res:
+        assert r["success"] and r["encircles"] and r["seated"] == 1.0 and r["truncation"] is None
+        assert r["cd"] <= cfg.delta_installation and r["steps"] < 100
+    env = m.make_env("installation", cfg)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    cds = []
+    for _ in range(100):
+        _, _, term, trunc, info = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+        cds.append(info["cd"])
+        if term or trunc:
+            break
+    assert not info["encircles"] and min(cds) > 3 * cfg.delta_installation
+
+
 # --------------------------------------------------------------------------------------------------
 # 13. The end-to-end pipeline
 # --------------------------------------------------------------------------------------------------

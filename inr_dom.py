@@ -188,19 +188,19 @@ class Config:
     sac_init_alpha: float = 0.1  # initial entropy temperature alpha (CURL)
     sac_log_std_min: float = -5.0  # lower bound of the actor's log standard deviation
     sac_log_std_max: float = 2.0  # upper bound of the actor's log standard deviation
-    sac_batch_size: int = 256  # transitions per SAC update
+    sac_batch_size: int = 64  # transitions per SAC update (CPU budget; CURL: 512, SAC: 256)
     sac_utd_ratio: int = 1  # gradient updates per environment step (paper's real robot: 4)
     cl_tau: float = 0.1  # InfoNCE temperature tau (Eq. 6)
     cl_momentum: float = 0.95  # EMA momentum m of the key / target encoder (CURL: 1 - 0.05)
     cl_weight: float = 1.0  # weight of L_infoNCE added to the critic loss for the encoder
-    cl_batch: int = 32  # contrastive queries per update
-    cl_negatives: int = 16  # K negative keys per query (Eq. 6)
+    cl_batch: int = 16  # contrastive queries per update
+    cl_negatives: int = 8  # K negative keys per query (Eq. 6)
     cl_top_m: int = 5  # M episodes kept by d_sg before the DTW search (Sec. III-C)
     cl_refresh_every: int = 1000  # updates between full re-embeddings of the buffer
     replay_capacity_episodes: int = 200  # whole episodes kept; the oldest is dropped
     replay_points_dtype: str = "float32"  # storage dtype of point clouds ("float16" halves memory)
     rlpd_demo_fraction: float = 0.5  # share of each batch drawn from demonstrations (RLPD)
-    ft_steps: int = 15_000  # environment steps of Stage II fine-tuning (CPU budget)
+    ft_steps: int = 8_000  # environment steps of Stage II fine-tuning (CPU budget, ~15 min)
     ft_warmup: int = 1_000  # random-action steps before the first update
     ft_demos: int = 20  # scripted-expert demonstrations mixed into batches (RLPD; 0 = pure SAC)
     ft_demo_seed: int = 50_000  # seeds of the demonstration episodes

@@ -4238,6 +4238,22 @@ def bench_sim(cfg: Config, control_steps: int = 200) -> dict:
             "truncation": sim.truncation}
 
 
+def bench_tasks(cfg: Config, steps: int = 60) -> dict:
+    """Control steps per second of each task env (physics + observation + reward), random actions."""
+    rates = {}
+    for task in TASKS:
+        env = make_env(task, cfg)
+        env.reset(seed=cfg.seed)
+        env.action_space.seed(cfg.seed)
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            *_, terminated, truncated, _ = env.step(env.action_space.sample())
+            if terminated or truncated:
+                env.reset(seed=cfg.seed)
+        rates[task] = steps / (time.perf_counter() - t0)
+    return rates
+
+
 def print_bench_sim(cfg: Config):
     r = bench_sim(cfg)
     print(f"band {r['band']} ({r['particles']} particles), N_p = {r['n_points']}")
@@ -4246,6 +4262,8 @@ def print_bench_sim(cfg: Config):
     print(f"  control step + observation   {r['control_steps_per_s']:9.1f} steps/s")
     split = ", ".join(f"{k} {v:.2f} ms" for k, v in r["ms_per_control_step"].items())
     print(f"  time per control step: {split}")
+    for task, rate in bench_tasks(cfg).items():
+        print(f"  {task:16s} env step (random actions) {rate:7.1f} steps/s")
     return r
 
 

@@ -955,6 +955,11 @@ def test_disentanglement_expert_untwists_each_start(k):
     assert set(steps) <= {0, -int(np.sign(k))}  # each change is one half twist toward 0
 
 
+def test_sealing_expert_seats_the_band():
+    (r,), _ = m.run_episodes("sealing", m.expert_policy, 1, CFG, seed=0)
+    assert r["success"] and r["seated"] > 0.8 and r["truncation"] is None
+
+
 def test_random_policy_rarely_untangles():
     results, _ = m.run_episodes("disentanglement", m.random_policy, 2, CFG, seed=0)
     assert not any(r["success"] for r in results)

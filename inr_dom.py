@@ -4023,14 +4023,14 @@ class Progress:
 
     def __init__(self, total: int, every: float, log: Callable = print, start: int = 0):
         self.total, self.every, self.log = total, every, log
-        self.t0, self.start, self.last = time.perf_counter(), start, -1e9
+        self.last_time, self.last_step = time.perf_counter(), start
 
     def __call__(self, step: int, force: bool = False, **metrics):
         now = time.perf_counter()
-        if not force and now - self.last < self.every:
+        if not force and now - self.last_time < self.every:
             return
-        self.last = now
-        rate = (step - self.start) / max(now - self.t0, 1e-9)
+        rate = (step - self.last_step) / max(now - self.last_time, 1e-9)  # since the last line
+        self.last_time, self.last_step = now, step
         eta = (self.total - step) / rate if rate > 0 else float("inf")
         shown = " ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in metrics.items())
         self.log(f"step {step}/{self.total} | {rate:.1f}/s | ETA {eta / 60:.1f} min | {shown}")

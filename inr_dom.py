@@ -2063,7 +2063,8 @@ def report_rollouts(task: str, policy: str, episodes: int, cfg: Config, out_dir:
           f"({steps / (time.perf_counter() - t0):.0f} env steps/s)")
     truncations = [r["truncation"].split(":")[0] for r in results if r["truncation"]]
     if truncations:
-        print(f"  simulator truncations: {dict(zip(*np.unique(truncations, return_counts=True)))}")
+        counts = {k: truncations.count(k) for k in sorted(set(truncations))}
+        print(f"  simulator truncations (episodes ended early by the simulator's guards): {counts}")
     if render and frames:
         os.makedirs(out_dir, exist_ok=True)
         path = os.path.join(out_dir, f"{task}_{policy}_episode.png")

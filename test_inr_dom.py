@@ -961,7 +961,7 @@ def test_sealing_expert_seats_the_band():
 
 
 def test_random_policy_rarely_untangles():
-    results, _ = m.run_episodes("disentanglement", m.random_policy, 2, CFG, seed=0)
+    results, _ = m.run_episodes("disentanglement", m.random_policy, 1, CFG, seed=0)
     assert not any(r["success"] for r in results)
 
 

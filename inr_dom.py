@@ -120,7 +120,7 @@ class Config:
     n_z: int = 64  # latent size N_z (Sec. III-B)
     encoder_widths: tuple[int, ...] = (64, 128, 256)  # PointNet shared per-point MLP widths (paper: 64-64-64-128-1024)
     encoder_logvar_bound: float = 10.0  # |log sigma^2| clamp of the encoder head (numerical safety)
-    encoder_logvar_init: float = -6.0  # initial log sigma^2 (bias of the head): sigma starts at 0.05
+    encoder_logvar_init: float = -12.0  # initial log sigma^2 (bias of the head): sigma starts at 0.0025
     hyper_hidden: int = 256  # hypernetwork Psi hidden width (Sec. III-B)
     hyper_layers: int = 3  # hypernetwork Psi hidden layers (Sec. III-B)
     hyper_out_weight_scale: float = 1e-2  # factor on Psi's Kaiming-init output weights (SIREN hypernet)
@@ -139,12 +139,13 @@ class Config:
     lambda_kl: float = 1e-3  # l2: L_KL weight (KL ~160 at the initial sigma: 0.16, <1 % of L_SDF)
     lambda_weight: float = 1e2  # l3: L_weight weight (SIREN's hypernet fw_weight, same normalisation)
     lambda_cns: float = 1e1  # l4: L_cns weight (error 1 per latent dim costs 10, ~L_SDF/4 when fitted)
-    stage1_lr: float = 1e-4  # Adam learning rate of Stage I (SIREN's SDF rate)
+    stage1_lr: float = 3e-4  # Adam learning rate of Stage I (SIREN's SDF rate is 1e-4; measured, Sec. 11)
     stage1_grad_clip: float = 1.0  # gradient-norm clip of a Stage I step (SIREN's hypernet clip_grad)
     extract_candidates: int = 32  # candidate points per requested surface point (extraction)
     extract_iters: int = 10  # Newton projections x <- x - f grad f / |grad f|^2
     extract_tol: float = 2e-3  # keep projected points with |f| below this (normalised units)
-    extract_bound: float = 1.0  # candidates are drawn uniformly in [-bound, bound]^3
+    extract_bound: float = 1.0  # Newton iterates are clamped to [-bound, bound]^3 (the frame cube)
+    extract_box_margin: float = 0.02  # candidates uniform in the partial cloud's box +- this [m]; <0: whole cube
     extract_link_radius: float = 0.05  # level-set points closer than this are one component
     # --- Stage I data set (Sec. IV-A "Occlusion recovery") -----------------------------------------
     data_pairs_per_type: int = 64  # (partial, complete) pairs per band type (paper: 10,000)
@@ -166,9 +167,9 @@ class Config:
     data_n_uniform: int = 256  # uniform off-surface queries per shape (paper: 1024)
     data_near_sigma: float = 0.005  # std of the near-surface offsets, per axis [m]
     data_box_margin: float = 0.05  # uniform queries: bounding box of p-bar +- this [m] ...
-    data_uniform_frame_fraction: float = 0.5  # ... except this share, uniform in the whole frame cube
+    data_uniform_frame_fraction: float = 0.1  # ... except this share, uniform in the whole frame cube
     # --- Stage I pre-training loop ------------------------------------------------------------------
-    pretrain_steps: int = 300  # optimiser steps of `pretrain` (CPU budget; the paper does not say)
+    pretrain_steps: int = 700  # optimiser steps of `pretrain` (CPU budget: ~65 s on one core)
     pretrain_batch: int = 8  # shapes per batch (drawn without replacement within a batch)
     pretrain_resample_queries: bool = True  # fresh queries per batch from the stored p-bar
     pretrain_log_every: int = 25  # progress line + metrics record every this many steps
@@ -2110,9 +2111,18 @@ def report_rollouts(task: str, policy: str, episodes: int, cfg: Config, out_dir:
 #   moves theta by up to ~lr * sum|h| ~ 200 lr, against lr for a SIREN's own weights. Measured,
 #   300 steps on the torus, 3 seeds: L_SDF 37/34/36 and zero-set accuracy 0.004 here, against
 #   54/56/49 and 0.011 folded.
-# - The log-variance head starts at log sigma^2 = -6 (sigma = 0.05). At sigma = 1 the sampled z
+# - The log-variance head starts at log sigma^2 = -12 (sigma = 0.0025). At sigma = 1 the sampled z
 #   shifts the first-layer phases by ~2 rad every step, the generated SDF is new noise each step
 #   and the fit ends at L_SDF 220 with the normal term near its random value (95 of ~100).
+# - Encoder init: Kaiming-normal (fan-in) per-point layers and mu head, zero biases (the FCBlock
+#   rule used for Psi). With nn.Linear's default init the embedding collapsed on the band data:
+#   across held-out shapes mu varied by 0.006 per dimension (below the sampling noise sigma 0.05),
+#   theta by 7e-5, i.e. the decoder fitted one mean SDF of all bands and L_cns sat at 0. Measured,
+#   one fold (held out ID10-CSD2, 300 steps, box extraction of Sec. 11, 16 shapes): CD / EMD
+#   18.0 / 31.3 mm (default init, sigma 0.05), 17.6 / 31.5 (sigma 0.0025), 14.2 / 25.0 (Kaiming +
+#   sigma 0.0025, mu spread 0.09); a mu head 3x / 10x larger was worse (15.4 / 28.4; 21.6 / 35.2,
+#   eikonal term 2,000). Lowering lambda_cns to 0.1 or raising the output scale to 0.1 changed
+#   nothing (18.3 / 31.8, 18.3 / 31.7).
 #
 # Coordinate frame. SIREN expects coordinates in about [-1, 1]. The simulator works in metres and
 # the bands span ~6-40 cm (up to 2x stretch), so every point set (partial and complete clouds,
@@ -2147,7 +2157,11 @@ def report_rollouts(task: str, policy: str, episodes: int, cfg: Config, out_dir:
 #
 # Surface extraction (evaluation, Sec. IV-A) replaces marching cubes by Newton projection of
 # random points onto the zero level set, keeping the level-set components that the observed
-# cloud lies on (SIREN's far field is constrained only by the eikonal term and a short fit leaves
+# cloud lies on. Candidates are drawn in the observed cloud's box +- extract_box_margin (a bounded
+# marching-cubes grid around where the band can be: on the data set the complete cloud leaves the
+# partial cloud's box by 6-12 mm on average (max over a shape), 53 mm at worst, ID14 types); on
+# the 0.6 m cube SIREN's far-field zero sets are extracted too. Measured (ID10-CSD2 held out, 300
+# steps, old init): CD 61 mm on the whole cube, 27 mm at margin 5 cm, 18 mm at 2 cm (SIREN's far field is constrained only by the eikonal term and a short fit leaves
 # spurious zero crossings away from the data; measured on the torus fit after 300 steps: about
 # half of the projected points lay on such crossings, mean true |SDF| of the extracted points
 # 0.30 without the filter, 0.004 with it).
@@ -2194,7 +2208,12 @@ class PointNetVAE(nn.Module):
         self.shared = nn.ModuleList(nn.Linear(a, b) for a, b in itertools.pairwise(widths))
         self.mu_head = nn.Linear(widths[-1], cfg.n_z)
         self.logvar_head = nn.Linear(widths[-1], cfg.n_z)
-        with torch.no_grad():
+        with torch.no_grad():  # Kaiming init (see the section comment: nn.Linear's default collapses z)
+            for layer in self.shared:
+                nn.init.kaiming_normal_(layer.weight, nonlinearity="relu", mode="fan_in")
+                nn.init.zeros_(layer.bias)
+            nn.init.kaiming_normal_(self.mu_head.weight, nonlinearity="linear", mode="fan_in")
+            nn.init.zeros_(self.mu_head.bias)
             self.logvar_head.bias.fill_(cfg.encoder_logvar_init)
         self.logvar_bound = cfg.encoder_logvar_bound
 
@@ -2524,16 +2543,27 @@ def observed_components(level_points: np.ndarray, partial: np.ndarray, radius: f
     return np.isin(labels, supported)
 
 
+def extraction_box(partial: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """(lo (3,), hi (3,)), normalised frame: the box of the observed cloud (N, 3) +- extract_box_margin
+    metres, clipped to [-extract_bound, extract_bound]^3; the whole cube if the margin is negative."""
+    b = cfg.extract_bound
+    if cfg.extract_box_margin < 0:
+        return np.full(3, -b), np.full(3, b)
+    m = cfg.extract_box_margin / cfg.frame_half_size  # metres -> normalised units
+    return np.maximum(partial.min(axis=0) - m, -b), np.minimum(partial.max(axis=0) + m, b)
+
+
 def extract_surface_points(model: INR, partial, cfg: Config, n_points: int,
                            rng: np.random.Generator) -> np.ndarray:
     """Points on the zero level set of Omega(., Phi(partial)) (normalised frame), (n_points, 3).
 
     Stands in for the paper's marching cubes (Sec. IV-A): n_points * extract_candidates points
-    uniform in [-extract_bound, extract_bound]^3 are projected onto the zero level set
+    are projected onto the zero level set
     (`project_to_zero_level`); those ending with |f| < extract_tol and on a level-set component
     that touches the observed cloud (`observed_components`, extract_link_radius; 0 disables)
     are kept, and n_points of them are drawn without replacement. `partial` (N, 3) or (1, N, 3),
-    normalised frame. Raises ValueError if fewer than n_points survive."""
+    normalised frame. Candidates: uniform in `extraction_box` (the observed cloud's box + margin).
+    Raises ValueError if fewer than n_points survive."""
     if n_points < 1:
         raise ValueError(f"n_points must be >= 1, got {n_points}")
     partial = torch.as_tensor(partial, dtype=torch.float32)
@@ -2549,7 +2579,8 @@ def extract_surface_points(model: INR, partial, cfg: Config, n_points: int,
             z = model.embed(partial)  # mu, (1, N_z)
             theta = model.hyper(z)  # (1, N_theta)
         n_cand = n_points * cfg.extract_candidates
-        x = rng.uniform(-cfg.extract_bound, cfg.extract_bound, size=(1, n_cand, 3))
+        lo, hi = extraction_box(partial[0].numpy().astype(float), cfg)
+        x = rng.uniform(lo, hi, size=(1, n_cand, 3))
         x, f = project_to_zero_level(model, torch.as_tensor(x, dtype=torch.float32), z, theta, cfg)
     finally:
         model.train(was_training)
@@ -2606,8 +2637,10 @@ def extract_surface_points(model: INR, partial, cfg: Config, n_points: int,
 #      whole domain). Measured: at the CPU budget this did not clean the far field; with or
 #      without cube points, after 300 steps 55-85 % of the extraction's Newton candidates
 #      converged onto spurious zero sets (|f| ~ 0.1 normalised over most of the cube, where the
-#      true SDF is 0.3-1). Everything is stored in metres; the model's frame is applied when a
-#      batch is built.
+#      true SDF is 0.3-1). Since the extraction samples only the observed box (Sec. 8) the default
+#      share is 0.1 (measured, one fold, 300 steps: CD / EMD 12.5 / 22.6 mm against 12.9 / 23.4 at
+#      0.5). Everything is stored in metres; the model's frame is applied when a batch is built.
+#      The frame cannot shrink: bands reach |x| = 0.26 m (ID14 at 2x stretch, span up to 0.52 m).
 # Queries: training draws fresh surface/near/uniform queries for every batch from the stored
 # complete cloud and normals (`sample_queries`, the same function that made the stored set;
 # pretrain_resample_queries = False uses the stored set and the first data_n_surface complete
@@ -2627,7 +2660,7 @@ DATA_FORMAT_VERSION = 1  # bump when the generator below changes what it produce
 TASK_AND_STAGE2_PREFIXES = ("max_episode_steps", "delta_", "reward_", "random_band_prob", "seal_",
                             "groove_", "install_", "cylinder_", "pole_", "loop_stretch", "sac_",
                             "cl_", "replay_", "rlpd_", "ft_", "checkpoint_every", "log_every")
-_NOT_DATA_FIELD_PREFIXES = ("n_z", "encoder_", "hyper_", "siren_", "frame_", "sdf_", "skel_",
+_NOT_DATA_FIELD_PREFIXES = ("n_z", "encoder_", "hyper_", "siren_", "sdf_", "skel_",
                             "lambda_", "stage1_", "extract_", "pretrain_", "eval_", "loo_",
                             "data_cache_dir", "seed", "control_hz", "watchdog_s",
                             *TASK_AND_STAGE2_PREFIXES)
@@ -2942,7 +2975,7 @@ _RESUME_FREE_FIELDS = frozenset({"pretrain_steps", "pretrain_log_every", "pretra
                                  "data_cache_dir", "eval_points", "eval_samples",
                                  "eval_extract_attempts", "loo_dir",
                                  "extract_candidates", "extract_iters", "extract_tol",
-                                 "extract_bound", "extract_link_radius"})
+                                 "extract_bound", "extract_link_radius", "extract_box_margin"})
 _TRAIN_KEYS = ("partial", "complete", "normals", "complete_np", "medial", "near", "uniform",
                "box_lo", "box_hi")
 
@@ -3179,14 +3212,18 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
 #   point, landed on it) is counted as a failure and left out of the means (the count is reported
 #   in the table, never hidden).
 # - Randomness: sample i uses np.random.default_rng([seed, i]) for its subsets and candidates.
-# Measured (2 shared cores, CPU default: 64 pairs per type, 300 steps of batch 8, ~10 it/s): a
-# fold (two trainings of 300 steps on 8 x 64 pairs + scoring 32 held-out shapes twice) takes
-# ~100 s once the data are cached (generating all nine types takes ~35 s once), so the
-# nine-fold study takes ~15 min. Held out ID6-CSD1 / ID6-CSD2, CD in mm: INR-DOM 49.7 / 50.5,
-# -skel 56.8 / 41.3, copy-input 4.7 / 7.4 (EMD 99 / 107, 114 / 86, 10.6 / 13.8). At this budget
-# the reconstruction is ~10x worse than copying the input: the extracted component includes
-# the spurious zero sets of the short fit that touch the band. 1,500 steps did not change that
-# (CD 48 mm held out, 53 mm on a seen type).
+# Measured (one core, CPU default: 64 pairs per type, 700 steps of batch 8 at lr 3e-4, ~11 it/s):
+# a fold (two trainings on 8 x 64 pairs + scoring 32 held-out shapes twice) takes 110-122 s once
+# the data are cached (all nine types: ~22 s once). CD / EMD in mm, INR-DOM | -skel | copy input:
+#   ID6-CSD1   9.71 / 17.08 |  8.88 / 17.30 |  4.68 / 10.55
+#   ID10-CSD2 12.34 / 22.00 | 12.12 / 21.61 |  8.18 / 15.48
+#   ID14-CSD3 15.43 / 29.14 | 15.29 / 28.36 | 11.59 / 21.91
+# The reconstruction is still ~1.5x worse than copying the input (before the encoder init and the
+# box extraction: ~50 / ~100 mm, 10x). Each half of CD is ~11 mm (reconstruction -> p-bar and
+# p-bar -> reconstruction alike): the fitted SDF is ~3 mm off on the training surfaces too
+# (L_SDF value term 31 = 3e3 x 0.010 normalised) with normals at 1 - cos ~ 0.37, so the limit is
+# the fit at this budget, not the extraction. Tried, no better: lr 1e-3, sdf_alpha 300 (14.9 mm),
+# 700 instead of 300 steps gains ~1 mm; margin 1 cm instead of 2 cm gains ~1 mm.
 def _subsample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     if len(points) < n:
         raise ValueError(f"cannot subsample {len(points)} points to {n} (eval_points too large)")

@@ -1035,14 +1035,19 @@ def test_generated_siren_starts_at_siren_init():
     for W in (W2, W3, W4):
         assert W.abs().max() <= bound and W.abs().max() > 0.9 * bound
     assert b1.abs().max() <= 1 / math.sqrt(n_in) and b2.abs().max() <= 1 / math.sqrt(w)
-    # theta = bias + 1e-2 * Kaiming(W) h: for the initial encoder's z the generated weights stay
-    # within a fraction of the hidden weights' own spread of SIREN's init
+    # theta = bias + 1e-2 * Kaiming(W) h: for the initial (Kaiming) encoder's z of band-sized
+    # clouds (+-0.3 normalised, 9 cm at s = 0.3 m) the generated weights stay within the hidden
+    # weights' own spread of SIREN's init (measured 1.2x; the nn.Linear-init encoder gave 0.1x but
+    # collapsed z, see Sec. 8), and z separates differently placed clouds
     model = m.INR(cfg, seed=0)
-    pts = torch.rand(4, 200, 3, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    pts = 0.3 * (torch.rand(4, 200, 3, generator=torch.Generator().manual_seed(0)) * 2 - 1)
     with torch.no_grad():
         z = model.encode(pts, torch.Generator().manual_seed(1))[0]
         delta = model.hyper(z) - model.hyper.out.bias
-    assert 0 < delta.std() < 0.5 * W2.std()
+        mu_a = model.embed(pts)
+        mu_b = model.embed(pts + torch.tensor([0.3, 0.0, 0.0]))
+    assert 0 < delta.std() < 1.5 * W2.std()
+    assert (mu_a - mu_b).norm(dim=-1).min() > 0.1 * mu_a.norm(dim=-1).max()
 
 
 # ------------------------------------------------------------------------------ encoder

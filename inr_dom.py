@@ -4341,6 +4341,62 @@ def run_pipeline(task: str, cfg: Config, ablation: str, out_dir: str, resume: bo
     return fine_tune(task, cfg, ablation, out_dir, encoder_state, resume=resume, log=log)
 
 
+VARIANTS = {"none": "INR-DOM", "no-contrastive": "INR-DOM -cl", "no-pretrain": "INR-DOM -p"}
+
+
+def _table1_job(job) -> dict:
+    """One Table I cell and seed, in a worker process (its own log file under its out dir)."""
+    task, ablation, seed, cfg, out = job
+    torch.set_num_threads(1)
+    os.makedirs(out, exist_ok=True)
+    done = os.path.join(out, "result.json")
+    if os.path.exists(done):  # finished before: resume by skipping
+        with open(done) as f:
+            return json.load(f)
+    with open(os.path.join(out, "log.txt"), "a") as f:
+        def log(line):
+            f.write(line + "\n")
+            f.flush()
+        return run_pipeline(task, cfg.replace(seed=seed), ablation, out, resume=True, log=log)
+
+
+def experiment_table1(cfg: Config, seeds=(0, 1, 2), tasks=TASKS, workers: int = 2,
+                      root: str = "runs/table1", log: Callable = print) -> dict:
+    """Table I at CPU scale: the three variants x tasks, the same budget and seeds for all, success
+    over cfg.ft_eval_episodes fresh test episodes, mean and spread over `seeds`. Independent
+    trainings run `workers` at a time; finished cells are kept, so a rerun resumes."""
+    import multiprocessing
+
+    log(f"[table1] Stage I once for all cells ({cfg.pretrain_steps} steps; reused when cached)")
+    pretrain(cfg, BAND_TYPES, stage1_dir(cfg), resume=True, log=log)
+    jobs = [(task, ablation, seed, cfg, os.path.join(root, f"{task}-{ablation}-s{seed}"))
+            for task in tasks for ablation in VARIANTS for seed in seeds]
+    results, t0 = [], time.perf_counter()
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        for k, result in enumerate(pool.imap(_table1_job, jobs), 1):
+            results.append(result)
+            elapsed = time.perf_counter() - t0
+            log(f"[table1] {k}/{len(jobs)} {result['task']} {VARIANTS[result['ablation']]}: success "
+                f"{result['success']:.2f} | ETA {(len(jobs) - k) * elapsed / k / 60:.0f} min")
+    cells = {}
+    for (task, ablation, seed, *_), result in zip(jobs, results):
+        cells.setdefault((ablation, task), []).append(100 * result["success"])
+    header = "| variant | " + " | ".join(tasks) + " |\n|---|" + "---|" * len(tasks)
+    rows = ["| " + name + " | " + " | ".join(
+        f"{np.mean(cells[(a, t)]):.0f} +- {np.std(cells[(a, t)]):.0f}" for t in tasks) + " |"
+        for a, name in VARIANTS.items()]
+    table = header + "\n" + "\n".join(rows)
+    os.makedirs(root, exist_ok=True)
+    with open(os.path.join(root, "table1.md"), "w") as f:
+        f.write(f"Success rate [%] over {cfg.ft_eval_episodes} test episodes, mean +- std over "
+                f"seeds {list(seeds)}\n\n{table}\n")
+    with open(os.path.join(root, "table1.json"), "w") as f:
+        json.dump([{"task": j[0], "ablation": j[1], "seed": j[2], **r} for j, r in zip(jobs, results)],
+                  f, indent=1)
+    log(table)
+    return {"table": table, "cells": {f"{a}/{t}": v for (a, t), v in cells.items()}}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="inr_dom.py", description="INR-DOM reference at CPU scale. `--task TASK` alone runs "
@@ -4349,8 +4405,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ablation", choices=ABLATIONS, default="none",
                    help="none = INR-DOM, no-pretrain = INR-DOM -p, no-contrastive = INR-DOM -cl")
     p.add_argument("--stage", choices=["pretrain"], help="run only Stage I pre-training")
-    p.add_argument("--experiment", choices=["recon"], help="recon: the leave-one-out "
-                   "reconstruction table (INR-DOM, -skel, copy-the-input floor)")
+    p.add_argument("--experiment", choices=["recon", "table1"], help="recon: the leave-one-out "
+                   "reconstruction table (INR-DOM, -skel, copy-the-input floor); table1: the three "
+                   "variants x three tasks x --seeds, to runs/table1/")
+    p.add_argument("--seeds", type=int, default=3, help="training seeds of --experiment table1")
+    p.add_argument("--workers", type=int, default=2, help="parallel trainings of table1")
     p.add_argument("--steps", type=int, default=Config.ft_steps, help="Stage II environment steps")
     p.add_argument("--pretrain-steps", type=int, default=Config.pretrain_steps,
                    help="Stage I optimiser steps")
@@ -4413,6 +4472,14 @@ def main(argv=None) -> int:
             with open("runs/recon.json", "w") as f:
                 json.dump(result["rows"], f, indent=1)
             print("wrote runs/recon.md and runs/recon.json")
+            return 0
+        if args.experiment == "table1":
+            if args.seeds < 1 or args.workers < 1:
+                print("error: --seeds and --workers must be >= 1", file=sys.stderr)
+                return 2
+            root = "runs/smoke-table1" if args.smoke else "runs/table1"
+            experiment_table1(cfg, tuple(range(args.seed, args.seed + args.seeds)),
+                              workers=args.workers, root=root)
             return 0
         if args.task is not None:
             out = args.out or os.path.join("runs", ("smoke-" if args.smoke else "")

@@ -2252,3 +2252,18 @@ def test_resume_continues_from_the_checkpoint(tmp_path):
                           log=logs.append)
     assert any("resumed from" in line and "step 40" in line for line in logs)
     assert resumed["steps"] == cfg.ft_steps
+
+
+def test_table1_experiment_runs_and_resumes(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    cfg = smoke_cfg(tmp_path)
+    root = str(tmp_path / "table1")
+    first = m.experiment_table1(cfg, seeds=(0,), tasks=("disentanglement",), workers=2, root=root,
+                                log=lambda s: None)
+    assert first["table"].count("\n") == 4  # header, rule and the three variants
+    assert set(first["cells"]) == {f"{a}/disentanglement" for a in m.VARIANTS}
+    assert all(0 <= v[0] <= 100 for v in first["cells"].values())
+    again = m.experiment_table1(cfg, seeds=(0,), tasks=("disentanglement",), workers=1, root=root,
+                                log=lambda s: None)
+    assert again == first  # finished cells are kept: a rerun resumes, same numbers
+    assert (tmp_path / "table1" / "table1.md").exists()

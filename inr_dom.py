@@ -8,8 +8,17 @@ Read it top to bottom like the paper:
   2. Geometry utilities            FPS, Chamfer, EMD, closed-tube SDF (Sec. IV-A)
   3. The 2.5D band simulator       pymunk particles + derived heights + crossings (Sec. IV-A)
   4. Panda velocity interface      simulated gripper and a real-robot adapter (Sec. III-C, IV-B)
-  5. Depth camera                  partial point clouds by z-buffer (Sec. III-A, IV-A)
-  ...                              tasks, model, Stage I, Stage II, CLI follow in later sections
+  5. Depth camera                  partial point clouds by ray-cast z-buffer (Sec. III-A, IV-A)
+  6. Tasks                         sealing, installation, disentanglement; Eq. (5) (Sec. IV-A)
+  7. Scripted experts              privileged solvers that act through the action space
+  8. Model and Stage I losses      PointNet-VAE, hypernetwork, SIREN; Eq. (1)-(4) (Sec. III-B)
+  9. Stage I data                  the random-manipulation data set (Sec. IV-A)
+ 10. Stage I pre-training          batches, progress, checkpoints, resumption
+ 11. Reconstruction evaluation     CD / EMD, leave-one-out, -skel, copy-input floor (Sec. IV-A)
+ 12. Stage II                      SAC, episode replay, DTW key assignment, InfoNCE; Eq. (6)
+ 13. Stage II pipeline             fine-tuning, ablations, evaluation (Sec. III-C, IV-A)
+ 14. Benchmarks                    `--bench sim`
+ 15. CLI                           `--task`, `--stage`, `--experiment`, `--expert`, `--smoke`
 
 Run `python inr_dom.py --help` for the command line.  Units are metres, seconds, kilograms; the
 table is the plane z = 0, x right, y away from the camera, z up.
@@ -504,7 +513,7 @@ def cross2(u, v):
 # resting on it whose centre has passed the edge tips off, outward (LOW, pushed out radially).
 #
 # Crossings make the projected knot diagram honest. Band particles collide with each other, except
-# chain neighbours, through one `pre_solve` callback. On first contact of a pair (i, j) it decides:
+# chain neighbours, through one `begin` callback. On first contact of a pair (i, j) it decides:
 #   rule 2: a pair next to an existing crossing entry inherits its over/under order;
 #   rule 3: ... unless the neighbouring entries disagree (two equal-sign crossings of a real twist
 #           meeting): then the pair collides, and the twist cannot undo itself;
@@ -516,9 +525,10 @@ def cross2(u, v):
 #   opposite signs) needs no code: its two crossings slide together and the entries merge.
 # The signed twist count T is computed from centre-line segment intersections, the over/under of
 # each intersection read from the crossing table (rule 6). T may change only by a jaw event
-# (Sec. 4 below); any other change, or an intersection with no table entry (a strand passed
-# through another), ends the episode with that reason. Sign convention: with t_over and t_under
-# the strand tangents in particle-index order, a crossing's sign is sign((t_over x t_under) . z).
+# (`BandSim.jaw_event`, driven by the gripper's yaw, section 4); any other change, or an
+# intersection with no table entry (a strand passed through another), ends the episode with that
+# reason. Sign convention: with t_over and t_under the strand tangents in particle-index order, a
+# crossing's sign is sign((t_over x t_under) . z); a +180 degree yaw adds +1.
 
 BAND, CATEGORY_BITS = 1, 15  # shape-filter bit of band particles; obstacle height classes < 15
 
@@ -4306,7 +4316,7 @@ def print_bench_sim(cfg: Config):
 
 
 # ==================================================================================================
-# CLI
+# 15. CLI: `--task`, `--stage`, `--experiment`, `--expert`, `--smoke` (see `--help`)
 # ==================================================================================================
 
 

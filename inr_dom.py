@@ -87,6 +87,7 @@ class Config:
     jaw_margin: int = 2  # particles beside the held ones that count as inside the jaws (rule 4)
     lobe_particles: int = 6  # arc (in particles, each strand) of a lobe turned by a jaw event
     ramp_particles: int = 2  # particles per strand placed on the axis where the new crossing is
+    twist_spacing: int = 5  # particles between a new crossing and an equal one it joins (a twist)
     v_max: float = 0.15  # end-effector speed limit [m/s]
     w_max: float = math.pi / 2  # end-effector angular speed limit [rad/s]
     workspace_lo: tuple = (-0.30, -0.30, 0.0)  # workspace box, lower corner [m]
@@ -1002,14 +1003,16 @@ class BandSim:
         Cancel: if the nearest crossing X between the strands leaving the jaws has sign -direction,
         mirror the lobe (jaws to X) across the line from X through the lobe's centroid, move the
         particles next to X to their strand's new side, and drop X.
-        Create: if there is no such crossing, turn the lobe (`lobe_particles` long, rooted at its
+        Create: otherwise turn the lobe (`lobe_particles` long, rooted at its
         narrowest neck) by 180 degrees about the line from its root through its centroid: in
         projection a mirror with over/under swapped inside the lobe; the strands re-join the band
         through a ramp where they cross once, on top the strand that gives the new crossing the
         sign `direction`.
+        If X has the sign the turn adds, the lobe is turned with X inside it and the new crossing
+        is put `twist_spacing` particles beyond X (a real, double twist).
         The event is deferred (returns False) if it would put a resting particle into an obstacle,
-        if it would not change T by exactly `direction` (checked on the moved state before it is
-        committed), or if X has the sign the turn would add (see the comment there).
+        or if it would not change T by exactly `direction` (checked on the moved state before it
+        is committed).
         """
         n, xy = self.n, self.xy()
         h0, h1 = self._strand_offsets()
@@ -1023,10 +1026,14 @@ class BandSim:
             lobe_a, lobe_b = range(1, ka + 1), range(1, kb + 1)
             axis_end = (xy[A(ka)] + xy[B(kb)]) / 2
         elif x is not None:
-            # X has the sign this turn would add: the new crossing would sit beside an equal one
-            # at the jaws, where the 2.5D table cannot keep two equal crossings of the same two
-            # strands apart (prototype: they leak). The event waits; see README "Deviations".
-            return False
+            # X has the sign this turn would add: turn the lobe with X inside it and put the new
+            # crossing `twist_spacing` particles beyond X, so the two equal crossings of this
+            # real twist are apart and rule 3 (conflicting neighbours collide) keeps them.
+            k = max(x[0], x[1]) + self.cfg.twist_spacing
+            if k > free:
+                return False
+            lobe_a = lobe_b = range(1, k + 1)
+            axis_end = (xy[A(k)] + xy[B(k)]) / 2
         else:
             sep = lambda k: np.linalg.norm(xy[A(k)] - xy[B(k)])
             first = self.cfg.jaw_margin + 1  # root at the lobe's narrowest neck past the jaws

@@ -2267,3 +2267,15 @@ def test_table1_experiment_runs_and_resumes(tmp_path, monkeypatch):
                                 log=lambda s: None)
     assert again == first  # finished cells are kept: a rerun resumes, same numbers
     assert (tmp_path / "table1" / "table1.md").exists()
+
+
+@pytest.mark.parametrize("k", [-1, 1])
+def test_yaw_the_wrong_way_adds_a_half_twist(k):
+    """From T = k, a turn in k's own direction makes T = 2k (a real twist), then undoing works."""
+    sim = looped_sim(k)
+    grasp_right_tip_and_lift(sim)
+    yaw(sim, np.sign(k) * math.pi)
+    assert sim.twist() == 2 * k and sim.events == 1
+    for expected in (k, 0):
+        yaw(sim, -np.sign(k) * math.pi)
+        assert sim.twist() == expected

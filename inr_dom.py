@@ -2068,8 +2068,6 @@ def random_policy(env) -> Callable:
 def report_rollouts(task: str, policy: str, episodes: int, cfg: Config, out_dir: str = "runs",
                     render: bool = False) -> dict:
     """`--task T --expert N` / `--random N`: success rate and mean episode length, printed."""
-    import os
-
     factory = expert_policy if policy == "expert" else random_policy
     t0 = time.perf_counter()
     results, frames = run_episodes(task, factory, episodes, cfg, seed=cfg.seed, frames_of_first=render)
@@ -3046,9 +3044,7 @@ def save_stage1_checkpoint(path, model, optimiser, step, rng, generator, cfg, ba
             "optimiser": optimiser.state_dict(), "numpy_rng": rng.bit_generator.state,
             "torch_rng": generator.get_state(), "config": asdict(cfg),
             "band_types": _band_list(band_types), "seed": int(seed)}
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    torch.save(ckpt, tmp)
-    os.replace(tmp, path)
+    save_checkpoint(str(path), ckpt)
 
 
 def read_stage1_checkpoint(path) -> dict:
@@ -4092,12 +4088,12 @@ class Progress:
 
 
 def save_checkpoint(path: str, state: dict) -> None:
-    """Write atomically (a crash mid-write never leaves a corrupt checkpoint behind)."""
-    import os
-
+    """Write atomically (a temporary file renamed over `path`): a crash or a concurrent writer
+    never leaves a corrupt checkpoint behind. Used by Stage I and Stage II."""
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    torch.save(state, path + ".tmp")
-    os.replace(path + ".tmp", path)
+    tmp = f"{path}.tmp{os.getpid()}"
+    torch.save(state, tmp)
+    os.replace(tmp, path)
 
 
 def load_checkpoint(path: str, cfg: Config, kind: str) -> dict:
@@ -4108,7 +4104,7 @@ def load_checkpoint(path: str, cfg: Config, kind: str) -> dict:
         raise ValueError(f"checkpoint {path} is corrupt or not a checkpoint ({error})") from None
     if not isinstance(state, dict) or state.get("kind") != kind:
         raise ValueError(f"checkpoint {path} is not a {kind} checkpoint")
-    theirs, ours = state.get("config") or {}, config_dict(cfg)
+    theirs, ours = state.get("config") or {}, asdict(cfg)
     diff = sorted(k for k in set(theirs) | set(ours)
                   if k not in STAGE2_RESUME_FREE_FIELDS and theirs.get(k) != ours.get(k))
     if diff:
@@ -4119,10 +4115,6 @@ def load_checkpoint(path: str, cfg: Config, kind: str) -> dict:
 # A resumed run may extend its budget or change how often it reports; nothing else.
 STAGE2_RESUME_FREE_FIELDS = frozenset({"ft_steps", "ft_eval_episodes", "eval_seed", "log_every_s",
                                        "checkpoint_every_episodes"})
-
-
-def config_dict(cfg: Config) -> dict:
-    return {f.name: getattr(cfg, f.name) for f in fields(cfg)}
 
 
 def agent_state(agent: SACAgent) -> dict:
@@ -4150,9 +4142,6 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
               encoder_state: dict | None = None, resume: bool = False, log: Callable = print) -> dict:
     """Stage II: SAC + InfoNCE fine-tuning on `task` for cfg.ft_steps environment steps, then the
     evaluation. Returns the metrics; writes metrics.jsonl and checkpoint.pt under out_dir."""
-    import json
-    import os
-
     if ablation not in ABLATIONS:
         raise ValueError(f"unknown ablation {ablation!r}; valid: {', '.join(ABLATIONS)}")
     if cfg.ft_steps < 1 or cfg.ft_eval_episodes < 1 or cfg.ft_demos < 0 or cfg.sac_utd_ratio < 1:
@@ -4192,7 +4181,7 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
         os.remove(metrics_path)
 
     def checkpoint():
-        save_checkpoint(ckpt_path, {"kind": f"stage2-{task}-{ablation}", "config": config_dict(cfg),
+        save_checkpoint(ckpt_path, {"kind": f"stage2-{task}-{ablation}", "config": asdict(cfg),
                                     "agent": agent_state(agent), "online": dict(online.__dict__),
                                     "rng": rng.bit_generator.state, "step": step, "episode": episode})
 
@@ -4340,7 +4329,7 @@ SMOKE = {  # `--smoke`: every stage at a tiny size, end to end in well under a m
 def stage1_dir(cfg: Config, root: str = "runs") -> str:
     """Where the Stage I checkpoint of this config lives: one directory per Stage I config, so a
     second `--task` run reuses it (fields of the tasks and of Stage II do not count)."""
-    keep = {k: v for k, v in config_dict(cfg).items() if not k.startswith(TASK_AND_STAGE2_PREFIXES)}
+    keep = {k: v for k, v in asdict(cfg).items() if not k.startswith(TASK_AND_STAGE2_PREFIXES)}
     digest = hashlib.sha1(json.dumps(keep, sort_keys=True, default=str).encode()).hexdigest()[:10]
     return os.path.join(root, f"stage1-{digest}")
 

@@ -18,7 +18,8 @@ Read it top to bottom like the paper:
  12. Stage II                      SAC, episode replay, DTW key assignment, InfoNCE; Eq. (6)
  13. Stage II pipeline             fine-tuning, ablations, evaluation (Sec. III-C, IV-A)
  14. Benchmarks                    `--bench sim`
- 15. CLI                           `--task`, `--stage`, `--experiment`, `--expert`, `--smoke`
+ 15. Figures                       reward curves, occlusion recovery, latent map (Sec. IV-A)
+ 16. CLI                           `--task`, `--stage`, `--experiment`, `--expert`, `--smoke`
 
 Run `python inr_dom.py --help` for the command line.  Units are metres, seconds, kilograms; the
 table is the plane z = 0, x right, y away from the camera, z up.
@@ -191,6 +192,8 @@ class Config:
     loo_dir: str = "runs/loo"  # output directory of the leave-one-out study
     # --- Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A) ---------------------------
     sac_hidden: tuple[int, ...] = (256, 128, 64)  # actor and critic MLP widths, ReLU (Sec. IV-A)
+    sac_critic_layer_norm: bool = True  # LayerNorm in the Q heads (RLPD: bounds Q off the data)
+    sac_bc_weight: float = 0.4  # weight of a BC term on demonstration rows, x mean |Q| (TD3+BC: 1 / 2.5); 0 = off
     sac_gamma: float = 0.99  # discount factor
     sac_tau: float = 0.005  # Polyak rate of the target Q heads
     sac_lr_critic: float = 3e-4  # Adam learning rate of the Q heads and the encoder
@@ -219,6 +222,10 @@ class Config:
     eval_seed: int = 90_000  # first seed of the test episodes (disjoint from training seeds)
     checkpoint_every_episodes: int = 10  # Stage II checkpoint period
     log_every_s: float = 10.0  # seconds between progress lines
+    # --- figures (`--experiment figures`) -----------------------------------------------------------
+    fig_dir: str = "runs/figures"  # where figures.json and the PNGs go
+    fig_episodes: int = 12  # scripted disentanglement episodes of the latent map (T = -2, -1, 1, 2 in turn)
+    fig_band: tuple = (0.08, 0.015)  # (d_ID, d_CSD) [m] of the reconstruction panel: no training type
     # ----------------------------------------------------------------------------------------------
     seed: int = 0  # master seed
 
@@ -1600,14 +1607,14 @@ def rotate_xy(xy: np.ndarray, angle: float) -> np.ndarray:
 class BandTaskEnv(gymnasium.Env):
     """Shared machinery of the three tasks; subclasses define the scene, the goal and the state."""
 
-    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array", "ansi"], "render_fps": 10}
     task = ""
     action_names: tuple = ()
 
     def __init__(self, cfg: Config | None = None, render_mode: str | None = None):
         self.cfg = cfg = cfg or Config()
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode must be None, 'rgb_array' or 'ansi', got {render_mode!r}")
         self.render_mode = render_mode
         self.camera = DepthCamera(cfg)
         bound = np.float32(1.0)  # metres: every cloud point lies well inside +-1 m
@@ -1680,9 +1687,10 @@ class BandTaskEnv(gymnasium.Env):
 
     # --- pictures ----------------------------------------------------------------------------------
     def render(self):
-        if self.render_mode != "rgb_array" or self.sim is None:
+        if self.sim is None or self.render_mode is None:
             return None
-        return render_top_down(self.sim, self.goal_centres, self.cfg)
+        draw = render_top_down if self.render_mode == "rgb_array" else text_top_down
+        return draw(self.sim, self.goal_centres, self.cfg)
 
 
 def reward_eq5(cd: float, delta: float, alpha: float) -> float:
@@ -1690,11 +1698,14 @@ def reward_eq5(cd: float, delta: float, alpha: float) -> float:
     return 100.0 * float(cd <= delta) - alpha * cd
 
 
+VIEW_HALF = 0.2  # pictures show the table this many metres either side of the origin
+
+
 def render_top_down(sim: BandSim, goal: np.ndarray, cfg: Config, size: int = 240) -> np.ndarray:
     """A top-down RGB picture (size, size, 3) of the workspace drawn with numpy: obstacles grey
     (darker = taller), the goal's centre line green, band particles blue (table) to red (lifted),
     the gripper black (a ring when open, a disc when closed)."""
-    half = 0.2  # metres shown either side of the origin
+    half = VIEW_HALF
     img = np.full((size, size, 3), 245, dtype=np.uint8)
     ys, xs = np.mgrid[0:size, 0:size]
     px = (xs + 0.5) / size * 2 * half - half  # (size, size) x of each pixel
@@ -1717,6 +1728,32 @@ def render_top_down(sim: BandSim, goal: np.ndarray, cfg: Config, size: int = 240
     g = sim.gripper.position
     disc(g[0], g[1], 0.006, (0, 0, 0), ring=not sim.gripper.closed)
     return img
+
+
+def text_top_down(sim: BandSim, goal: np.ndarray, cfg: Config, cols: int = 64) -> str:
+    """The same view as text (render_mode "ansi"): '#' obstacle (':' if lower than 2 cm), '.'
+    goal centre line, 'o' band on the table or an obstacle top, 'O' band lifted higher, '@'
+    gripper (closed) or 'Y' (open). Characters are about twice as tall as wide: rows = cols / 2."""
+    rows = cols // 2
+    grid = np.full((rows, cols), " ")
+    centre_x = (np.arange(cols) + 0.5) / cols * 2 * VIEW_HALF - VIEW_HALF
+    centre_y = VIEW_HALF - (np.arange(rows) + 0.5) / rows * 2 * VIEW_HALF
+    cells = np.stack(np.meshgrid(centre_x, centre_y), -1).reshape(-1, 2)  # (rows * cols, 2)
+    for o in sorted(sim.obstacles, key=lambda o: o.z_top):
+        grid[(o.footprint_distance(cells) <= 0).reshape(rows, cols)] = "#" if o.z_top >= 0.02 else ":"
+
+    def put(xy, chars):
+        col = np.floor((xy[:, 0] + VIEW_HALF) / (2 * VIEW_HALF) * cols).astype(int)
+        row = np.floor((VIEW_HALF - xy[:, 1]) / (2 * VIEW_HALF) * rows).astype(int)
+        ok = (col >= 0) & (col < cols) & (row >= 0) & (row < rows)
+        grid[row[ok], col[ok]] = np.broadcast_to(chars, len(xy))[ok]
+
+    put(goal[:, :2], ".")
+    support = np.array([max([o.z_top for o in sim.obstacles if o.footprint_distance(p[None])[0] <= sim.r]
+                            + [0.0]) for p in sim.xy()])
+    put(sim.xy(), np.where(sim.z - sim.r > support + 0.005, "O", "o"))
+    put(sim.gripper.position[None, :2], "@" if sim.gripper.closed else "Y")
+    return "\n".join("".join(r) for r in grid)
 
 
 # --- the three tasks -----------------------------------------------------------------------------
@@ -2671,10 +2708,10 @@ def extract_surface_points(model: INR, partial, cfg: Config, n_points: int,
 DATA_FORMAT_VERSION = 1  # bump when the generator below changes what it produces
 # Config fields that cannot change the data set (model, losses, optimiser, training loop,
 # evaluation, paths, the master seed). Every other field is part of the cache key.
-# Fields of the tasks and of Stage II: they change neither the data set nor Stage I.
+# Fields of the tasks, of Stage II and of the figures: they change neither the data set nor Stage I.
 TASK_AND_STAGE2_PREFIXES = ("max_episode_steps", "delta_", "reward_", "random_band_prob", "seal_",
                             "groove_", "install_", "cylinder_", "pole_", "loop_stretch", "sac_",
-                            "cl_", "replay_", "rlpd_", "ft_", "checkpoint_every", "log_every")
+                            "cl_", "replay_", "rlpd_", "ft_", "checkpoint_every", "log_every", "fig_")
 _NOT_DATA_FIELD_PREFIXES = ("n_z", "encoder_", "hyper_", "siren_", "sdf_", "skel_",
                             "lambda_", "stage1_", "extract_", "pretrain_", "eval_", "loo_",
                             "data_cache_dir", "seed", "control_hz", "watchdog_s",
@@ -3063,11 +3100,13 @@ def read_stage1_checkpoint(path) -> dict:
 
 
 def check_checkpoint_matches(ckpt: dict, path, cfg: Config, band_types, seed: int) -> None:
-    """ValueError naming every difference between the checkpoint's run and this one."""
+    """ValueError naming every difference between the checkpoint's run and this one (fields of
+    the tasks and of Stage II do not concern Stage I: they are not compared)."""
     now, then = asdict(cfg), ckpt["config"]
     diffs = [f"{k}: checkpoint {then.get(k, '<absent>')!r}, now {now.get(k, '<absent>')!r}"
              for k in sorted(set(now) | set(then))
-             if k not in _RESUME_FREE_FIELDS and then.get(k, "<absent>") != now.get(k, "<absent>")]
+             if k not in _RESUME_FREE_FIELDS and not k.startswith(TASK_AND_STAGE2_PREFIXES)
+             and then.get(k, "<absent>") != now.get(k, "<absent>")]
     if ckpt["band_types"] != _band_list(band_types):
         diffs.append(f"band types: checkpoint {ckpt['band_types']}, now {_band_list(band_types)}")
     if ckpt["seed"] != int(seed):
@@ -3244,12 +3283,14 @@ def _subsample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarr
 
 
 def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int | None = None,
-                            seed: int | None = None) -> dict:
+                            seed: int | None = None, keep_points: bool = False) -> dict:
     """Mean CD / EMD (metres) of the INR reconstruction and of the copy-input floor on `data`.
 
     Returns {"cd", "emd", "copy_cd", "copy_emd"} (means; the INR means over successful
     extractions), "failed" (extractions that found too few points), "n" (shapes scored) and the
-    per-shape arrays "cd_each", "emd_each" (NaN where failed), "copy_cd_each", "copy_emd_each"."""
+    per-shape arrays "cd_each", "emd_each" (NaN where failed), "copy_cd_each", "copy_emd_each";
+    with keep_points, also "reconstructions" and "targets": per shape, the scored point sets (m, 3)
+    in metres (None where the extraction failed)."""
     for k in ("partial", "complete"):
         if k not in data:
             raise ValueError(f"evaluation data are missing {k!r}")
@@ -3261,6 +3302,7 @@ def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int 
     if m < 1:
         raise ValueError(f"eval_points must be >= 1, got {m}")
     out = {k: np.full(n, np.nan) for k in ("cd_each", "emd_each", "copy_cd_each", "copy_emd_each")}
+    kept: dict[str, list] = {"reconstructions": [], "targets": []}
     for i in range(n):
         rng = np.random.default_rng([seed, i])
         partial = np.asarray(data["partial"][i], dtype=float)
@@ -3268,6 +3310,8 @@ def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int 
         copy = _subsample(partial, m, rng)
         out["copy_cd_each"][i] = chamfer_distance(copy, target)
         out["copy_emd_each"][i] = earth_movers_distance(copy, target)
+        kept["targets"].append(target)
+        kept["reconstructions"].append(None)
         if model is None:
             continue
         p_n = normalise_frame(partial, cfg.frame_center, cfg.frame_half_size)
@@ -3282,6 +3326,7 @@ def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int 
         if rec is None:
             continue  # too few zero-level points on the observed component: a failure
         rec = denormalise_frame(rec, cfg.frame_center, cfg.frame_half_size)
+        kept["reconstructions"][-1] = rec
         out["cd_each"][i] = chamfer_distance(rec, target)
         out["emd_each"][i] = earth_movers_distance(rec, target)
     ok = np.isfinite(out["cd_each"])
@@ -3289,6 +3334,8 @@ def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int 
                cd=float(out["cd_each"][ok].mean()) if ok.any() else float("nan"),
                emd=float(out["emd_each"][ok].mean()) if ok.any() else float("nan"),
                copy_cd=float(out["copy_cd_each"].mean()), copy_emd=float(out["copy_emd_each"].mean()))
+    if keep_points:
+        out.update(kept)
     return out
 
 
@@ -3651,11 +3698,13 @@ class EpisodeReplay:
 
 def sample_mixed(online_buffer: EpisodeReplay, demo_buffer: EpisodeReplay, batch: int,
                  rng: np.random.Generator, demo_fraction: float) -> dict:
-    """RLPD batch: round(demo_fraction * batch) transitions from demonstrations, the rest online."""
+    """RLPD batch: round(demo_fraction * batch) transitions from demonstrations, the rest online;
+    "demo" (B,) marks the demonstration rows with 1."""
     if not 0.0 <= demo_fraction <= 1.0:
         raise ValueError(f"demo_fraction must be in [0, 1], got {demo_fraction}")
     n_demo = round(demo_fraction * batch)
-    parts = [buf.sample_transitions(n, rng) for buf, n in ((demo_buffer, n_demo), (online_buffer, batch - n_demo))
+    parts = [{**buf.sample_transitions(n, rng), "demo": np.full(n, float(is_demo), np.float32)}
+             for buf, n, is_demo in ((demo_buffer, n_demo, True), (online_buffer, batch - n_demo, False))
              if n > 0]
     if len(parts) == 1:
         return parts[0]
@@ -3801,10 +3850,11 @@ def assign_keys(buffer: EpisodeReplay, embed_cache: EmbeddingCache, rng: np.rand
 # ----------------------------------------------------------------------------
 # Soft actor-critic with an encoder (Sec. III-C)
 # ----------------------------------------------------------------------------
-def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
+def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int, layer_norm: bool = False) -> nn.Sequential:
+    """Linear-ReLU stack; with layer_norm, Linear-LayerNorm-ReLU (RLPD's critic)."""
     layers: list[nn.Module] = []
     for h in hidden:
-        layers += [nn.Linear(in_dim, h), nn.ReLU()]
+        layers += [nn.Linear(in_dim, h), *([nn.LayerNorm(h)] if layer_norm else []), nn.ReLU()]
         in_dim = h
     layers.append(nn.Linear(in_dim, out_dim))
     return nn.Sequential(*layers)
@@ -3848,8 +3898,8 @@ class TwinQ(nn.Module):
 
     def __init__(self, in_dim: int, action_dim: int, cfg: Config):
         super().__init__()
-        self.q1 = mlp(in_dim + action_dim, cfg.sac_hidden, 1)
-        self.q2 = mlp(in_dim + action_dim, cfg.sac_hidden, 1)
+        self.q1 = mlp(in_dim + action_dim, cfg.sac_hidden, 1, cfg.sac_critic_layer_norm)
+        self.q2 = mlp(in_dim + action_dim, cfg.sac_hidden, 1, cfg.sac_critic_layer_norm)
 
     def forward(self, x: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         xa = torch.cat([x, a], dim=-1)
@@ -3932,15 +3982,16 @@ class SACAgent:
     def _tensors(self, batch: dict) -> dict:
         keys = ["proprio", "actions", "rewards", "terminated", "next_proprio"]
         keys += ["points", "next_points"] if self.has_encoder else []
+        keys += ["demo"] if "demo" in batch else []  # optional: 1 on demonstration rows (sample_mixed)
         missing = [k for k in keys if k not in batch]
         if missing:
             raise ValueError(f"batch lacks {missing}")
         t = {k: torch.as_tensor(np.asarray(batch[k], dtype=np.float32)) for k in keys}
         B = t["rewards"].shape[0]
         shapes = {"proprio": (B, self.proprio_dim), "next_proprio": (B, self.proprio_dim),
-                  "actions": (B, self.action_dim), "rewards": (B,), "terminated": (B,)}
+                  "actions": (B, self.action_dim), "rewards": (B,), "terminated": (B,), "demo": (B,)}
         for k, shape in shapes.items():
-            if tuple(t[k].shape) != shape:
+            if k in t and tuple(t[k].shape) != shape:
                 raise ValueError(f"batch[{k!r}] must have shape {shape}, got {tuple(t[k].shape)}")
         for k, v in t.items():
             if k in ("points", "next_points") and (v.ndim != 3 or v.shape[0] != B or v.shape[2] != 3):
@@ -3963,12 +4014,20 @@ class SACAgent:
         q1, q2 = self.critic(x, t["actions"])
         return F.mse_loss(q1, y) + F.mse_loss(q2, y), z
 
-    def actor_loss(self, proprio: torch.Tensor, z: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-        """E[alpha log pi - min Q] on a detached z (the actor never updates the encoder)."""
+    def actor_loss(self, proprio: torch.Tensor, z: torch.Tensor | None, demo_actions: torch.Tensor | None = None,
+                   demo: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """E[alpha log pi - min Q] on a detached z (the actor never updates the encoder), plus, on
+        the demonstration rows (demo (B,) = 1), sac_bc_weight x mean|Q| x |tanh(mean) - a_demo|^2
+        (TD3+BC's normalisation: the BC term keeps its weight relative to Q whatever the reward scale)."""
         x = proprio if z is None else torch.cat([proprio, z.detach()], dim=-1)
         a, logp = self.actor.sample(x, self.generator)
         q = torch.min(*self.critic(x, a))
-        return (self.alpha * logp - q).mean(), logp
+        loss = (self.alpha * logp - q).mean()
+        if demo is not None and self.cfg.sac_bc_weight > 0 and demo.sum() > 0:
+            error = (torch.tanh(self.actor(x)[0]) - demo_actions).pow(2).sum(-1)  # (B,)
+            bc = (error * demo).sum() / demo.sum()
+            loss = loss + self.cfg.sac_bc_weight * q.abs().mean().detach() * bc
+        return loss, logp
 
     def contrastive_loss(self, cb: dict) -> torch.Tensor:
         """InfoNCE (Eq. 6): queries by the online encoder, keys by the EMA key encoder."""
@@ -4002,7 +4061,7 @@ class SACAgent:
         loss.backward()
         self.critic_opt.step()
 
-        actor_loss, logp = self.actor_loss(t["proprio"], z)
+        actor_loss, logp = self.actor_loss(t["proprio"], z, t["actions"], t.get("demo"))
         self.actor_opt.zero_grad()
         actor_loss.backward()
         self.actor_opt.step()
@@ -4312,7 +4371,201 @@ def print_bench_sim(cfg: Config):
 
 
 # ==================================================================================================
-# 15. CLI: `--task`, `--stage`, `--experiment`, `--expert`, `--smoke` (see `--help`)
+# 15. Figures (Sec. IV-A): reward curves, the occlusion-recovery panel, the latent-space map
+# ==================================================================================================
+# `python inr_dom.py --experiment figures` computes what the paper's figures show and writes it
+# to runs/figures/figures.json (always), and draws PNGs there when matplotlib is installed (it is
+# imported lazily, here only: the reference itself needs only the card's packages).
+#   reward curves   episode return against environment step, per variant and task, mean over the
+#                   training seeds of `--experiment table1` (read from its metrics.jsonl files)
+#   reconstruction  partial input, reconstructed surface points and complete cloud of a twisted
+#                   band of a size none of the nine training types has (Fig. occlusion recovery)
+#   latent map      z of every state of scripted disentanglement episodes (T = +-1, +-2 at the
+#                   start), projected to 2-D by PCA (numpy SVD; the paper uses t-SNE), coloured by
+#                   the twist count T. Two numbers test the paper's reading of its t-SNE figure:
+#                   `sign_accuracy`, how often the sign of a T = +-1 state is told by the nearer
+#                   class centroid of the *other* episodes (0.5 = chance), and `convergence`, the
+#                   mean pairwise distance of the episodes' last states over that of their first
+#                   (< 1: trajectories converge as the task completes). Both for the Stage I
+#                   encoder and, when a fine-tuned disentanglement run exists, its encoder.
+
+
+def pca_2d(x: np.ndarray) -> np.ndarray:
+    """Project rows of x (N, D) onto their first two principal axes. (N, 2)"""
+    centred = x - x.mean(axis=0)
+    _, _, vt = np.linalg.svd(centred, full_matrices=False)
+    return centred @ vt[:2].T
+
+
+def sign_accuracy(z: np.ndarray, sign: np.ndarray, episode: np.ndarray) -> float:
+    """Leave-one-episode-out nearest-centroid accuracy of sign (+-1) from z (N, D)."""
+    hits = []
+    for e in np.unique(episode):
+        train, test = episode != e, episode == e
+        if len(np.unique(sign[train])) < 2:
+            continue
+        c_pos, c_neg = z[train & (sign > 0)].mean(0), z[train & (sign < 0)].mean(0)
+        guess = np.where(np.linalg.norm(z[test] - c_pos, axis=1) < np.linalg.norm(z[test] - c_neg, axis=1), 1, -1)
+        hits.append(guess == sign[test])
+    return float(np.concatenate(hits).mean()) if hits else float("nan")
+
+
+def mean_pairwise_distance(x: np.ndarray) -> float:
+    return float(cdist(x, x).sum() / max(len(x) * (len(x) - 1), 1))
+
+
+def disentanglement_states(cfg: Config, episodes: int) -> dict:
+    """Clouds (S, N_p, 3), twist counts (S,), episode index (S,) and step (S,) of every state of
+    `episodes` scripted-expert disentanglement episodes, T = -2, -1, 1, 2 at the start in turn."""
+    env = make_env("disentanglement", cfg)
+    out = {"points": [], "twist": [], "episode": [], "t": []}
+    for e in range(episodes):
+        obs, info = env.reset(seed=cfg.eval_seed + e, options={"half_twists": (-2, -1, 1, 2)[e % 4]})
+        policy, t = expert_policy(env), 0
+        while True:
+            for k, v in (("points", obs["points"]), ("twist", info["twist"]), ("episode", e), ("t", t)):
+                out[k].append(v)
+            if t > 0 and (terminated or truncated):
+                break
+            obs, _, terminated, truncated, info = env.step(policy(obs))
+            t += 1
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def latent_map(encoder: nn.Module, states: dict) -> dict:
+    """PCA map and the two statistics of the latent-map figure for one encoder."""
+    with torch.no_grad():
+        z = embed_mean(encoder, torch.as_tensor(states["points"], dtype=torch.float32)).numpy()  # (S, N_z)
+    ep, t = states["episode"], states["t"]
+    first = np.array([np.flatnonzero(ep == e)[0] for e in np.unique(ep)])
+    last = np.array([np.flatnonzero(ep == e)[-1] for e in np.unique(ep)])
+    one = np.abs(states["twist"]) == 1
+    return {"xy": pca_2d(z).tolist(), "twist": states["twist"].tolist(), "episode": ep.tolist(),
+            "t": t.tolist(),
+            "sign_accuracy": sign_accuracy(z[one], np.sign(states["twist"][one]), ep[one]),
+            "convergence": mean_pairwise_distance(z[last]) / max(mean_pairwise_distance(z[first]), 1e-12)}
+
+
+def reward_curves(root: str, bins: int = 20) -> dict:
+    """{task: {variant: (steps, mean return)}} from root/<task>-<ablation>-s<seed>/metrics.jsonl:
+    episode returns averaged in `bins` step bins, then over seeds."""
+    curves: dict = {}
+    for path in sorted(Path(root).glob("*-s*/metrics.jsonl")):
+        task, ablation = path.parent.name.rsplit("-s", 1)[0].split("-", 1)
+        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        if not rows:
+            continue
+        steps = np.array([r["step"] for r in rows])
+        returns = np.array([r["return"] for r in rows])
+        edges = np.linspace(0, steps.max(), bins + 1)
+        which = np.clip(np.searchsorted(edges, steps, side="left") - 1, 0, bins - 1)
+        binned = [returns[which == b].mean() if (which == b).any() else np.nan for b in range(bins)]
+        curves.setdefault(task, {}).setdefault(VARIANTS.get(ablation, ablation), []).append(
+            (0.5 * (edges[:-1] + edges[1:]), np.array(binned)))
+    return {task: {v: (np.mean([s for s, _ in runs], 0).tolist(), np.nanmean([r for _, r in runs], 0).tolist())
+                   for v, runs in per.items()} for task, per in curves.items()}
+
+
+def reconstruction_example(model: INR, cfg: Config, band: BandType) -> dict:
+    """Partial, reconstructed and complete clouds (metres) of the first twisted pair of `band`
+    (generated afresh: a band size outside the nine training types is unseen by construction)."""
+    data = generate_pairs(band, cfg, n_pairs=8, seed=cfg.eval_seed, log=None)
+    twisted = np.flatnonzero(data["twist"] != 0)
+    i = int(twisted[0]) if len(twisted) else 0
+    one = {k: data[k][i:i + 1] for k in ("partial", "complete")}
+    ev = evaluate_reconstruction(model, one, cfg, n_samples=1, keep_points=True)
+    rec = ev["reconstructions"][0]
+    return {"band": str(band), "twist": int(data["twist"][i]), "cd": ev["cd"], "emd": ev["emd"],
+            "copy_cd": ev["copy_cd"], "copy_emd": ev["copy_emd"], "partial": data["partial"][i].tolist(),
+            "reconstruction": None if rec is None else rec.tolist(), "complete": ev["targets"][0].tolist()}
+
+
+def experiment_figures(cfg: Config, table1_root: str = "runs/table1", log: Callable = print) -> dict:
+    """`--experiment figures`: the data of the three figures to cfg.fig_dir/figures.json, and PNGs."""
+    log("[figures] Stage I model (the cached checkpoint, or pre-trained now)")
+    model, _ = pretrain(cfg, BAND_TYPES, stage1_dir(cfg), resume=True, log=log)
+    result: dict = {"reward_curves": reward_curves(table1_root)}
+    if not result["reward_curves"]:
+        log(f"[figures] no runs under {table1_root}: reward curves need --experiment table1 first")
+    log(f"[figures] reconstruction of an unseen band size {BandType(*cfg.fig_band)}")
+    result["reconstruction"] = reconstruction_example(model, cfg, BandType(*cfg.fig_band))
+    log(f"[figures] latent map of {cfg.fig_episodes} scripted disentanglement episodes")
+    states = disentanglement_states(cfg, cfg.fig_episodes)
+    encoders = {"Stage I encoder": FramedEncoder(cfg)}
+    encoders["Stage I encoder"].phi.load_state_dict(model.encoder.state_dict())
+    tuned = Path(table1_root) / f"disentanglement-none-s{cfg.seed}" / "checkpoint.pt"
+    if tuned.exists():
+        state = load_checkpoint(str(tuned), cfg, kind="stage2-disentanglement-none")
+        encoders["fine-tuned encoder"] = FramedEncoder(cfg)
+        encoders["fine-tuned encoder"].load_state_dict(state["agent"]["modules"]["encoder"])
+    result["latent_maps"] = {name: latent_map(enc.eval(), states) for name, enc in encoders.items()}
+    for name, mp in result["latent_maps"].items():
+        log(f"[figures] {name}: sign accuracy of T = +-1 states {mp['sign_accuracy']:.2f} (chance 0.5), "
+            f"convergence (last / first pairwise distance) {mp['convergence']:.2f}")
+    out = Path(cfg.fig_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "figures.json").write_text(json.dumps(result))
+    result["written"] = [str(out / "figures.json"), *plot_figures(result, out, log)]
+    log("[figures] wrote " + ", ".join(result["written"]))
+    return result
+
+
+def plot_figures(result: dict, out: Path, log: Callable = print) -> list[str]:
+    """Draw the figures with matplotlib if it is installed; returns the PNG paths written."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        log("[figures] matplotlib is not installed: PNGs skipped (the data are in figures.json)")
+        return []
+    written = []
+
+    def save(fig, name):
+        fig.tight_layout()
+        fig.savefig(out / name, dpi=120)
+        plt.close(fig)
+        written.append(str(out / name))
+
+    curves = result["reward_curves"]
+    if curves:
+        fig, axes = plt.subplots(1, len(curves), figsize=(4.2 * len(curves), 3.2), squeeze=False)
+        for ax, task in zip(axes[0], [t for t in TASKS if t in curves]):
+            for variant, (steps, ret) in curves[task].items():
+                ax.plot(steps, ret, label=variant)
+            ax.set(title=task, xlabel="environment step", ylabel="episode return (mean over seeds)")
+        axes[0][0].legend()
+        save(fig, "reward_curves.png")
+    rec = result["reconstruction"]
+    fig = plt.figure(figsize=(10.5, 3.6))
+    for k, key in enumerate(("partial", "reconstruction", "complete")):
+        ax = fig.add_subplot(1, 3, k + 1, projection="3d")
+        pts = np.asarray(rec[key] if rec[key] is not None else np.zeros((0, 3)))
+        ax.scatter(*pts.T, s=3, c=pts[:, 2] if len(pts) else None, cmap="viridis")
+        ax.view_init(elev=35, azim=-60)
+        ax.set_title({"partial": "partial input p", "complete": "complete cloud",
+                      "reconstruction": f"INR-DOM (CD {1e3 * rec['cd']:.1f} mm)"}[key], fontsize=9)
+    fig.suptitle(f"{rec['band']}, T = {rec['twist']} half twists (copy-input CD {1e3 * rec['copy_cd']:.1f} mm)",
+                 fontsize=9)
+    save(fig, "reconstruction.png")
+    maps = result["latent_maps"]
+    fig, axes = plt.subplots(1, len(maps), figsize=(4.8 * len(maps), 4.0), squeeze=False)
+    for ax, (name, mp) in zip(axes[0], maps.items()):
+        xy, ep = np.asarray(mp["xy"]), np.asarray(mp["episode"])
+        for e in np.unique(ep):
+            ax.plot(*xy[ep == e].T, color="0.8", lw=0.6, zorder=0)
+        dots = ax.scatter(*xy.T, c=mp["twist"], cmap="coolwarm", vmin=-2, vmax=2, s=7)
+        ax.set_title(f"{name}: sign acc. {mp['sign_accuracy']:.2f}, conv. {mp['convergence']:.2f}", fontsize=9)
+        ax.set(xlabel="PC 1", ylabel="PC 2")
+    fig.colorbar(dots, ax=axes[0].tolist(), label="twist count T (half twists)")
+    fig.savefig(out / "latent_map.png", dpi=120)
+    plt.close(fig)
+    written.append(str(out / "latent_map.png"))
+    return written
+
+
+# ==================================================================================================
+# 16. CLI: `--task`, `--stage`, `--experiment`, `--expert`, `--smoke` (see `--help`)
 # ==================================================================================================
 
 

@@ -1730,10 +1730,13 @@ def render_top_down(sim: BandSim, goal: np.ndarray, cfg: Config, size: int = 240
     return img
 
 
+TEXT_LEGEND = ("'#' obstacle (':' if lower than 2 cm), '.' goal centre line, 'o' band resting, "
+               "'O' band lifted, '@' gripper closed, 'Y' gripper open")
+
+
 def text_top_down(sim: BandSim, goal: np.ndarray, cfg: Config, cols: int = 64) -> str:
-    """The same view as text (render_mode "ansi"): '#' obstacle (':' if lower than 2 cm), '.'
-    goal centre line, 'o' band on the table or an obstacle top, 'O' band lifted higher, '@'
-    gripper (closed) or 'Y' (open). Characters are about twice as tall as wide: rows = cols / 2."""
+    """The same view as text (render_mode "ansi"), characters as TEXT_LEGEND says. Characters
+    are about twice as tall as wide: rows = cols / 2."""
     rows = cols // 2
     grid = np.full((rows, cols), " ")
     centre_x = (np.arange(cols) + 0.5) / cols * 2 * VIEW_HALF - VIEW_HALF
@@ -2119,6 +2122,10 @@ def report_rollouts(task: str, policy: str, episodes: int, cfg: Config, out_dir:
         counts = {k: truncations.count(k) for k in sorted(set(truncations))}
         print(f"  simulator truncations (episodes ended early by the simulator's guards): {counts}")
     if render and frames:
+        env = make_env(task, cfg, render_mode="ansi")
+        env.reset(seed=cfg.seed)
+        print(f"  episode 0 at the start, seen from above: {TEXT_LEGEND}")
+        print(env.render())
         os.makedirs(out_dir, exist_ok=True)
         path = os.path.join(out_dir, f"{task}_{policy}_episode.png")
         write_png(path, np.concatenate(frames, axis=1))
@@ -3263,6 +3270,11 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
 #   can need many candidates; measured after 1,500 steps: 50-100 of 4,096 candidates, 32 per
 #   point, landed on it) is counted as a failure and left out of the means (the count is reported
 #   in the table, never hidden).
+# - The metric's resolution, "perfect": a second random eval_points sample of p-bar, disjoint
+#   from the target, scored against it: what an exact reconstruction would score. At 128 points
+#   it is ~7 mm CD, and the copy-input floor lies close above it (the hidden underside of a band
+#   is only d_CSD away from the seen top), so beating that floor at this size needs a nearly exact
+#   surface. (Probe at 1,024 points, ID10-CSD2: perfect 2.6, copy-input 4.7, INR-DOM 7.5 mm.)
 # - Randomness: sample i uses np.random.default_rng([seed, i]) for its subsets and candidates.
 # Measured (one core, CPU default: 64 pairs per type, 700 steps of batch 8 at lr 3e-4, ~11 it/s):
 # a fold (two trainings on 8 x 64 pairs + scoring 32 held-out shapes twice) takes 110-122 s once
@@ -3286,7 +3298,8 @@ def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int 
                             seed: int | None = None, keep_points: bool = False) -> dict:
     """Mean CD / EMD (metres) of the INR reconstruction and of the copy-input floor on `data`.
 
-    Returns {"cd", "emd", "copy_cd", "copy_emd"} (means; the INR means over successful
+    Returns {"cd", "emd", "copy_cd", "copy_emd", "perfect_cd", "perfect_emd"} (means; "perfect":
+    a second random sample of the true surface, NaN if p-bar has < 2 eval_points points; the INR means over successful
     extractions), "failed" (extractions that found too few points), "n" (shapes scored) and the
     per-shape arrays "cd_each", "emd_each" (NaN where failed), "copy_cd_each", "copy_emd_each";
     with keep_points, also "reconstructions" and "targets": per shape, the scored point sets (m, 3)
@@ -3301,13 +3314,22 @@ def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int 
     m = int(cfg.eval_points)
     if m < 1:
         raise ValueError(f"eval_points must be >= 1, got {m}")
-    out = {k: np.full(n, np.nan) for k in ("cd_each", "emd_each", "copy_cd_each", "copy_emd_each")}
+    out = {k: np.full(n, np.nan) for k in ("cd_each", "emd_each", "copy_cd_each", "copy_emd_each",
+                                            "perfect_cd_each", "perfect_emd_each")}
     kept: dict[str, list] = {"reconstructions": [], "targets": []}
     for i in range(n):
         rng = np.random.default_rng([seed, i])
         partial = np.asarray(data["partial"][i], dtype=float)
-        target = _subsample(np.asarray(data["complete"][i], dtype=float), m, rng)
+        complete = np.asarray(data["complete"][i], dtype=float)
+        if len(complete) < m:
+            raise ValueError(f"cannot subsample {len(complete)} points to {m} (eval_points too large)")
+        perm = rng.permutation(len(complete))
+        target = complete[perm[:m]]
         copy = _subsample(partial, m, rng)
+        if 2 * m <= len(complete):  # a second, disjoint sample of the true surface: a perfect
+            perfect = complete[perm[m:2 * m]]  # reconstruction's score, the metric's resolution
+            out["perfect_cd_each"][i] = chamfer_distance(perfect, target)
+            out["perfect_emd_each"][i] = earth_movers_distance(perfect, target)
         out["copy_cd_each"][i] = chamfer_distance(copy, target)
         out["copy_emd_each"][i] = earth_movers_distance(copy, target)
         kept["targets"].append(target)
@@ -3333,7 +3355,8 @@ def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int 
     out.update(n=n, failed=int(n - ok.sum()) if model is not None else 0,
                cd=float(out["cd_each"][ok].mean()) if ok.any() else float("nan"),
                emd=float(out["emd_each"][ok].mean()) if ok.any() else float("nan"),
-               copy_cd=float(out["copy_cd_each"].mean()), copy_emd=float(out["copy_emd_each"].mean()))
+               copy_cd=float(out["copy_cd_each"].mean()), copy_emd=float(out["copy_emd_each"].mean()),
+               perfect_cd=float(np.mean(out["perfect_cd_each"])), perfect_emd=float(np.mean(out["perfect_emd_each"])))
     if keep_points:
         out.update(kept)
     return out
@@ -3347,8 +3370,9 @@ def _mm(x: float, failed: int = 0) -> str:
 def loo_table_markdown(rows: list) -> str:
     """Markdown table of the leave-one-out rows (CD / EMD in mm) plus the column means."""
     head = ("| held-out type | INR-DOM CD | INR-DOM EMD | INR-DOM -skel CD | INR-DOM -skel EMD "
-            "| copy-input CD | copy-input EMD |\n|---|---|---|---|---|---|---|\n")
-    cols = ("cd", "emd", "noskel_cd", "noskel_emd", "copy_cd", "copy_emd")
+            "| copy-input CD | copy-input EMD | perfect CD | perfect EMD |\n"
+            "|---|---|---|---|---|---|---|---|---|\n")
+    cols = ("cd", "emd", "noskel_cd", "noskel_emd", "copy_cd", "copy_emd", "perfect_cd", "perfect_emd")
     fails = {"cd": "failed", "emd": "failed", "noskel_cd": "noskel_failed", "noskel_emd": "noskel_failed"}
     body = "".join(f"| {r['band']} | " + " | ".join(_mm(r[c], r.get(fails.get(c), 0)) for c in cols)
                    + " |\n" for r in rows)
@@ -3385,7 +3409,8 @@ def leave_one_out(cfg: Config, band_types=BAND_TYPES, held_out=None, steps: int 
                                 seed, resume=True, log=log)
             ev = evaluate_reconstruction(model, test, c, seed=seed)
             row.update({f"{name}cd": ev["cd"], f"{name}emd": ev["emd"], f"{name}failed": ev["failed"]})
-        row.update(copy_cd=ev["copy_cd"], copy_emd=ev["copy_emd"], n=ev["n"],
+        row.update(copy_cd=ev["copy_cd"], copy_emd=ev["copy_emd"], perfect_cd=ev["perfect_cd"],
+                   perfect_emd=ev["perfect_emd"], n=ev["n"],
                    seconds=time.perf_counter() - t0)
         rows.append(row)
         log(f"[loo] {band}: CD {_mm(row['cd'])} / -skel {_mm(row['noskel_cd'])} / copy "
@@ -4421,14 +4446,14 @@ def disentanglement_states(cfg: Config, episodes: int) -> dict:
     out = {"points": [], "twist": [], "episode": [], "t": []}
     for e in range(episodes):
         obs, info = env.reset(seed=cfg.eval_seed + e, options={"half_twists": (-2, -1, 1, 2)[e % 4]})
-        policy, t = expert_policy(env), 0
+        policy, t, done = expert_policy(env), 0, False
         while True:
             for k, v in (("points", obs["points"]), ("twist", info["twist"]), ("episode", e), ("t", t)):
                 out[k].append(v)
-            if t > 0 and (terminated or truncated):
+            if done:
                 break
             obs, _, terminated, truncated, info = env.step(policy(obs))
-            t += 1
+            t, done = t + 1, terminated or truncated
     return {k: np.asarray(v) for k, v in out.items()}
 
 
@@ -4664,9 +4689,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ablation", choices=ABLATIONS, default="none",
                    help="none = INR-DOM, no-pretrain = INR-DOM -p, no-contrastive = INR-DOM -cl")
     p.add_argument("--stage", choices=["pretrain"], help="run only Stage I pre-training")
-    p.add_argument("--experiment", choices=["recon", "table1"], help="recon: the leave-one-out "
-                   "reconstruction table (INR-DOM, -skel, copy-the-input floor); table1: the three "
-                   "variants x three tasks x --seeds, to runs/table1/")
+    p.add_argument("--experiment", choices=["recon", "table1", "figures"], help="recon: the "
+                   "leave-one-out reconstruction table (INR-DOM, -skel, copy-the-input floor); table1: "
+                   "the three variants x three tasks x --seeds, to runs/table1/; figures: reward "
+                   "curves (of table1), a reconstruction panel, the latent map, to runs/figures/")
     p.add_argument("--seeds", type=int, default=3, help="training seeds of --experiment table1")
     p.add_argument("--workers", type=int, default=2, help="parallel trainings of table1")
     p.add_argument("--steps", type=int, default=Config.ft_steps, help="Stage II environment steps")
@@ -4731,6 +4757,9 @@ def main(argv=None) -> int:
             with open("runs/recon.json", "w") as f:
                 json.dump(result["rows"], f, indent=1)
             print("wrote runs/recon.md and runs/recon.json")
+            return 0
+        if args.experiment == "figures":
+            experiment_figures(cfg, "runs/smoke-table1" if args.smoke else "runs/table1")
             return 0
         if args.experiment == "table1":
             if args.seeds < 1 or args.workers < 1:

@@ -928,6 +928,20 @@ def test_cli_unknown_task_lists_valid_ones(capsys):
     assert "disentanglement" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("task", m.TASKS)
+def test_ansi_render_draws_band_goal_obstacles_and_gripper(task):
+    env = m.make_env(task, render_mode="ansi")
+    env.reset(seed=1)
+    text = env.render()
+    rows = text.split("\n")
+    assert len(rows) == 32 and {len(r) for r in rows} == {64}
+    sim = env.unwrapped.sim
+    assert text.count("o") + text.count("O") > sim.n // 3  # band particles (several share a cell)
+    assert "." in text and ("#" in text or ":" in text) and text.count("Y") == 1  # goal, obstacles, open jaws
+    with pytest.raises(ValueError, match="render_mode"):
+        m.make_env(task, render_mode="human")
+
+
 def test_render_draws_the_scene():
     env = m.make_env("disentanglement", render_mode="rgb_array")
     env.reset(seed=0)
@@ -1578,6 +1592,35 @@ def test_sample_mixed_takes_half_from_demonstrations():
     batch = m.sample_mixed(online, demo, 64, rng, 0.5)
     assert batch["actions"].shape == (64, 2)
     assert (batch["rewards"] == 1000.0).sum() == 32
+    np.testing.assert_array_equal(batch["demo"], batch["rewards"] == 1000.0)  # rows marked
+
+
+def test_critic_has_layer_norm_and_actor_has_none():
+    agent = m.SACAgent(3, 2, CFG, seed=0)
+    assert sum(isinstance(x, nn.LayerNorm) for x in agent.critic.modules()) == 2 * len(CFG.sac_hidden)
+    assert not any(isinstance(x, nn.LayerNorm) for x in agent.actor.modules())
+    plain = m.SACAgent(3, 2, CFG.replace(sac_critic_layer_norm=False), seed=0)
+    assert not any(isinstance(x, nn.LayerNorm) for x in plain.critic.modules())
+
+
+def test_bc_term_matches_hand_computation_on_demo_rows():
+    """actor loss = SAC loss + w mean|Q| x mean over demo rows of |tanh(mean) - a_demo|^2."""
+    cfg = CFG.replace(sac_bc_weight=0.7)
+    agent = m.SACAgent(3, 2, cfg, seed=0)
+    x = torch.randn(6, 3, generator=torch.Generator().manual_seed(1))
+    a_demo = torch.rand(6, 2, generator=torch.Generator().manual_seed(2)) * 2 - 1
+    demo = torch.tensor([1.0, 1.0, 0.0, 1.0, 0.0, 0.0])
+    state = agent.generator.get_state()
+    with_bc, _ = agent.actor_loss(x, None, a_demo, demo)
+    agent.generator.set_state(state)  # the same policy noise
+    a, logp = agent.actor.sample(x, agent.generator)
+    q = torch.min(*agent.critic(x, a))
+    err = ((torch.tanh(agent.actor(x)[0]) - a_demo) ** 2).sum(-1)
+    expected = (agent.alpha * logp - q).mean() + 0.7 * q.abs().mean() * err[demo > 0].mean()
+    assert with_bc.item() == pytest.approx(expected.item(), rel=1e-6)
+    agent.generator.set_state(state)
+    no_demo, _ = agent.actor_loss(x, None, a_demo, torch.zeros(6))
+    assert no_demo.item() == pytest.approx((agent.alpha * logp - q).mean().item(), rel=1e-6)
 
 
 # ----------------------------------------------------------------------------
@@ -2047,16 +2090,20 @@ def test_copy_input_baseline_equals_direct_computation(data):
     ev = m.evaluate_reconstruction(None, data, cfg, n_samples=0, seed=4)
     assert ev["n"] == 4
     for i in range(4):  # the same subsets, drawn independently: complete first, then partial
-        rng = np.random.default_rng([4, i])
-        target = data["complete"][i][rng.choice(64, size=32, replace=False)]
+        perm = np.random.default_rng([4, i]).permutation(64)
+        target, perfect = data["complete"][i][perm[:32]], data["complete"][i][perm[32:]]
         copy = data["partial"][i]  # already 32 points: used as is
         assert ev["copy_cd_each"][i] == chamfer_distance(copy, target)
         assert ev["copy_emd_each"][i] == earth_movers_distance(copy, target)
+        assert ev["perfect_cd_each"][i] == chamfer_distance(perfect, target)  # the metric's resolution
+        assert ev["perfect_emd_each"][i] == earth_movers_distance(perfect, target)
+    assert 0 < ev["perfect_cd"] < ev["copy_cd"]  # a second sample of the truth beats the half seen
     assert ev["copy_cd"] == pytest.approx(np.mean(ev["copy_cd_each"]))
     # equal sizes without subsampling: the direct formulas on the stored arrays
     cfg = tiny_data_cfg("unused", eval_points=32)
     small = {"partial": data["partial"], "complete": data["complete_np"]}  # 32 points each
     ev = m.evaluate_reconstruction(None, small, cfg, n_samples=0)
+    assert np.isnan(ev["perfect_cd"])  # no second disjoint sample of 32 in 32 points
     direct_cd = np.mean([chamfer_distance(p, c) for p, c in zip(data["partial"], data["complete_np"])])
     direct_emd = np.mean([earth_movers_distance(p, c) for p, c in zip(data["partial"], data["complete_np"])])
     assert ev["copy_cd"] == pytest.approx(direct_cd, rel=1e-12)
@@ -2279,3 +2326,73 @@ def test_yaw_the_wrong_way_adds_a_half_twist(k):
     for expected in (k, 0):
         yaw(sim, -np.sign(k) * math.pi)
         assert sim.twist() == expected
+
+
+def test_stage1_checkpoint_is_reused_when_only_stage2_fields_differ(tmp_path):
+    cfg = smoke_cfg(tmp_path)
+    out = str(tmp_path / "s1")
+    m.pretrain(cfg, [m.BAND_TYPES[0]], out, steps=2, log=lambda s: None)
+    logs = []
+    m.pretrain(cfg.replace(sac_gamma=0.5, ft_steps=7), [m.BAND_TYPES[0]], out, steps=2, log=logs.append)
+    with pytest.raises(ValueError, match="different run"):
+        m.pretrain(cfg.replace(siren_width=8), [m.BAND_TYPES[0]], out, steps=2, log=lambda s: None)
+
+
+# --------------------------------------------------------------------------------------------------
+# 15. Figures
+# --------------------------------------------------------------------------------------------------
+
+def test_pca_2d_finds_the_plane_of_the_data():
+    rng = np.random.default_rng(0)
+    basis = np.linalg.qr(rng.normal(size=(6, 2)))[0]  # (6, 2) orthonormal
+    coords = rng.normal(size=(50, 2)) * [3.0, 1.0]
+    x = coords @ basis.T + 5.0  # a 2-D cloud in 6-D, off the origin
+    xy = m.pca_2d(x)
+    assert xy.shape == (50, 2)
+    np.testing.assert_allclose(m.cdist(xy, xy), m.cdist(x, x), atol=1e-9)  # distances kept exactly
+    assert xy[:, 0].var() > xy[:, 1].var()
+
+
+def test_sign_accuracy_is_one_when_separable_and_near_chance_when_not():
+    rng = np.random.default_rng(1)
+    episode = np.repeat(np.arange(8), 10)
+    sign = np.where(episode % 2 == 0, 1, -1)
+    z = rng.normal(size=(80, 4)) + 5.0 * sign[:, None]
+    assert m.sign_accuracy(z, sign, episode) == 1.0
+    noise = rng.normal(size=(80, 4))
+    assert 0.2 < m.sign_accuracy(noise, sign, episode) < 0.8
+
+
+def test_reward_curves_average_bins_then_seeds(tmp_path):
+    for seed, offset in ((0, 0.0), (1, 10.0)):
+        run = tmp_path / f"sealing-none-s{seed}"
+        run.mkdir()
+        rows = [{"step": 10 * (k + 1), "return": float(k) + offset} for k in range(4)]
+        (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    curves = m.reward_curves(str(tmp_path), bins=2)
+    steps, ret = curves["sealing"]["INR-DOM"]
+    assert steps == [10.0, 30.0]
+    assert ret == [0.5 + 5.0, 2.5 + 5.0]  # bins (0, 20], (20, 40], then the mean of the two seeds
+
+
+def test_figures_experiment_writes_data_and_survives_without_matplotlib(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    import builtins
+    real_import = builtins.__import__
+
+    def no_matplotlib(name, *args, **kwargs):
+        if name.startswith("matplotlib"):
+            raise ImportError("no matplotlib here")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_matplotlib)
+    cfg = smoke_cfg(tmp_path, fig_episodes=8, fig_dir=str(tmp_path / "fig"))
+    logs = []
+    result = m.experiment_figures(cfg, table1_root=str(tmp_path / "none"), log=logs.append)
+    assert any("matplotlib is not installed" in line for line in logs)
+    assert result["written"] == [str(tmp_path / "fig" / "figures.json")]
+    saved = json.loads((tmp_path / "fig" / "figures.json").read_text())
+    stage1 = saved["latent_maps"]["Stage I encoder"]
+    assert len(stage1["xy"]) == len(stage1["twist"]) > 2 and 0.0 <= stage1["sign_accuracy"] <= 1.0
+    assert set(stage1["twist"]) >= {-2, -1, 1, 2}  # episodes start from T = -2, -1, 1, 2
+    assert saved["reconstruction"]["twist"] != 0 and len(saved["reconstruction"]["partial"]) == cfg.n_points

@@ -220,6 +220,7 @@ class Config:
     ft_demo_seed: int = 50_000  # seeds of the demonstration episodes
     ft_eval_episodes: int = 100  # fresh seeded test episodes (paper: 100)
     eval_seed: int = 90_000  # first seed of the test episodes (disjoint from training seeds)
+    table1_steps: int = 2_500  # Stage II env steps per `--experiment table1` cell (27 cells: ~2 h on 2 cores, estimated)
     checkpoint_every_episodes: int = 10  # Stage II checkpoint period
     log_every_s: float = 10.0  # seconds between progress lines
     # --- figures (`--experiment figures`) -----------------------------------------------------------
@@ -2718,7 +2719,8 @@ DATA_FORMAT_VERSION = 1  # bump when the generator below changes what it produce
 # Fields of the tasks, of Stage II and of the figures: they change neither the data set nor Stage I.
 TASK_AND_STAGE2_PREFIXES = ("max_episode_steps", "delta_", "reward_", "random_band_prob", "seal_",
                             "groove_", "install_", "cylinder_", "pole_", "loop_stretch", "sac_",
-                            "cl_", "replay_", "rlpd_", "ft_", "checkpoint_every", "log_every", "fig_")
+                            "cl_", "replay_", "rlpd_", "ft_", "checkpoint_every", "log_every", "fig_",
+                            "table1_")
 _NOT_DATA_FIELD_PREFIXES = ("n_z", "encoder_", "hyper_", "siren_", "sdf_", "skel_",
                             "lambda_", "stage1_", "extract_", "pretrain_", "eval_", "loo_",
                             "data_cache_dir", "seed", "control_hz", "watchdog_s",
@@ -3464,6 +3466,16 @@ def leave_one_out(cfg: Config, band_types=BAND_TYPES, held_out=None, steps: int 
 # - InfoNCE uses L2-normalised embeddings and tau = 0.1 (MoCo's convention).
 # - Option (Sec. IV-B, RLPD): half of each batch from demonstrations
 #   (sample_mixed); the update-to-data ratio is the caller's loop.
+# - Two additions beyond the paper, both measured at the CPU budget (README):
+#   the Q heads have LayerNorm after each hidden layer (RLPD's fix: without it
+#   Q grew without bound on the demonstration data, actor loss -200..-500 where
+#   returns are <= 100), and the actor loss gets a behaviour-cloning term on the
+#   demonstration rows, weighted by sac_bc_weight x mean|Q| (TD3+BC's
+#   normalisation). sac_bc_weight = 0 and sac_critic_layer_norm = False give
+#   the paper's plain SAC (`--plain-sac`). (A development probe, not a command
+#   here: behaviour cloning alone on the 20 demos, 3,000 steps, solved
+#   installation in 18 of 20 test episodes, sealing and disentanglement in 0 of
+#   20: their experts act on privileged state the cloud shows poorly.)
 # - encoder_factory=None gives a state-only agent (x = s^p) for testing SAC.
 # - Point clouds are stored as float32 by default (200 steps x 256 points x 3 x
 #   4 B = 600 KB per episode); replay_points_dtype = "float16" halves that.
@@ -4695,11 +4707,14 @@ def build_parser() -> argparse.ArgumentParser:
                    "curves (of table1), a reconstruction panel, the latent map, to runs/figures/")
     p.add_argument("--seeds", type=int, default=3, help="training seeds of --experiment table1")
     p.add_argument("--workers", type=int, default=2, help="parallel trainings of table1")
-    p.add_argument("--steps", type=int, default=Config.ft_steps, help="Stage II environment steps")
+    p.add_argument("--steps", type=int, default=None, help=f"Stage II environment steps (default "
+                   f"{Config.ft_steps}; {Config.table1_steps} per cell for --experiment table1)")
     p.add_argument("--pretrain-steps", type=int, default=Config.pretrain_steps,
                    help="Stage I optimiser steps")
     p.add_argument("--demos", type=int, default=Config.ft_demos,
                    help="expert demonstrations in half of each batch (RLPD); 0 = pure SAC")
+    p.add_argument("--plain-sac", action="store_true", help="the paper's SAC: no LayerNorm in the "
+                   "Q heads, no behaviour-cloning term on demonstration rows")
     p.add_argument("--utd", type=int, default=Config.sac_utd_ratio, help="updates per env step")
     p.add_argument("--eval-episodes", type=int, default=Config.ft_eval_episodes,
                    help="fresh seeded test episodes")
@@ -4709,8 +4724,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--expert", type=int, metavar="N", help="run the scripted expert for N seeded "
                    "episodes of --task and print its success rate")
     p.add_argument("--random", type=int, metavar="N", help="the same for a uniform random policy")
-    p.add_argument("--render", action="store_true", help="with --expert/--random: write a picture "
-                   "strip of the first episode under runs/")
+    p.add_argument("--render", action="store_true", help="with --expert/--random: print the first "
+                   "episode's start as text and write a picture strip of it under runs/")
     p.add_argument("--bench", choices=["sim"], help="print a benchmark and exit")
     p.add_argument("--seed", type=int, default=Config.seed, help="master seed")
     p.add_argument("--n-points", type=int, default=Config.n_points, help="N_p, points per cloud")
@@ -4720,6 +4735,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if args.steps is None:
+        args.steps = Config.table1_steps if args.experiment == "table1" else Config.ft_steps
     for name in ("steps", "pretrain_steps", "eval_episodes", "utd", "n_points", "threads"):
         if getattr(args, name) < 1:
             print(f"error: --{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}",
@@ -4732,6 +4749,8 @@ def main(argv=None) -> int:
     cfg = Config(seed=args.seed, n_points=args.n_points, ft_steps=args.steps,
                  pretrain_steps=args.pretrain_steps, ft_demos=args.demos,
                  sac_utd_ratio=args.utd, ft_eval_episodes=args.eval_episodes)
+    if args.plain_sac:
+        cfg = cfg.replace(sac_critic_layer_norm=False, sac_bc_weight=0.0)
     if args.smoke:
         cfg = cfg.replace(**SMOKE)
     if args.bench == "sim":

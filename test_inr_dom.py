@@ -2169,13 +2169,15 @@ def test_leave_one_out_table(cache, tmp_path):
 
 def test_loo_table_means_by_hand():
     rows = [{"band": "A", "cd": 0.001, "emd": 0.002, "noskel_cd": 0.003, "noskel_emd": 0.004,
-             "copy_cd": 0.005, "copy_emd": 0.006, "failed": 0, "noskel_failed": 1},
+             "copy_cd": 0.005, "copy_emd": 0.006, "perfect_cd": 0.0005, "perfect_emd": 0.001,
+             "failed": 0, "noskel_failed": 1},
             {"band": "B", "cd": 0.003, "emd": 0.004, "noskel_cd": float("nan"), "noskel_emd": float("nan"),
-             "copy_cd": 0.007, "copy_emd": 0.008, "failed": 0, "noskel_failed": 4}]
+             "copy_cd": 0.007, "copy_emd": 0.008, "perfect_cd": 0.0015, "perfect_emd": 0.002,
+             "failed": 0, "noskel_failed": 4}]
     table = m.loo_table_markdown(rows)
-    assert "| A | 1.00 | 2.00 | 3.00 (1 failed) | 4.00 (1 failed) | 5.00 | 6.00 |" in table
-    assert "| B | 3.00 | 4.00 | n/a (4 failed) | n/a (4 failed) | 7.00 | 8.00 |" in table
-    assert "| **mean** | 2.00 | 3.00 | 3.00 | 4.00 | 6.00 | 7.00 |" in table
+    assert "| A | 1.00 | 2.00 | 3.00 (1 failed) | 4.00 (1 failed) | 5.00 | 6.00 | 0.50 | 1.00 |" in table
+    assert "| B | 3.00 | 4.00 | n/a (4 failed) | n/a (4 failed) | 7.00 | 8.00 | 1.50 | 2.00 |" in table
+    assert "| **mean** | 2.00 | 3.00 | 3.00 | 4.00 | 6.00 | 7.00 | 1.00 | 1.50 |" in table
 
 
 def test_config_replace_rejects_unknown_fields():

@@ -4333,7 +4333,7 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
 
 
 # ==================================================================================================
-# 14. Benchmarks (a CLI mode, not a test): `python inr_dom.py --bench sim`
+# 14. Benchmarks (a CLI mode, not a test): `python inr_dom.py --bench sim` (simulator, tasks, SAC)
 # ==================================================================================================
 
 
@@ -4394,6 +4394,33 @@ def bench_tasks(cfg: Config, steps: int = 60) -> dict:
     return rates
 
 
+def bench_sac(cfg: Config, updates: int = 30, action_dim: int = 4) -> dict:
+    """SAC + InfoNCE updates per second at cfg's sizes (batch, N_p, encoder, contrastive batch),
+    on a buffer of random 200-step episodes: the Stage II cost without the simulator."""
+    rng = np.random.default_rng(cfg.seed)
+    agent = SACAgent(PROPRIO_DIM, action_dim, cfg, lambda: FramedEncoder(cfg).eval(), seed=cfg.seed)
+    buffer = EpisodeReplay.from_config(cfg, PROPRIO_DIM, action_dim, cfg.n_points)
+    T = cfg.max_episode_steps
+    for _ in range(4):
+        buffer.add_episode(proprio=rng.normal(size=(T + 1, PROPRIO_DIM)).astype(np.float32),
+                           points=rng.uniform(-0.1, 0.1, size=(T + 1, cfg.n_points, 3)).astype(np.float32),
+                           actions=rng.uniform(-1, 1, size=(T, action_dim)).astype(np.float32),
+                           rewards=rng.normal(size=T).astype(np.float32), terminated=np.zeros(T, dtype=bool))
+    cache = EmbeddingCache(agent.key_embeddings, cfg.cl_refresh_every)
+    cache.sync(buffer, 0)
+    assign_keys(buffer, cache, rng, cfg)  # the DTW matches, memoised from here on (as in training)
+    split = {"sampling": 0.0, "gradient step": 0.0}
+    for _ in range(updates):
+        t0 = time.perf_counter()
+        batch, keys = buffer.sample_transitions(cfg.sac_batch_size, rng), assign_keys(buffer, cache, rng, cfg)
+        t1 = time.perf_counter()
+        agent.update(batch, keys)
+        split["sampling"] += t1 - t0
+        split["gradient step"] += time.perf_counter() - t1
+    return {"updates_per_s": updates / sum(split.values()),
+            "ms_per_update": {k: 1e3 * v / updates for k, v in split.items()}}
+
+
 def print_bench_sim(cfg: Config):
     r = bench_sim(cfg)
     print(f"band {r['band']} ({r['particles']} particles), N_p = {r['n_points']}")
@@ -4404,6 +4431,10 @@ def print_bench_sim(cfg: Config):
     print(f"  time per control step: {split}")
     for task, rate in bench_tasks(cfg).items():
         print(f"  {task:16s} env step (random actions) {rate:7.1f} steps/s")
+    sac = bench_sac(cfg)
+    split = ", ".join(f"{k} {v:.1f} ms" for k, v in sac["ms_per_update"].items())
+    print(f"  SAC + InfoNCE update (batch {cfg.sac_batch_size}, {cfg.cl_batch} queries x {cfg.cl_negatives} "
+          f"negatives) {sac['updates_per_s']:.1f} updates/s ({split}; torch threads {torch.get_num_threads()})")
     return r
 
 

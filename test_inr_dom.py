@@ -2398,3 +2398,19 @@ def test_figures_experiment_writes_data_and_survives_without_matplotlib(tmp_path
     assert len(stage1["xy"]) == len(stage1["twist"]) > 2 and 0.0 <= stage1["sign_accuracy"] <= 1.0
     assert set(stage1["twist"]) >= {-2, -1, 1, 2}  # episodes start from T = -2, -1, 1, 2
     assert saved["reconstruction"]["twist"] != 0 and len(saved["reconstruction"]["partial"]) == cfg.n_points
+
+
+def test_sac_benchmark_runs_real_updates(tmp_path):
+    """The benchmark times genuine updates: the agent's update counter advances (no timing asserted)."""
+    cfg = smoke_cfg(tmp_path)
+    seen = []
+    real_update = m.SACAgent.update
+
+    def counting(self, batch, keys=None):
+        seen.append(keys is not None)
+        return real_update(self, batch, keys)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(m.SACAgent, "update", counting)
+        result = m.bench_sac(cfg, updates=3)
+    assert seen == [True, True, True] and result["updates_per_s"] > 0

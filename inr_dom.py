@@ -2083,6 +2083,30 @@ def run_episodes(task: str, policy_factory: Callable, episodes: int, cfg: Config
     return results, frames
 
 
+# Task-state keys of `info` averaged by `summarise_rollouts` (|T| for the twist count).
+ROLLOUT_STATE_KEYS = ("seated", "encircles", "around_poles", "twist")
+
+
+def summarise_rollouts(results: list) -> dict:
+    """Means over episodes: success, return, length, the final CD to the goal [m] and the task's
+    privileged end state (seated fraction, encircling, |T|, ...): progress short of success."""
+    out = {"success": float(np.mean([r["success"] for r in results])),
+           "return": float(np.mean([r["return"] for r in results])),
+           "length": float(np.mean([r["steps"] for r in results])),
+           "final_cd": float(np.mean([r["cd"] for r in results]))}
+    for k in ROLLOUT_STATE_KEYS:
+        if k in results[0]:
+            out[f"final_{'abs_' if k == 'twist' else ''}{k}"] = float(np.mean([abs(float(r[k])) for r in results]))
+    return out
+
+
+def rollout_summary_line(summary: dict) -> str:
+    """One line of the end-state means beside the success rate (mm for the CD)."""
+    state = " ".join(f"{k[6:]} {v:.2f}" for k, v in summary.items() if k.startswith("final_") and k != "final_cd")
+    return (f"success {summary['success']:.2f}, mean return {summary['return']:.1f}, mean length "
+            f"{summary['length']:.1f} steps, final CD {1e3 * summary['final_cd']:.1f} mm, {state}")
+
+
 def write_png(path, img: np.ndarray) -> None:
     """Write an RGB uint8 image (H, W, 3) as a PNG with the standard library only."""
     import struct
@@ -2112,12 +2136,10 @@ def report_rollouts(task: str, policy: str, episodes: int, cfg: Config, out_dir:
     factory = expert_policy if policy == "expert" else random_policy
     t0 = time.perf_counter()
     results, frames = run_episodes(task, factory, episodes, cfg, seed=cfg.seed, frames_of_first=render)
-    rate = float(np.mean([r["success"] for r in results]))
-    length = float(np.mean([r["steps"] for r in results]))
+    summary = summarise_rollouts(results)
     steps = sum(r["steps"] for r in results)
     print(f"{task}, {policy} policy, {episodes} seeded episodes (seeds {cfg.seed}..{cfg.seed + episodes - 1}): "
-          f"success {rate:.2f}, mean length {length:.1f} steps "
-          f"({steps / (time.perf_counter() - t0):.0f} env steps/s)")
+          f"{rollout_summary_line(summary)} ({steps / (time.perf_counter() - t0):.0f} env steps/s)")
     truncations = [r["truncation"].split(":")[0] for r in results if r["truncation"]]
     if truncations:
         counts = {k: truncations.count(k) for k in sorted(set(truncations))}
@@ -2131,7 +2153,7 @@ def report_rollouts(task: str, policy: str, episodes: int, cfg: Config, out_dir:
         path = os.path.join(out_dir, f"{task}_{policy}_episode.png")
         write_png(path, np.concatenate(frames, axis=1))
         print(f"  picture strip of episode 0 (every 10th step): {path}")
-    return {"success": rate, "mean_length": length}
+    return summary
 
 
 # =====================================================================================
@@ -4158,11 +4180,9 @@ def record_episode(env, policy: Callable, seed: int):
 
 
 def evaluate_policy(task: str, policy_factory: Callable, cfg: Config, episodes: int, seed: int) -> dict:
-    """Success rate and mean return over `episodes` fresh seeded episodes (Sec. IV-A)."""
+    """Success rate, mean return and end state over `episodes` fresh seeded episodes (Sec. IV-A)."""
     results, _ = run_episodes(task, policy_factory, episodes, cfg, seed=seed)
-    return {"success": float(np.mean([r["success"] for r in results])),
-            "return": float(np.mean([r["return"] for r in results])),
-            "length": float(np.mean([r["steps"] for r in results]))}
+    return summarise_rollouts(results)
 
 
 class Progress:
@@ -4283,7 +4303,13 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
 
     progress = Progress(cfg.ft_steps, cfg.log_every_s, log, start=step)
     use_cl = ablation != "no-contrastive"
-    logs, recent = {}, []
+    logs, recent = {}, []  # recent: (success, return) of each finished training episode
+
+    def recent_metrics():  # shown in the progress lines: the last 10 training episodes
+        last = np.array(recent[-10:]).reshape(-1, 2)
+        return {"success": float(last[:, 0].mean()) if len(last) else 0.0,
+                "return": float(last[:, 1].mean()) if len(last) else float("nan")}
+
     try:
         while step < cfg.ft_steps:
             obs, info = env.reset(seed=cfg.seed * 100_000 + episode)
@@ -4305,11 +4331,11 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
                             cache.sync(online, agent.n_updates)
                             keys = assign_keys(online, cache, rng, cfg)
                         logs = agent.update(batch, keys)
-                progress(step, success=float(np.mean(recent[-10:])) if recent else 0.0, **logs)
+                progress(step, **recent_metrics(), **logs)
                 if terminated or truncated or step >= cfg.ft_steps:
                     break
             online.add_episode(**rec.arrays())
-            recent.append(float(info["success"]))
+            recent.append((float(info["success"]), ret))
             episode += 1
             with open(metrics_path, "a") as f:
                 f.write(json.dumps({"step": step, "episode": episode, "return": ret,
@@ -4321,14 +4347,14 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
         log(f"interrupted: checkpoint saved at step {step} ({ckpt_path}); rerun with --resume")
         raise
     checkpoint()
-    progress(step, force=True, success=float(np.mean(recent[-10:])) if recent else 0.0, **logs)
+    progress(step, force=True, **recent_metrics(), **logs)
     result = evaluate_policy(task, lambda e: (lambda o: agent.act(o, deterministic=True)), cfg,
                              cfg.ft_eval_episodes, seed=cfg.eval_seed)
     result.update(task=task, ablation=ablation, steps=step, updates=agent.n_updates)
     with open(os.path.join(out_dir, "result.json"), "w") as f:
         json.dump(result, f, indent=1)
-    log(f"{task} [{ablation}]: success {result['success']:.2f} over {cfg.ft_eval_episodes} "
-        f"fresh seeded episodes (mean return {result['return']:.1f})")
+    log(f"{task} [{ablation}]: over {cfg.ft_eval_episodes} fresh seeded episodes (seeds "
+        f"{cfg.eval_seed}..): {rollout_summary_line(result)}")
     return result
 
 

@@ -979,6 +979,15 @@ def test_random_policy_rarely_untangles():
     assert not any(r["success"] for r in results)
 
 
+def test_rollout_summary_means_by_hand():
+    results = [{"success": True, "return": 10.0, "steps": 50, "cd": 0.004, "twist": -2, "around_poles": True},
+               {"success": False, "return": -30.0, "steps": 200, "cd": 0.010, "twist": 1, "around_poles": False}]
+    s = m.summarise_rollouts(results)
+    assert s == pytest.approx({"success": 0.5, "return": -10.0, "length": 125.0, "final_cd": 0.007,
+                               "final_abs_twist": 1.5, "final_around_poles": 0.5})
+    assert "final CD 7.0 mm" in m.rollout_summary_line(s) and "abs_twist 1.50" in m.rollout_summary_line(s)
+
+
 # --------------------------------------------------------------------------------------------------
 # 9. Model and Stage I losses
 # --------------------------------------------------------------------------------------------------

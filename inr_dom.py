@@ -4186,17 +4186,20 @@ def evaluate_policy(task: str, policy_factory: Callable, cfg: Config, episodes: 
 
 
 class Progress:
-    """Progress lines (step, rate, ETA, metrics) at most every `every` seconds."""
+    """Progress lines (step, rate, ETA, metrics) at most every `every` seconds; the rate is since
+    the last line, and over the whole run on a forced (final) line."""
 
     def __init__(self, total: int, every: float, log: Callable = print, start: int = 0):
         self.total, self.every, self.log = total, every, log
         self.last_time, self.last_step = time.perf_counter(), start
+        self.start_time, self.start_step = self.last_time, start
 
     def __call__(self, step: int, force: bool = False, **metrics):
         now = time.perf_counter()
-        if not force and now - self.last_time < self.every:
-            return
-        rate = (step - self.last_step) / max(now - self.last_time, 1e-9)  # since the last line
+        if (not force and now - self.last_time < self.every) or (force and step == self.start_step):
+            return  # too soon, or a forced line with nothing done (a finished run resumed)
+        since_time, since_step = (self.start_time, self.start_step) if force else (self.last_time, self.last_step)
+        rate = (step - since_step) / max(now - since_time, 1e-9)
         self.last_time, self.last_step = now, step
         eta = (self.total - step) / rate if rate > 0 else float("inf")
         shown = " ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in metrics.items())

@@ -2264,6 +2264,23 @@ def test_smoke_pipeline_end_to_end(task, tmp_path, monkeypatch):
     assert (tmp_path / "run" / "checkpoint.pt").exists()
 
 
+def test_progress_lines_rate_eta_and_final_average(monkeypatch):
+    clock = iter([0.0, 5.0, 10.0, 20.0, 30.0, 30.0, 30.0])  # one reading per __init__ and per call
+    monkeypatch.setattr(m.time, "perf_counter", lambda: next(clock))
+    lines = []
+    p = m.Progress(total=100, every=10.0, log=lines.append)
+    p(10, loss=1.5)  # t = 5: too soon, nothing
+    p(20, loss=1.25)  # t = 10: 20 steps in 10 s
+    p(60, loss=1.0)  # t = 20: 40 steps in 10 s, 40 left
+    p(100, force=True, loss=0.5)  # t = 30: the final line averages the whole run
+    assert lines == ["step 20/100 | 2.0/s | ETA 0.7 min | loss 1.25",
+                     "step 60/100 | 4.0/s | ETA 0.2 min | loss 1",
+                     "step 100/100 | 3.3/s | ETA 0.0 min | loss 0.5"]
+    done = m.Progress(total=100, every=10.0, log=lines.append, start=100)
+    done(100, force=True)  # a finished run resumed: nothing to report
+    assert len(lines) == 3
+
+
 def test_fixed_seed_gives_identical_metrics_twice(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     cfg = smoke_cfg(tmp_path)

@@ -4637,11 +4637,13 @@ def plot_figures(result: dict, out: Path, log: Callable = print) -> list[str]:
     fig = plt.figure(figsize=(10.5, 3.6))
     for k, key in enumerate(("partial", "reconstruction", "complete")):
         ax = fig.add_subplot(1, 3, k + 1, projection="3d")
-        pts = np.asarray(rec[key] if rec[key] is not None else np.zeros((0, 3)))
-        ax.scatter(*pts.T, s=3, c=pts[:, 2] if len(pts) else None, cmap="viridis")
+        if rec[key] is not None:
+            pts = np.asarray(rec[key])  # (n, 3), coloured by height
+            ax.scatter(*pts.T, s=3, c=pts[:, 2], cmap="viridis")
         ax.view_init(elev=35, azim=-60)
+        found = f"CD {1e3 * rec['cd']:.1f} mm" if rec["reconstruction"] is not None else "extraction failed"
         ax.set_title({"partial": "partial input p", "complete": "complete cloud",
-                      "reconstruction": f"INR-DOM (CD {1e3 * rec['cd']:.1f} mm)"}[key], fontsize=9)
+                      "reconstruction": f"INR-DOM ({found})"}[key], fontsize=9)
     fig.suptitle(f"{rec['band']}, T = {rec['twist']} half twists (copy-input CD {1e3 * rec['copy_cd']:.1f} mm)",
                  fontsize=9)
     save(fig, "reconstruction.png")

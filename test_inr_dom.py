@@ -2426,6 +2426,20 @@ def test_figures_experiment_writes_data_and_survives_without_matplotlib(tmp_path
     assert saved["reconstruction"]["twist"] != 0 and len(saved["reconstruction"]["partial"]) == cfg.n_points
 
 
+def test_plot_figures_draws_three_pngs_when_matplotlib_is_installed(tmp_path):
+    pytest.importorskip("matplotlib")  # optional: CI installs only requirements.txt
+    rng = np.random.default_rng(0)
+    cloud = rng.normal(size=(16, 3)).tolist()
+    latent = {"xy": rng.normal(size=(8, 2)).tolist(), "twist": [-2, -1, 0, 1, 2, 1, -1, 0],
+              "episode": [0] * 4 + [1] * 4, "t": [0, 1, 2, 3] * 2, "sign_accuracy": 0.75, "convergence": 0.5}
+    result = {"reward_curves": {"sealing": {"INR-DOM": ([100.0, 200.0], [-3.0, -2.0])}},
+              "reconstruction": {"band": "ID8-CSD1.5", "twist": 1, "cd": 0.01, "emd": 0.02, "copy_cd": 0.008,
+                                 "copy_emd": 0.015, "partial": cloud, "reconstruction": None, "complete": cloud},
+              "latent_maps": {"Stage I encoder": latent}}
+    written = m.plot_figures(result, tmp_path, log=lambda s: None)
+    assert len(written) == 3 and all(os.path.getsize(p) > 1000 for p in written)
+
+
 def test_sac_benchmark_runs_real_updates(tmp_path):
     """The benchmark times genuine updates: the agent's update counter advances (no timing asserted)."""
     cfg = smoke_cfg(tmp_path)

@@ -214,7 +214,7 @@ class Config:
     replay_capacity_episodes: int = 200  # whole episodes kept; the oldest is dropped
     replay_points_dtype: str = "float32"  # storage dtype of point clouds ("float16" halves memory)
     rlpd_demo_fraction: float = 0.5  # share of each batch drawn from demonstrations (RLPD)
-    ft_steps: int = 8_000  # environment steps of Stage II fine-tuning (CPU budget, ~15 min)
+    ft_steps: int = 8_000  # environment steps of Stage II fine-tuning (CPU budget: ~20 min on one core)
     ft_warmup: int = 1_000  # random-action steps before the first update
     ft_demos: int = 20  # scripted-expert demonstrations mixed into batches (RLPD; 0 = pure SAC)
     ft_demo_seed: int = 50_000  # seeds of the demonstration episodes
@@ -4736,23 +4736,30 @@ def experiment_table1(cfg: Config, seeds=(0, 1, 2), tasks=TASKS, workers: int = 
             elapsed = time.perf_counter() - t0
             log(f"[table1] {k}/{len(jobs)} {result['task']} {VARIANTS[result['ablation']]}: success "
                 f"{result['success']:.2f} | ETA {(len(jobs) - k) * elapsed / k / 60:.0f} min")
-    cells = {}
+    cells, final_cd = {}, {}
     for (task, ablation, seed, *_), result in zip(jobs, results):
         cells.setdefault((ablation, task), []).append(100 * result["success"])
-    header = "| variant | " + " | ".join(tasks) + " |\n|---|" + "---|" * len(tasks)
-    rows = ["| " + name + " | " + " | ".join(
-        f"{np.mean(cells[(a, t)]):.0f} +- {np.std(cells[(a, t)]):.0f}" for t in tasks) + " |"
-        for a, name in VARIANTS.items()]
-    table = header + "\n" + "\n".join(rows)
+        final_cd.setdefault((ablation, task), []).append(1e3 * result["final_cd"])
+
+    def markdown(values: dict, digits: int) -> str:  # variants x tasks, mean +- std over seeds
+        header = "| variant | " + " | ".join(tasks) + " |\n|---|" + "---|" * len(tasks)
+        rows = ["| " + name + " | " + " | ".join(
+            f"{np.mean(values[(a, t)]):.{digits}f} +- {np.std(values[(a, t)]):.{digits}f}" for t in tasks) + " |"
+            for a, name in VARIANTS.items()]
+        return header + "\n" + "\n".join(rows)
+
+    table, cd_table = markdown(cells, 0), markdown(final_cd, 1)
     os.makedirs(root, exist_ok=True)
     with open(os.path.join(root, "table1.md"), "w") as f:
         f.write(f"Success rate [%] over {cfg.ft_eval_episodes} test episodes, mean +- std over "
-                f"seeds {list(seeds)}\n\n{table}\n")
+                f"seeds {list(seeds)}\n\n{table}\n\nFinal CD to the goal [mm], the same episodes "
+                f"(lower is closer; progress short of success)\n\n{cd_table}\n")
     with open(os.path.join(root, "table1.json"), "w") as f:
         json.dump([{"task": j[0], "ablation": j[1], "seed": j[2], **r} for j, r in zip(jobs, results)],
                   f, indent=1)
-    log(table)
-    return {"table": table, "cells": {f"{a}/{t}": v for (a, t), v in cells.items()}}
+    log(table + "\n\nfinal CD [mm]\n" + cd_table)
+    return {"table": table, "cd_table": cd_table, "cells": {f"{a}/{t}": v for (a, t), v in cells.items()},
+            "final_cd_mm": {f"{a}/{t}": v for (a, t), v in final_cd.items()}}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -2338,6 +2338,7 @@ def test_table1_experiment_runs_and_resumes(tmp_path, monkeypatch):
     assert first["table"].count("\n") == 4  # header, rule and the three variants
     assert set(first["cells"]) == {f"{a}/disentanglement" for a in m.VARIANTS}
     assert all(0 <= v[0] <= 100 for v in first["cells"].values())
+    assert first["cd_table"].count("\n") == 4 and all(v[0] > 0 for v in first["final_cd_mm"].values())
     again = m.experiment_table1(cfg, seeds=(0,), tasks=("disentanglement",), workers=1, root=root,
                                 log=lambda s: None)
     assert again == first  # finished cells are kept: a rerun resumes, same numbers

@@ -220,7 +220,7 @@ class Config:
     ft_demo_seed: int = 50_000  # seeds of the demonstration episodes
     ft_eval_episodes: int = 100  # fresh seeded test episodes (paper: 100)
     eval_seed: int = 90_000  # first seed of the test episodes (disjoint from training seeds)
-    table1_steps: int = 2_500  # Stage II env steps per `--experiment table1` cell (27 cells: ~2 h on 2 cores, estimated)
+    table1_steps: int = 2_500  # Stage II env steps per `--experiment table1` cell (27 cells: 95 min on 2 cores)
     checkpoint_every_episodes: int = 10  # Stage II checkpoint period
     log_every_s: float = 10.0  # seconds between progress lines
     # --- figures (`--experiment figures`) -----------------------------------------------------------
@@ -4559,7 +4559,12 @@ def reward_curves(root: str, bins: int = 20) -> dict:
         binned = [returns[which == b].mean() if (which == b).any() else np.nan for b in range(bins)]
         curves.setdefault(task, {}).setdefault(VARIANTS.get(ablation, ablation), []).append(
             (0.5 * (edges[:-1] + edges[1:]), np.array(binned)))
-    return {task: {v: (np.mean([s for s, _ in runs], 0).tolist(), np.nanmean([r for _, r in runs], 0).tolist())
+    def seed_mean(rows):  # bins empty in every seed stay NaN (without numpy's empty-slice warning)
+        a = np.array(rows)  # (seeds, bins)
+        n = np.isfinite(a).sum(0)
+        return np.where(n > 0, np.nansum(a, 0) / np.maximum(n, 1), np.nan).tolist()
+
+    return {task: {v: (np.mean([s for s, _ in runs], 0).tolist(), seed_mean([r for _, r in runs]))
                    for v, runs in per.items()} for task, per in curves.items()}
 
 

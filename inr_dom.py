@@ -2103,8 +2103,9 @@ def summarise_rollouts(results: list) -> dict:
 def rollout_summary_line(summary: dict) -> str:
     """One line of the end-state means beside the success rate (mm for the CD)."""
     state = " ".join(f"{k[6:]} {v:.2f}" for k, v in summary.items() if k.startswith("final_") and k != "final_cd")
-    return (f"success {summary['success']:.2f}, mean return {summary['return']:.1f}, mean length "
-            f"{summary['length']:.1f} steps, final CD {1e3 * summary['final_cd']:.1f} mm, {state}")
+    line = (f"success {summary['success']:.2f}, mean return {summary['return']:.1f}, mean length "
+            f"{summary['length']:.1f} steps, final CD {1e3 * summary['final_cd']:.1f} mm")
+    return f"{line}, {state}" if state else line
 
 
 def write_png(path, img: np.ndarray) -> None:
@@ -4559,6 +4560,7 @@ def reward_curves(root: str, bins: int = 20) -> dict:
         binned = [returns[which == b].mean() if (which == b).any() else np.nan for b in range(bins)]
         curves.setdefault(task, {}).setdefault(VARIANTS.get(ablation, ablation), []).append(
             (0.5 * (edges[:-1] + edges[1:]), np.array(binned)))
+
     def seed_mean(rows):  # bins empty in every seed stay NaN (without numpy's empty-slice warning)
         a = np.array(rows)  # (seeds, bins)
         n = np.isfinite(a).sum(0)

@@ -986,6 +986,8 @@ def test_rollout_summary_means_by_hand():
     assert s == pytest.approx({"success": 0.5, "return": -10.0, "length": 125.0, "final_cd": 0.007,
                                "final_abs_twist": 1.5, "final_around_poles": 0.5})
     assert "final CD 7.0 mm" in m.rollout_summary_line(s) and "abs_twist 1.50" in m.rollout_summary_line(s)
+    bare = m.summarise_rollouts([{k: v for k, v in r.items() if k not in ("twist", "around_poles")} for r in results])
+    assert m.rollout_summary_line(bare).endswith("final CD 7.0 mm")  # no task state: no dangling comma
 
 
 # --------------------------------------------------------------------------------------------------

@@ -3409,38 +3409,90 @@ def loo_table_markdown(rows: list) -> str:
     return head + body + "| **mean** | " + " | ".join(_mm(v) for v in means) + " |\n"
 
 
+def parallel_map(fn: Callable, jobs: list, workers: int):
+    """Yield fn(job) for each job, in order, running `workers` spawned processes at a time (no
+    state shared with this one; each worker uses one torch thread). workers = 1 runs here."""
+    if workers <= 1:
+        yield from map(fn, jobs)
+        return
+    import multiprocessing
+
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        yield from pool.imap(fn, jobs)
+
+
+def run_logged(log_path: str, fn: Callable, *args):
+    """fn(*args, log=...) in a worker process, its log lines appended to log_path."""
+    torch.set_num_threads(1)
+    os.makedirs(os.path.dirname(log_path), exist_ok=True)
+    with open(log_path, "a") as f:
+        def log(line):
+            f.write(line + "\n")
+            f.flush()
+        return fn(*args, log=log)
+
+
+LOO_VARIANTS = {"full": {}, "noskel": {"lambda_skel": 0.0}}  # INR-DOM and INR-DOM -skel (Sec. IV-A)
+
+
+def loo_run(band: BandType, variant: str, cfg: Config, band_types: list, out_dir: Path, steps: int,
+            seed: int, log: Callable = print) -> dict:
+    """One leave-one-out training: pre-train `variant` on every type but `band`, then score it on
+    `band` (`evaluate_reconstruction`, plus the run's wall time in "seconds"). Resumable."""
+    t0 = time.perf_counter()
+    c = cfg.replace(**LOO_VARIANTS[variant])
+    model, _ = pretrain(c, [b for b in band_types if b != band], Path(out_dir) / str(band) / variant,
+                        steps, seed, resume=True, log=log)
+    ev = evaluate_reconstruction(model, load_or_generate_dataset(band, c, log=log), c, seed=seed)
+    return {**ev, "seconds": time.perf_counter() - t0}
+
+
+def _loo_job(job) -> dict:
+    """`loo_run` in a worker process; its log is out_dir/<type>/<variant>/log.txt."""
+    band, variant, _, _, out_dir, *_ = job
+    return run_logged(os.path.join(out_dir, str(band), variant, "log.txt"), loo_run, *job)
+
+
 def leave_one_out(cfg: Config, band_types=BAND_TYPES, held_out=None, steps: int | None = None,
-                  seed: int | None = None, out_dir=None, log=print) -> dict:
+                  seed: int | None = None, out_dir=None, workers: int = 1, log=print) -> dict:
     """Leave-one-out over band types (Sec. IV-A): for each held-out type (default: every type),
     pre-train INR-DOM and INR-DOM -skel (lambda_skel = 0) on the others for `steps` steps and score
-    both, and the copy-input floor, on the held-out type's pairs.
+    both, and the copy-input floor, on the held-out type's pairs. The 2 x folds trainings run
+    `workers` at a time (each in its own process, logging to its run directory, when workers > 1).
 
     Returns {"rows": [...], "table": Markdown}; each fold's runs live in out_dir/<type>/{full,
-    noskel} (resumable: a finished fold is loaded, not retrained)."""
+    noskel} (resumable: a finished run is loaded, not retrained)."""
     band_types = list(band_types)
     held_out = band_types if held_out is None else list(held_out)
     out_dir = Path(cfg.loo_dir if out_dir is None else out_dir)
     steps = cfg.pretrain_steps if steps is None else int(steps)
-    rows = []
+    seed = cfg.seed if seed is None else int(seed)
     for band in held_out:
         if band not in band_types:
             raise ValueError(f"held-out type {band} is not among the band types")
-        t0 = time.perf_counter()
-        train = [b for b in band_types if b != band]
-        test = load_or_generate_dataset(band, cfg, log=log)
-        row = {"band": str(band)}
-        for name, c in (("", cfg), ("noskel_", cfg.replace(lambda_skel=0.0))):
-            model, _ = pretrain(c, train, out_dir / str(band) / (name.rstrip("_") or "full"), steps,
-                                seed, resume=True, log=log)
-            ev = evaluate_reconstruction(model, test, c, seed=seed)
-            row.update({f"{name}cd": ev["cd"], f"{name}emd": ev["emd"], f"{name}failed": ev["failed"]})
-        row.update(copy_cd=ev["copy_cd"], copy_emd=ev["copy_emd"], perfect_cd=ev["perfect_cd"],
-                   perfect_emd=ev["perfect_emd"], n=ev["n"],
-                   seconds=time.perf_counter() - t0)
-        rows.append(row)
-        log(f"[loo] {band}: CD {_mm(row['cd'])} / -skel {_mm(row['noskel_cd'])} / copy "
-            f"{_mm(row['copy_cd'])} mm; EMD {_mm(row['emd'])} / {_mm(row['noskel_emd'])} / "
-            f"{_mm(row['copy_emd'])} mm ({row['seconds']:.0f} s)")
+    for band in band_types:  # build the data caches here, so that no two workers write one
+        load_or_generate_dataset(band, cfg, log=log)
+    jobs = [(band, variant, cfg, band_types, out_dir, steps, seed)
+            for band in held_out for variant in LOO_VARIANTS]
+    runs = (parallel_map(_loo_job, jobs, workers) if workers > 1
+            else (loo_run(*job, log=log) for job in jobs))
+    scores, t0 = {}, time.perf_counter()
+    for k, (job, ev) in enumerate(zip(jobs, runs), 1):
+        band, variant = job[:2]
+        scores[(band, variant)] = ev
+        eta = (len(jobs) - k) * (time.perf_counter() - t0) / k / 60
+        log(f"[loo] {k}/{len(jobs)} {band} {variant}: CD {_mm(ev['cd'], ev['failed'])} / EMD "
+            f"{_mm(ev['emd'])} mm (copy input {_mm(ev['copy_cd'])} / {_mm(ev['copy_emd'])} mm), "
+            f"{ev['seconds']:.0f} s | ETA {eta:.0f} min")
+    rows = []
+    for band in held_out:
+        full, noskel = scores[(band, "full")], scores[(band, "noskel")]
+        rows.append({"band": str(band), "cd": full["cd"], "emd": full["emd"], "failed": full["failed"],
+                     "noskel_cd": noskel["cd"], "noskel_emd": noskel["emd"],
+                     "noskel_failed": noskel["failed"], "copy_cd": full["copy_cd"],
+                     "copy_emd": full["copy_emd"], "perfect_cd": full["perfect_cd"],
+                     "perfect_emd": full["perfect_emd"], "n": full["n"],
+                     "seconds": full["seconds"] + noskel["seconds"]})
     table = loo_table_markdown(rows)
     log(table)
     return {"rows": rows, "table": table}
@@ -4712,17 +4764,12 @@ VARIANTS = {"none": "INR-DOM", "no-contrastive": "INR-DOM -cl", "no-pretrain": "
 def _table1_job(job) -> dict:
     """One Table I cell and seed, in a worker process (its own log file under its out dir)."""
     task, ablation, seed, cfg, out = job
-    torch.set_num_threads(1)
-    os.makedirs(out, exist_ok=True)
     done = os.path.join(out, "result.json")
     if os.path.exists(done):  # finished before: resume by skipping
         with open(done) as f:
             return json.load(f)
-    with open(os.path.join(out, "log.txt"), "a") as f:
-        def log(line):
-            f.write(line + "\n")
-            f.flush()
-        return run_pipeline(task, cfg.replace(seed=seed), ablation, out, resume=True, log=log)
+    return run_logged(os.path.join(out, "log.txt"), run_pipeline, task, cfg.replace(seed=seed),
+                      ablation, out, True)
 
 
 def experiment_table1(cfg: Config, seeds=(0, 1, 2), tasks=TASKS, workers: int = 2,
@@ -4730,19 +4777,16 @@ def experiment_table1(cfg: Config, seeds=(0, 1, 2), tasks=TASKS, workers: int = 
     """Table I at CPU scale: the three variants x tasks, the same budget and seeds for all, success
     over cfg.ft_eval_episodes fresh test episodes, mean and spread over `seeds`. Independent
     trainings run `workers` at a time; finished cells are kept, so a rerun resumes."""
-    import multiprocessing
-
     log(f"[table1] Stage I once for all cells ({cfg.pretrain_steps} steps; reused when cached)")
     pretrain(cfg, BAND_TYPES, stage1_dir(cfg), resume=True, log=log)
     jobs = [(task, ablation, seed, cfg, os.path.join(root, f"{task}-{ablation}-s{seed}"))
             for task in tasks for ablation in VARIANTS for seed in seeds]
     results, t0 = [], time.perf_counter()
-    with multiprocessing.get_context("spawn").Pool(workers) as pool:
-        for k, result in enumerate(pool.imap(_table1_job, jobs), 1):
-            results.append(result)
-            elapsed = time.perf_counter() - t0
-            log(f"[table1] {k}/{len(jobs)} {result['task']} {VARIANTS[result['ablation']]}: success "
-                f"{result['success']:.2f} | ETA {(len(jobs) - k) * elapsed / k / 60:.0f} min")
+    for k, result in enumerate(parallel_map(_table1_job, jobs, workers), 1):
+        results.append(result)
+        elapsed = time.perf_counter() - t0
+        log(f"[table1] {k}/{len(jobs)} {result['task']} {VARIANTS[result['ablation']]}: success "
+            f"{result['success']:.2f} | ETA {(len(jobs) - k) * elapsed / k / 60:.0f} min")
     cells, final_cd = {}, {}
     for (task, ablation, seed, *_), result in zip(jobs, results):
         cells.setdefault((ablation, task), []).append(100 * result["success"])
@@ -4782,7 +4826,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "the three variants x three tasks x --seeds, to runs/table1/; figures: reward "
                    "curves (of table1), a reconstruction panel, the latent map, to runs/figures/")
     p.add_argument("--seeds", type=int, default=3, help="training seeds of --experiment table1")
-    p.add_argument("--workers", type=int, default=2, help="parallel trainings of table1")
+    p.add_argument("--workers", type=int, default=2, help="parallel trainings (processes) of table1 and recon")
     p.add_argument("--steps", type=int, default=None, help=f"Stage II environment steps (default "
                    f"{Config.ft_steps}; {Config.table1_steps} per cell for --experiment table1)")
     p.add_argument("--pretrain-steps", type=int, default=Config.pretrain_steps,
@@ -4845,7 +4889,7 @@ def main(argv=None) -> int:
             pretrain(cfg, BAND_TYPES, stage1_dir(cfg), resume=True)
             return 0
         if args.experiment == "recon":
-            result = leave_one_out(cfg, BAND_TYPES)
+            result = leave_one_out(cfg, BAND_TYPES, workers=args.workers)
             os.makedirs("runs", exist_ok=True)
             with open("runs/recon.md", "w") as f:
                 f.write(result["table"] + "\n")

@@ -2178,6 +2178,25 @@ def test_leave_one_out_table(cache, tmp_path):
             assert ck["config"]["lambda_skel"] == (0.0 if variant == "noskel" else cfg.lambda_skel)
 
 
+def test_leave_one_out_in_two_worker_processes_matches_one(cache, tmp_path):
+    cfg = tiny_data_cfg(cache, data_pairs_per_type=2, eval_extract_attempts=1)
+    types = [BAND, m.BandType(0.06, 0.01)]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as in a worker: the same arithmetic, so the same numbers
+    try:
+        one = m.leave_one_out(cfg, types, steps=2, seed=0, out_dir=tmp_path / "one", log=quiet)
+    finally:
+        torch.set_num_threads(threads)
+    two = m.leave_one_out(cfg, types, steps=2, seed=0, out_dir=tmp_path / "two", workers=2, log=quiet)
+    for a, b in zip(one["rows"], two["rows"], strict=True):
+        assert a.keys() == b.keys()
+        for k in a:
+            if k != "seconds":
+                np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    for b in types:  # each worker logged its training to its own run directory
+        assert "[stage1] step 2/2" in (tmp_path / "two" / str(b) / "noskel" / "log.txt").read_text()
+
+
 def test_loo_table_means_by_hand():
     rows = [{"band": "A", "cd": 0.001, "emd": 0.002, "noskel_cd": 0.003, "noskel_emd": 0.004,
              "copy_cd": 0.005, "copy_emd": 0.006, "perfect_cd": 0.0005, "perfect_emd": 0.001,

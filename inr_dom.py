@@ -180,13 +180,14 @@ class Config:
     data_box_margin: float = 0.05  # uniform queries: bounding box of p-bar +- this [m] ...
     data_uniform_frame_fraction: float = 0.1  # ... except this share, uniform in the whole frame cube
     # --- Stage I pre-training loop ------------------------------------------------------------------
-    pretrain_steps: int = 700  # optimiser steps of `pretrain` (CPU budget: ~65 s on one core)
+    pretrain_steps: int = 4_000  # optimiser steps of `pretrain` (~6 min on one core; 700 until 2026-12-15)
     pretrain_batch: int = 8  # shapes per batch (drawn without replacement within a batch)
     pretrain_resample_queries: bool = True  # fresh queries per batch from the stored p-bar
-    pretrain_log_every: int = 25  # progress line + metrics record every this many steps
-    pretrain_ckpt_every: int = 100  # checkpoint every this many steps (and at the end / Ctrl-C)
+    pretrain_log_every: int = 100  # progress line + metrics record every this many steps
+    pretrain_ckpt_every: int = 250  # checkpoint every this many steps (and at the end / Ctrl-C)
     # --- reconstruction evaluation (Sec. IV-A, Fig. occlusion recovery) -----------------------------
-    eval_points: int = 128  # both sets subsampled to this many points for CD / EMD (<= N_p)
+    eval_points: int = 128  # every scored set has this many points for CD / EMD (<= N_p)
+    eval_dense_factor: int = 4  # the reconstruction is extracted at this x eval_points, then FPS-reduced
     eval_samples: int = 32  # held-out shapes evaluated per band type (0: all)
     eval_extract_attempts: int = 3  # surface extraction tries, 4x extract_candidates each retry
     loo_dir: str = "runs/loo"  # output directory of the leave-one-out study
@@ -3056,7 +3057,7 @@ def load_or_generate_dataset(band: BandType, cfg: Config, n_pairs: int | None = 
 CHECKPOINT_FORMAT = "inr-dom-stage1-checkpoint-v1"
 CHECKPOINT_NAME, METRICS_NAME = "stage1.pt", "stage1_metrics.jsonl"
 _RESUME_FREE_FIELDS = frozenset({"pretrain_steps", "pretrain_log_every", "pretrain_ckpt_every",
-                                 "data_cache_dir", "eval_points", "eval_samples",
+                                 "data_cache_dir", "eval_points", "eval_samples", "eval_dense_factor",
                                  "eval_extract_attempts", "loo_dir",
                                  "extract_candidates", "extract_iters", "extract_tol",
                                  "extract_bound", "extract_link_radius", "extract_box_margin"})
@@ -3283,9 +3284,14 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
 # - Reconstruction: `extract_surface_points` (Newton projection onto the zero level set, the
 #   components the observed cloud lies on; it stands in for marching cubes) of the SDF decoded
 #   from z = mu(p), converted back to metres.
-# - Scores: both sets have eval_points points: the reconstruction is extracted at that size, the
-#   complete cloud is a uniform random subset of p-bar (its points are uniform by area). CD is
-#   PCN's L1 Chamfer distance, EMD the exact assignment, both in metres (the table shows mm).
+# - Scores: every set has eval_points points. The target is a uniform random subset of p-bar (its
+#   points are uniform by area); each set scored against it is reduced to eval_points by farthest
+#   point sampling, as the camera reduces its pixels to N_p (Sec. IV-B): the reconstruction is
+#   extracted at eval_dense_factor x eval_points points and FPS-reduced. One rule for all, because
+#   at 128 points the spread of a sample matters: the partial cloud is FPS-spread by the camera,
+#   and a random draw of the reconstruction scored 1.0-1.5 mm CD worse than its FPS reduction
+#   (measured, ID10-CSD2 held out: 12.22 vs 10.71 mm after 700 steps, 9.62 vs 8.62 after 4,000). CD is PCN's L1 Chamfer
+#   distance, EMD the exact assignment, both in metres (the table shows mm).
 # - The honest floor: "copy the partial input", i.e. score p itself against p-bar at the same
 #   sizes. p lies exactly on the surface, so its p -> p-bar half of CD is ~0 and the score
 #   measures only what is missing; a reconstruction that does not beat it has learned nothing
@@ -3295,9 +3301,9 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
 #   can need many candidates; measured after 1,500 steps: 50-100 of 4,096 candidates, 32 per
 #   point, landed on it) is counted as a failure and left out of the means (the count is reported
 #   in the table, never hidden).
-# - The metric's resolution, "perfect": a second random eval_points sample of p-bar, disjoint
-#   from the target, scored against it: what an exact reconstruction would score. At 128 points
-#   it is ~7 mm CD, and the copy-input floor lies close above it (the hidden underside of a band
+# - The metric's resolution, "perfect": the rest of p-bar (disjoint from the target), FPS-reduced
+#   to eval_points, scored against the target: what an exact reconstruction would score. At 128
+#   points it is ~7 mm CD, and the copy-input floor lies close above it (the hidden underside of a band
 #   is only d_CSD away from the seen top), so beating that floor at this size needs a nearly exact
 #   surface. (Probe at 1,024 points, ID10-CSD2: perfect 2.6, copy-input 4.7, INR-DOM 7.5 mm.)
 # - Randomness: sample i uses np.random.default_rng([seed, i]) for its subsets and candidates.
@@ -3313,10 +3319,12 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
 # (L_SDF value term 31 = 3e3 x 0.010 normalised) with normals at 1 - cos ~ 0.37, so the limit is
 # the fit at this budget, not the extraction. Tried, no better: lr 1e-3, sdf_alpha 300 (14.9 mm),
 # 700 instead of 300 steps gains ~1 mm; margin 1 cm instead of 2 cm gains ~1 mm.
-def _subsample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+def spread_subset(points: np.ndarray, n: int) -> np.ndarray:
+    """The n points (n, 3) of `points` chosen by farthest point sampling: how every scored set is
+    reduced to eval_points (the camera's rule for its own cloud)."""
     if len(points) < n:
-        raise ValueError(f"cannot subsample {len(points)} points to {n} (eval_points too large)")
-    return points if len(points) == n else points[rng.choice(len(points), size=n, replace=False)]
+        raise ValueError(f"cannot reduce {len(points)} points to {n} (eval_points too large)")
+    return points[farthest_point_sampling(points, n)]
 
 
 def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int | None = None,
@@ -3324,7 +3332,7 @@ def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int 
     """Mean CD / EMD (metres) of the INR reconstruction and of the copy-input floor on `data`.
 
     Returns {"cd", "emd", "copy_cd", "copy_emd", "perfect_cd", "perfect_emd"} (means; "perfect":
-    a second random sample of the true surface, NaN if p-bar has < 2 eval_points points; the INR means over successful
+    the rest of p-bar FPS-reduced, NaN if p-bar has < 2 eval_points points; the INR means over successful
     extractions), "failed" (extractions that found too few points), "n" (shapes scored) and the
     per-shape arrays "cd_each", "emd_each" (NaN where failed), "copy_cd_each", "copy_emd_each";
     with keep_points, also "reconstructions" and "targets": per shape, the scored point sets (m, 3)
@@ -3337,8 +3345,8 @@ def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int 
     total = len(data["partial"])
     n = total if n_samples <= 0 else min(n_samples, total)
     m = int(cfg.eval_points)
-    if m < 1:
-        raise ValueError(f"eval_points must be >= 1, got {m}")
+    if m < 1 or cfg.eval_dense_factor < 1:
+        raise ValueError(f"eval_points and eval_dense_factor must be >= 1, got {m}, {cfg.eval_dense_factor}")
     out = {k: np.full(n, np.nan) for k in ("cd_each", "emd_each", "copy_cd_each", "copy_emd_each",
                                             "perfect_cd_each", "perfect_emd_each")}
     kept: dict[str, list] = {"reconstructions": [], "targets": []}
@@ -3349,10 +3357,10 @@ def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int 
         if len(complete) < m:
             raise ValueError(f"cannot subsample {len(complete)} points to {m} (eval_points too large)")
         perm = rng.permutation(len(complete))
-        target = complete[perm[:m]]
-        copy = _subsample(partial, m, rng)
-        if 2 * m <= len(complete):  # a second, disjoint sample of the true surface: a perfect
-            perfect = complete[perm[m:2 * m]]  # reconstruction's score, the metric's resolution
+        target = complete[perm[:m]]  # (m, 3), uniform by area
+        copy = spread_subset(partial, m)
+        if 2 * m <= len(complete):  # the rest of the true surface: a perfect reconstruction's
+            perfect = spread_subset(complete[perm[m:]], m)  # score, the metric's resolution
             out["perfect_cd_each"][i] = chamfer_distance(perfect, target)
             out["perfect_emd_each"][i] = earth_movers_distance(perfect, target)
         out["copy_cd_each"][i] = chamfer_distance(copy, target)
@@ -3366,13 +3374,13 @@ def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int 
         for attempt in range(cfg.eval_extract_attempts):  # 4x the candidates on each retry
             c = cfg.replace(extract_candidates=cfg.extract_candidates * 4 ** attempt)
             try:
-                rec = extract_surface_points(model, p_n, c, m, rng)
+                rec = extract_surface_points(model, p_n, c, m * cfg.eval_dense_factor, rng)
                 break
             except ValueError:
                 continue
         if rec is None:
             continue  # too few zero-level points on the observed component: a failure
-        rec = denormalise_frame(rec, cfg.frame_center, cfg.frame_half_size)
+        rec = spread_subset(denormalise_frame(rec, cfg.frame_center, cfg.frame_half_size), m)
         kept["reconstructions"][-1] = rec
         out["cd_each"][i] = chamfer_distance(rec, target)
         out["emd_each"][i] = earth_movers_distance(rec, target)

@@ -2097,13 +2097,14 @@ def test_checkpoint_of_another_config_or_corrupt_raises_value_error(cache, data,
 
 # ------------------------------------------------------------------------------ 11. evaluation
 def test_copy_input_baseline_equals_direct_computation(data):
-    cfg = tiny_data_cfg("unused", eval_points=32, n_complete=64)
+    cfg = tiny_data_cfg("unused", eval_points=16, n_complete=64)
     ev = m.evaluate_reconstruction(None, data, cfg, n_samples=0, seed=4)
     assert ev["n"] == 4
-    for i in range(4):  # the same subsets, drawn independently: complete first, then partial
+    for i in range(4):  # target: a random subset; the scored sets: FPS-reduced to 16 points
         perm = np.random.default_rng([4, i]).permutation(64)
-        target, perfect = data["complete"][i][perm[:32]], data["complete"][i][perm[32:]]
-        copy = data["partial"][i]  # already 32 points: used as is
+        target, rest = data["complete"][i][perm[:16]], data["complete"][i][perm[16:]]
+        perfect = rest[farthest_point_sampling(rest, 16)]
+        copy = data["partial"][i][farthest_point_sampling(data["partial"][i], 16)]
         assert ev["copy_cd_each"][i] == chamfer_distance(copy, target)
         assert ev["copy_emd_each"][i] == earth_movers_distance(copy, target)
         assert ev["perfect_cd_each"][i] == chamfer_distance(perfect, target)  # the metric's resolution

@@ -3061,6 +3061,7 @@ _RESUME_FREE_FIELDS = frozenset({"pretrain_steps", "pretrain_log_every", "pretra
                                  "eval_extract_attempts", "loo_dir",
                                  "extract_candidates", "extract_iters", "extract_tol",
                                  "extract_bound", "extract_link_radius", "extract_box_margin"})
+STAGE1_REPORTING_FIELDS = _RESUME_FREE_FIELDS - {"pretrain_steps"}  # how a run reports and is scored
 _TRAIN_KEYS = ("partial", "complete", "normals", "complete_np", "medial", "near", "uniform",
                "box_lo", "box_hi")
 
@@ -3482,6 +3483,9 @@ def leave_one_out(cfg: Config, band_types=BAND_TYPES, held_out=None, steps: int 
         load_or_generate_dataset(band, cfg, log=log)
     jobs = [(band, variant, cfg, band_types, out_dir, steps, seed)
             for band in held_out for variant in LOO_VARIANTS]
+    if workers > 1:
+        log(f"[loo] {len(jobs)} trainings of {steps} steps, {workers} at a time; each logs to "
+            f"{out_dir}/<type>/<variant>/log.txt")
     runs = (parallel_map(_loo_job, jobs, workers) if workers > 1
             else (loo_run(*job, log=log) for job in jobs))
     scores, t0 = {}, time.perf_counter()
@@ -4292,9 +4296,10 @@ def load_checkpoint(path: str, cfg: Config, kind: str) -> dict:
     return state
 
 
-# A resumed run may extend its budget or change how often it reports; nothing else.
+# A resumed run may extend its budget or change how often it reports; nothing else (how Stage I
+# reports and is scored does not change the encoder it hands over).
 STAGE2_RESUME_FREE_FIELDS = frozenset({"ft_steps", "ft_eval_episodes", "eval_seed", "log_every_s",
-                                       "checkpoint_every_episodes"})
+                                       "checkpoint_every_episodes"}) | STAGE1_REPORTING_FIELDS
 
 
 def agent_state(agent: SACAgent) -> dict:
@@ -4747,8 +4752,10 @@ SMOKE = {  # `--smoke`: every stage at a tiny size, end to end in well under a m
 
 def stage1_dir(cfg: Config, root: str = "runs") -> str:
     """Where the Stage I checkpoint of this config lives: one directory per Stage I config, so a
-    second `--task` run reuses it (fields of the tasks and of Stage II do not count)."""
-    keep = {k: v for k, v in asdict(cfg).items() if not k.startswith(TASK_AND_STAGE2_PREFIXES)}
+    second `--task` run reuses it (fields of the tasks, of Stage II and of how Stage I reports and
+    is scored do not count)."""
+    keep = {k: v for k, v in asdict(cfg).items()
+            if not k.startswith(TASK_AND_STAGE2_PREFIXES) and k not in STAGE1_REPORTING_FIELDS}
     digest = hashlib.sha1(json.dumps(keep, sort_keys=True, default=str).encode()).hexdigest()[:10]
     return os.path.join(root, f"stage1-{digest}")
 

@@ -2332,6 +2332,13 @@ def test_checkpoint_from_another_config_or_corrupt_is_a_clear_error(tmp_path):
     path = str(tmp_path / "run" / "checkpoint.pt")
     with pytest.raises(ValueError, match="another config"):
         m.load_checkpoint(path, cfg.replace(sac_gamma=0.9), kind="stage2-sealing-no-pretrain")
+    with pytest.raises(ValueError, match="pretrain_steps"):  # another Stage I encoder
+        m.load_checkpoint(path, cfg.replace(pretrain_steps=7), kind="stage2-sealing-no-pretrain")
+    # how Stage I reports and is scored is not part of the encoder: such a checkpoint still loads
+    m.load_checkpoint(path, cfg.replace(pretrain_log_every=3, eval_dense_factor=2),
+                      kind="stage2-sealing-no-pretrain")
+    assert m.stage1_dir(cfg) == m.stage1_dir(cfg.replace(pretrain_log_every=3, eval_points=8))
+    assert m.stage1_dir(cfg) != m.stage1_dir(cfg.replace(pretrain_steps=7))
     with pytest.raises(ValueError, match="another config"):
         m.fine_tune("sealing", cfg.replace(sac_gamma=0.9), "no-pretrain", str(tmp_path / "run"),
                     resume=True, log=lambda s: None)

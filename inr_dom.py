@@ -4663,8 +4663,12 @@ def experiment_figures(cfg: Config, table1_root: str = "runs/table1", log: Calla
     encoders = {"Stage I encoder": FramedEncoder(cfg)}
     encoders["Stage I encoder"].phi.load_state_dict(model.encoder.state_dict())
     tuned = Path(table1_root) / f"disentanglement-none-s{cfg.seed}" / "checkpoint.pt"
-    if tuned.exists():
-        state = load_checkpoint(str(tuned), cfg, kind="stage2-disentanglement-none")
+    try:  # the encoder table1 fine-tuned from this Stage I model, if that run exists
+        state = load_checkpoint(str(tuned), cfg, kind="stage2-disentanglement-none") if tuned.exists() else None
+    except ValueError as error:  # e.g. table1 ran with another Stage I budget: say so, map the rest
+        log(f"[figures] no fine-tuned encoder map: {error}")
+        state = None
+    if state is not None:
         encoders["fine-tuned encoder"] = FramedEncoder(cfg)
         encoders["fine-tuned encoder"].load_state_dict(state["agent"]["modules"]["encoder"])
     result["latent_maps"] = {name: latent_map(enc.eval(), states) for name, enc in encoders.items()}

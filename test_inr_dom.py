@@ -2446,8 +2446,13 @@ def test_figures_experiment_writes_data_and_survives_without_matplotlib(tmp_path
     monkeypatch.setattr(builtins, "__import__", no_matplotlib)
     cfg = smoke_cfg(tmp_path, fig_episodes=8, fig_dir=str(tmp_path / "fig"))
     logs = []
-    result = m.experiment_figures(cfg, table1_root=str(tmp_path / "none"), log=logs.append)
+    tuned = tmp_path / "table1" / "disentanglement-none-s0"  # a run from another Stage I budget
+    tuned.mkdir(parents=True)
+    torch.save({"kind": "stage2-disentanglement-none", "config": dataclasses.asdict(cfg.replace(pretrain_steps=9))},
+               tuned / "checkpoint.pt")
+    result = m.experiment_figures(cfg, table1_root=str(tmp_path / "table1"), log=logs.append)
     assert any("matplotlib is not installed" in line for line in logs)
+    assert any("no fine-tuned encoder map" in line and "pretrain_steps" in line for line in logs)
     assert result["written"] == [str(tmp_path / "fig" / "figures.json")]
     saved = json.loads((tmp_path / "fig" / "figures.json").read_text())
     stage1 = saved["latent_maps"]["Stage I encoder"]

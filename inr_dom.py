@@ -3308,18 +3308,19 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
 #   is only d_CSD away from the seen top), so beating that floor at this size needs a nearly exact
 #   surface. (Probe at 1,024 points, ID10-CSD2: perfect 2.6, copy-input 4.7, INR-DOM 7.5 mm.)
 # - Randomness: sample i uses np.random.default_rng([seed, i]) for its subsets and candidates.
-# Measured (one core, CPU default: 64 pairs per type, 700 steps of batch 8 at lr 3e-4, ~11 it/s):
-# a fold (two trainings on 8 x 64 pairs + scoring 32 held-out shapes twice) takes 110-122 s once
-# the data are cached (all nine types: ~22 s once). CD / EMD in mm, INR-DOM | -skel | copy input:
-#   ID6-CSD1   9.71 / 17.08 |  8.88 / 17.30 |  4.68 / 10.55
-#   ID10-CSD2 12.34 / 22.00 | 12.12 / 21.61 |  8.18 / 15.48
-#   ID14-CSD3 15.43 / 29.14 | 15.29 / 28.36 | 11.59 / 21.91
-# The reconstruction is still ~1.5x worse than copying the input (before the encoder init and the
-# box extraction: ~50 / ~100 mm, 10x). Each half of CD is ~11 mm (reconstruction -> p-bar and
-# p-bar -> reconstruction alike): the fitted SDF is ~3 mm off on the training surfaces too
-# (L_SDF value term 31 = 3e3 x 0.010 normalised) with normals at 1 - cos ~ 0.37, so the limit is
-# the fit at this budget, not the extraction. Tried, no better: lr 1e-3, sdf_alpha 300 (14.9 mm),
-# 700 instead of 300 steps gains ~1 mm; margin 1 cm instead of 2 cm gains ~1 mm.
+# Measured (`--experiment recon`, CPU default: 64 pairs per type, 4,000 steps of batch 8 at lr 3e-4,
+# two trainings side by side at ~11 it/s each, ~6 min per training; 2026-12-15), CD / EMD in mm,
+# INR-DOM | -skel | copy input | perfect, and the mean over the nine folds:
+#   ID6-CSD1   6.36 / 11.84 |  6.35 / 11.25 |  4.77 / 10.58 |  3.73 /  6.82
+#   ID6-CSD3   9.14 / 14.24 |  9.13 / 14.38 |  9.91 / 18.15 |  7.73 / 12.25
+#   ID14-CSD1  9.53 / 28.24 |  9.94 / 30.04 |  5.87 / 14.66 |  5.44 / 11.91
+#   mean       8.84 / 17.00 |  8.87 / 17.23 |  8.09 / 16.24 |  6.80 / 12.29
+# Thick bands (d_CSD 2-3 cm) now beat the copy-input floor, thin ones (a 5 mm tube radius, 1/60 of
+# the frame's half size) do not, so the mean does not. History: 700 steps and a random draw of the
+# reconstruction gave 12.8 / 23.6 mm (L_SDF 103; normals at 1 - cos ~ 0.36: the fit, not the
+# extraction, was the limit); the FPS rule and 4,000 steps (L_SDF ~70, still falling) 8.8 / 17.0.
+# Before the encoder init and the box extraction it was ~50 / ~100 mm. Tried at 300-700 steps, no
+# better: lr 1e-3, sdf_alpha 300; a 1 cm instead of 2 cm box margin gained ~1 mm.
 def spread_subset(points: np.ndarray, n: int) -> np.ndarray:
     """The n points (n, 3) of `points` chosen by farthest point sampling: how every scored set is
     reduced to eval_points (the camera's rule for its own cloud)."""
@@ -4783,12 +4784,14 @@ VARIANTS = {"none": "INR-DOM", "no-contrastive": "INR-DOM -cl", "no-pretrain": "
 def _table1_job(job) -> dict:
     """One Table I cell and seed, in a worker process (its own log file under its out dir)."""
     task, ablation, seed, cfg, out = job
-    done = os.path.join(out, "result.json")
-    if os.path.exists(done):  # finished before: resume by skipping
+    cfg, done = cfg.replace(seed=seed), os.path.join(out, "result.json")
+    if os.path.exists(done):  # finished before: kept if it is this config's run at this budget
+        load_checkpoint(os.path.join(out, "checkpoint.pt"), cfg, f"stage2-{task}-{ablation}")  # else ValueError
         with open(done) as f:
-            return json.load(f)
-    return run_logged(os.path.join(out, "log.txt"), run_pipeline, task, cfg.replace(seed=seed),
-                      ablation, out, True)
+            result = json.load(f)
+        if result["steps"] == cfg.ft_steps:
+            return result
+    return run_logged(os.path.join(out, "log.txt"), run_pipeline, task, cfg, ablation, out, True)
 
 
 def experiment_table1(cfg: Config, seeds=(0, 1, 2), tasks=TASKS, workers: int = 2,

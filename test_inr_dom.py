@@ -2372,6 +2372,9 @@ def test_table1_experiment_runs_and_resumes(tmp_path, monkeypatch):
                                 log=lambda s: None)
     assert again == first  # finished cells are kept: a rerun resumes, same numbers
     assert (tmp_path / "table1" / "table1.md").exists()
+    with pytest.raises(ValueError, match="another config"):  # cells of another Stage I are not reused
+        m.experiment_table1(cfg.replace(pretrain_steps=cfg.pretrain_steps + 1), seeds=(0,),
+                            tasks=("disentanglement",), workers=1, root=root, log=lambda s: None)
 
 
 @pytest.mark.parametrize("k", [-1, 1])

@@ -3291,8 +3291,8 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
 #   extracted at eval_dense_factor x eval_points points and FPS-reduced. One rule for all, because
 #   at 128 points the spread of a sample matters: the partial cloud is FPS-spread by the camera,
 #   and a random draw of the reconstruction scored 1.0-1.5 mm CD worse than its FPS reduction
-#   (measured, ID10-CSD2 held out: 12.22 vs 10.71 mm after 700 steps, 9.62 vs 8.62 after 4,000). CD is PCN's L1 Chamfer
-#   distance, EMD the exact assignment, both in metres (the table shows mm).
+#   (measured, ID10-CSD2 held out: 12.22 vs 10.71 mm after 700 steps, 9.62 vs 8.62 after 4,000).
+#   CD is PCN's L1 Chamfer distance, EMD the exact assignment, both in metres (the table shows mm).
 # - The honest floor: "copy the partial input", i.e. score p itself against p-bar at the same
 #   sizes. p lies exactly on the surface, so its p -> p-bar half of CD is ~0 and the score
 #   measures only what is missing; a reconstruction that does not beat it has learned nothing
@@ -3304,9 +3304,9 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
 #   in the table, never hidden).
 # - The metric's resolution, "perfect": the rest of p-bar (disjoint from the target), FPS-reduced
 #   to eval_points, scored against the target: what an exact reconstruction would score. At 128
-#   points it is ~7 mm CD, and the copy-input floor lies close above it (the hidden underside of a band
-#   is only d_CSD away from the seen top), so beating that floor at this size needs a nearly exact
-#   surface. (Probe at 1,024 points, ID10-CSD2: perfect 2.6, copy-input 4.7, INR-DOM 7.5 mm.)
+#   points it is ~7 mm CD, and the copy-input floor lies close above it (the hidden underside of a
+#   band is only d_CSD away from the seen top), so beating that floor at this size needs a nearly
+#   exact surface. (Probe at 1,024 points, ID10-CSD2: perfect 2.6, copy-input 4.7, INR-DOM 7.5 mm.)
 # - Randomness: sample i uses np.random.default_rng([seed, i]) for its subsets and candidates.
 # Measured (`--experiment recon`, CPU default: 64 pairs per type, 4,000 steps of batch 8 at lr 3e-4,
 # two trainings side by side at ~11 it/s each, ~6 min per training; 2026-12-15), CD / EMD in mm,
@@ -4879,7 +4879,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if args.steps is None:
         args.steps = Config.table1_steps if args.experiment == "table1" else Config.ft_steps
-    for name in ("steps", "pretrain_steps", "eval_episodes", "utd", "n_points", "threads"):
+    for name in ("steps", "pretrain_steps", "eval_episodes", "utd", "n_points", "threads", "seeds", "workers"):
         if getattr(args, name) < 1:
             print(f"error: --{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}",
                   file=sys.stderr)
@@ -4923,9 +4923,6 @@ def main(argv=None) -> int:
             experiment_figures(cfg, "runs/smoke-table1" if args.smoke else "runs/table1")
             return 0
         if args.experiment == "table1":
-            if args.seeds < 1 or args.workers < 1:
-                print("error: --seeds and --workers must be >= 1", file=sys.stderr)
-                return 2
             root = "runs/smoke-table1" if args.smoke else "runs/table1"
             experiment_table1(cfg, tuple(range(args.seed, args.seed + args.seeds)),
                               workers=args.workers, root=root)

@@ -4786,7 +4786,11 @@ def _table1_job(job) -> dict:
     task, ablation, seed, cfg, out = job
     cfg, done = cfg.replace(seed=seed), os.path.join(out, "result.json")
     if os.path.exists(done):  # finished before: kept if it is this config's run at this budget
-        load_checkpoint(os.path.join(out, "checkpoint.pt"), cfg, f"stage2-{task}-{ablation}")  # else ValueError
+        try:
+            load_checkpoint(os.path.join(out, "checkpoint.pt"), cfg, f"stage2-{task}-{ablation}")
+        except ValueError as error:
+            raise ValueError(f"{error}: a Table I of another config is in {os.path.dirname(out)}; "
+                             "move it away, or rerun with that config's flags") from None
         with open(done) as f:
             result = json.load(f)
         if result["steps"] == cfg.ft_steps:

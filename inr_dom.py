@@ -3315,8 +3315,8 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
 #   ID6-CSD3   9.14 / 14.24 |  9.13 / 14.38 |  9.91 / 18.15 |  7.73 / 12.25
 #   ID14-CSD1  9.53 / 28.24 |  9.94 / 30.04 |  5.87 / 14.66 |  5.44 / 11.91
 #   mean       8.84 / 17.00 |  8.87 / 17.23 |  8.09 / 16.24 |  6.80 / 12.29
-# Thick bands (d_CSD 2-3 cm) now beat the copy-input floor, thin ones (a 5 mm tube radius, 1/60 of
-# the frame's half size) do not, so the mean does not. History: 700 steps and a random draw of the
+# The d_CSD 3 cm types and ID6-CSD2 now beat the copy-input floor, the other 2 cm ones do not, nor
+# the thin ones (a 5 mm tube radius, 1/60 of the frame's half size), so the mean does not. History: 700 steps and a random draw of the
 # reconstruction gave 12.8 / 23.6 mm (L_SDF 103; normals at 1 - cos ~ 0.36: the fit, not the
 # extraction, was the limit); the FPS rule and 4,000 steps (L_SDF ~70, still falling) 8.8 / 17.0.
 # Before the encoder init and the box extraction it was ~50 / ~100 mm. Tried at 300-700 steps, no

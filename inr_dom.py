@@ -3306,7 +3306,8 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
 #   to eval_points, scored against the target: what an exact reconstruction would score. At 128
 #   points it is ~7 mm CD, and the copy-input floor lies close above it (the hidden underside of a
 #   band is only d_CSD away from the seen top), so beating that floor at this size needs a nearly
-#   exact surface. (Probe at 1,024 points, ID10-CSD2: perfect 2.6, copy-input 4.7, INR-DOM 7.5 mm.)
+#   exact surface. (Probe at 1,024 points, ID10-CSD2, 700 steps, before the FPS rule: perfect 2.6,
+#   copy-input 4.7, INR-DOM 7.5 mm.)
 # - Randomness: sample i uses np.random.default_rng([seed, i]) for its subsets and candidates.
 # Measured (`--experiment recon`, CPU default: 64 pairs per type, 4,000 steps of batch 8 at lr 3e-4,
 # two trainings side by side at ~11 it/s each, ~6 min per training; 2026-12-15), CD / EMD in mm,
@@ -3421,7 +3422,7 @@ def loo_table_markdown(rows: list) -> str:
 
 def parallel_map(fn: Callable, jobs: list, workers: int):
     """Yield fn(job) for each job, in order, running `workers` spawned processes at a time (no
-    state shared with this one; each worker uses one torch thread). workers = 1 runs here."""
+    state shared with this one). workers = 1 runs the jobs here, one after another."""
     if workers <= 1:
         yield from map(fn, jobs)
         return
@@ -3432,7 +3433,8 @@ def parallel_map(fn: Callable, jobs: list, workers: int):
 
 
 def run_logged(log_path: str, fn: Callable, *args):
-    """fn(*args, log=...) in a worker process, its log lines appended to log_path."""
+    """fn(*args, log=...) with one torch thread (a worker's share of the cores), its log lines
+    appended to log_path."""
     torch.set_num_threads(1)
     os.makedirs(os.path.dirname(log_path), exist_ok=True)
     with open(log_path, "a") as f:

@@ -3784,6 +3784,17 @@ class EpisodeReplay:
         self._starts = np.cumsum([0] + [len(e["actions"]) for e in self.episodes[:-1]]).astype(np.int64)
         return self.episode_ids[-1]
 
+    def state_dict(self) -> dict:
+        """A copy that later add_episode calls leave alone (episode arrays are never mutated)."""
+        return self._copied(self.__dict__)
+
+    def load_state_dict(self, state: dict) -> None:
+        self.__dict__.update(self._copied(state))
+
+    @staticmethod
+    def _copied(state: dict) -> dict:
+        return {**state, "episodes": list(state["episodes"]), "episode_ids": list(state["episode_ids"])}
+
     def episode_length(self, pos: int) -> int:
         """Number of steps T of the episode at buffer position pos (it has T + 1 observations)."""
         return len(self.episodes[pos]["actions"])
@@ -3899,12 +3910,26 @@ class EmbeddingCache:
             z[eid] = self._embed(buffer.points_sequence(pos)) if refresh or eid not in self._z else self._z[eid]
         self._z, self.ids = z, ids
         if changed:
-            self._matches = {}
-            self._first = np.stack([z[e][0] for e in ids]) if ids else np.zeros((0, 0))
-            self._last = np.stack([z[e][-1] for e in ids]) if ids else np.zeros((0, 0))
+            self._reindex()
+
+    def _reindex(self) -> None:
+        """Forget the DTW matches; stack the first and last embeddings of every episode."""
+        self._matches = {}
+        self._first = np.stack([self._z[e][0] for e in self.ids]) if self.ids else np.zeros((0, 0))
+        self._last = np.stack([self._z[e][-1] for e in self.ids]) if self.ids else np.zeros((0, 0))
 
     def embeddings(self, episode_id: int) -> np.ndarray:
         return self._z[episode_id]
+
+    def state_dict(self) -> dict:
+        """The embeddings and the refresh clock (the DTW matches are recomputed on demand)."""
+        return {"ids": list(self.ids), "z": dict(self._z), "last_refresh": self._last_refresh,
+                "n_embedded": self.n_embedded}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.ids, self._z = list(state["ids"]), dict(state["z"])
+        self._last_refresh, self.n_embedded = state["last_refresh"], state["n_embedded"]
+        self._reindex()
 
     def match(self, episode_id: int, top_m: int) -> tuple[int, np.ndarray]:
         """Positive episode for episode_id and its time map t -> t' (Sec. III-C).
@@ -4216,8 +4241,10 @@ class SACAgent:
 #   no-pretrain     INR-DOM -p: the same encoder, randomly initialised
 #   no-contrastive  INR-DOM -cl: no InfoNCE term
 # Option (Sec. IV-B): `demos` scripted-expert episodes, mixed into half of each batch (RLPD).
-# Episodes are seeded by index, so a run is reproducible and `--resume` continues from the last
-# checkpoint (saved at episode boundaries; Ctrl-C saves and exits, dropping the partial episode).
+# Episodes are seeded by index, so a run is reproducible. A checkpoint is the whole state at an
+# episode boundary (agent, optimisers, replay, embedding cache, random generators); Ctrl-C saves
+# the last boundary and exits, dropping the unfinished episode, and `--resume` continues from it
+# bit for bit: an interrupted and resumed run ends with the uninterrupted run's numbers.
 
 ABLATIONS = ("none", "no-pretrain", "no-contrastive")
 
@@ -4356,32 +4383,41 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
     cache = EmbeddingCache(agent.key_embeddings, cfg.cl_refresh_every)
     rng = np.random.default_rng(cfg.seed)
     step, episode = 0, 0
+    logs, recent = {}, []  # recent: (success, return) of each finished training episode
+    kind = f"stage2-{task}-{ablation}"
     os.makedirs(out_dir, exist_ok=True)
     ckpt_path, metrics_path = os.path.join(out_dir, "checkpoint.pt"), os.path.join(out_dir, "metrics.jsonl")
     if resume and os.path.exists(ckpt_path):
-        state = load_checkpoint(ckpt_path, cfg, kind=f"stage2-{task}-{ablation}")
+        state = load_checkpoint(ckpt_path, cfg, kind=kind)
         load_agent_state(agent, state["agent"])
-        online.__dict__.update(state["online"])
+        online.load_state_dict(state["online"])
+        if "cache" in state:  # (checkpoints of older versions lack it: the cache is rebuilt)
+            cache.load_state_dict(state["cache"])
         rng.bit_generator.state = state["rng"]
         step, episode = state["step"], state["episode"]
+        logs, recent = dict(state.get("logs", {})), list(state.get("recent", []))
+        _truncate_metrics(Path(metrics_path), step)  # lines of episodes after the checkpoint go
         log(f"resumed from {ckpt_path} at step {step}, episode {episode}")
     elif os.path.exists(metrics_path):
         os.remove(metrics_path)
 
-    def checkpoint():
-        save_checkpoint(ckpt_path, {"kind": f"stage2-{task}-{ablation}", "config": asdict(cfg),
-                                    "agent": agent_state(agent), "online": dict(online.__dict__),
-                                    "rng": rng.bit_generator.state, "step": step, "episode": episode})
+    def boundary_state() -> dict:
+        """Everything a resume needs, copied at an episode boundary: what a checkpoint holds.
+        Resuming from it continues the run bit for bit."""
+        return {"kind": kind, "config": asdict(cfg), "agent": copy.deepcopy(agent_state(agent)),
+                "online": online.state_dict(), "cache": cache.state_dict(),
+                "rng": rng.bit_generator.state, "step": step, "episode": episode,
+                "logs": dict(logs), "recent": list(recent)}
 
     progress = Progress(cfg.ft_steps, cfg.log_every_s, log, start=step)
     use_cl = ablation != "no-contrastive"
-    logs, recent = {}, []  # recent: (success, return) of each finished training episode
 
     def recent_metrics():  # shown in the progress lines: the last 10 training episodes
         last = np.array(recent[-10:]).reshape(-1, 2)
         return {"success": float(last[:, 0].mean()) if len(last) else 0.0,
                 "return": float(last[:, 1].mean()) if len(last) else float("nan")}
 
+    boundary = boundary_state()
     try:
         while step < cfg.ft_steps:
             obs, info = env.reset(seed=cfg.seed * 100_000 + episode)
@@ -4412,13 +4448,15 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
             with open(metrics_path, "a") as f:
                 f.write(json.dumps({"step": step, "episode": episode, "return": ret,
                                     "success": bool(info["success"]), "cd": info["cd"], **logs}) + "\n")
+            boundary = boundary_state()
             if episode % cfg.checkpoint_every_episodes == 0:
-                checkpoint()
-    except KeyboardInterrupt:
-        checkpoint()
-        log(f"interrupted: checkpoint saved at step {step} ({ckpt_path}); rerun with --resume")
+                save_checkpoint(ckpt_path, boundary)
+    except KeyboardInterrupt:  # the unfinished episode is dropped: the run restarts it on --resume
+        save_checkpoint(ckpt_path, boundary)
+        log(f"interrupted: checkpoint saved at step {boundary['step']}, the end of episode "
+            f"{boundary['episode']} ({ckpt_path}); rerun with --resume")
         raise
-    checkpoint()
+    save_checkpoint(ckpt_path, boundary)
     progress(step, force=True, **recent_metrics(), **logs)
     result = evaluate_policy(task, lambda e: (lambda o: agent.act(o, deterministic=True)), cfg,
                              cfg.ft_eval_episodes, seed=cfg.eval_seed)

@@ -1753,6 +1753,43 @@ def test_embedding_cache_refresh_schedule():
     np.testing.assert_allclose(np.linalg.norm(z, axis=1), 1.0)  # stored L2-normalised
 
 
+
+def test_embedding_cache_and_replay_state_round_trip():
+    """What a Stage II checkpoint stores: a cache restored from its state_dict embeds, refreshes
+    and matches exactly as the original does from then on; a replay's state is a copy."""
+    rng = np.random.default_rng(14)
+    scale = [1.0]
+
+    def embed(points):  # changes with `scale`, as the key encoder changes between refreshes
+        return points.reshape(len(points), -1)[:, :4] * scale[0] + scale[0] ** 2
+
+    buf, _ = filled_buffer(rng, 3, capacity=4)
+    cache = m.EmbeddingCache(embed, refresh_every=10)
+    cache.sync(buf, 3)
+    scale[0] = 2.0
+    buf.add_episode(**random_episode(rng, 7))
+    cache.sync(buf, 5)  # episode 3 embedded at scale 2, the others still at scale 1
+    saved_buf, saved = buf.state_dict(), cache.state_dict()
+    buf.add_episode(**random_episode(rng, 7))  # later additions do not reach the saved state
+    assert len(saved_buf["episodes"]) == 4 and saved_buf["episode_ids"] == [0, 1, 2, 3]
+    restored = m.EmbeddingCache(embed, refresh_every=10)
+    restored.load_state_dict(saved)
+    assert restored.ids == [0, 1, 2, 3] and restored.n_embedded == cache.n_embedded
+    for e in range(4):
+        (j, t_map), (j_ref, t_map_ref) = restored.match(e, 2), cache.match(e, 2)
+        assert j == j_ref and np.array_equal(t_map, t_map_ref)
+    extra = random_episode(rng, 6)
+    for c in (cache, restored):  # the same next steps on both, each on the restored buffer
+        b = m.EpisodeReplay(4, 14, 2, 16, "float32")
+        b.load_state_dict(saved_buf)
+        b.add_episode(**extra)
+        c.sync(b, 9)  # no refresh due (last at 3): only the new episode is embedded
+        c.sync(b, 13)  # due: all re-embedded
+    assert restored.n_embedded == cache.n_embedded == saved["n_embedded"] + 5
+    for e in restored.ids:
+        np.testing.assert_array_equal(restored.embeddings(e), cache.embeddings(e))
+
+
 # ----------------------------------------------------------------------------
 # SAC
 # ----------------------------------------------------------------------------
@@ -2494,3 +2531,33 @@ def test_sac_benchmark_runs_real_updates(tmp_path):
         mp.setattr(m.SACAgent, "update", counting)
         result = m.bench_sac(cfg, updates=3)
     assert seen == [True, True, True] and result["updates_per_s"] > 0
+
+
+def test_interrupted_and_resumed_fine_tuning_equals_uninterrupted(tmp_path, monkeypatch):
+    """Ctrl-C in the middle of an episode, then --resume: the same policy and numbers as a run
+    that was never interrupted (the checkpoint holds the embedding cache and all generators)."""
+    cfg = smoke_cfg(tmp_path, checkpoint_every_episodes=100, ft_steps=100)  # only Ctrl-C saves mid-run
+    quiet = lambda s: None
+    ref = m.fine_tune("sealing", cfg, "no-pretrain", str(tmp_path / "ref"), log=quiet)
+    update, calls = m.SACAgent.update, []
+
+    def interrupting_update(self, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 65:  # mid-episode 5, four episodes buffered, keys assigned since episode 3
+            raise KeyboardInterrupt
+        return update(self, *args, **kwargs)
+
+    monkeypatch.setattr(m.SACAgent, "update", interrupting_update)
+    logs = []
+    with pytest.raises(KeyboardInterrupt):
+        m.fine_tune("sealing", cfg, "no-pretrain", str(tmp_path / "cut"), log=logs.append)
+    monkeypatch.setattr(m.SACAgent, "update", update)
+    assert any("interrupted: checkpoint saved" in line for line in logs)
+    resumed = m.fine_tune("sealing", cfg, "no-pretrain", str(tmp_path / "cut"), resume=True, log=quiet)
+    assert resumed == ref
+    a, b = (torch.load(tmp_path / d / "checkpoint.pt", weights_only=False)["agent"]["modules"]
+            for d in ("ref", "cut"))
+    for name in a:
+        for k in a[name]:
+            assert torch.equal(a[name][k], b[name][k]), (name, k)
+    assert (tmp_path / "ref" / "metrics.jsonl").read_text() == (tmp_path / "cut" / "metrics.jsonl").read_text()

@@ -116,6 +116,8 @@ class Config:
     reward_alpha: float = 100.0  # alpha of Eq. (5) [1/m]
     random_band_prob: float = 0.3  # share of random band sizes (30 of the paper's 100 test bands)
     seal_stretch: float = 1.25  # groove centre line / band rest length (the band must stretch)
+    seal_arc: float = 0.35  # share of the band that starts out of the groove, taut across one corner
+    # of the block's top (the rest starts seated); >= 1: the whole band lies on the top (Config.paper)
     groove_height: float = 0.015  # height of the groove's inner block [m] (outer walls: twice)
     install_stretch: float = 1.2  # ring around the cylinder / ring at rest (cylinder is wider)
     cylinder_height: float = 0.03  # [m]
@@ -235,8 +237,9 @@ class Config:
     def paper(cls, **overrides) -> Config:
         """The paper's numbers (Sec. III, IV-A) where they differ from the CPU default:
         N_p = 1024 (with an image large enough to show that many band pixels), PointNet
-        64-64-64-128-1024 and SIREN width 128 (N_theta = 41,857)."""
-        values = {"n_points": 1024, "cam_width": 384, "cam_height": 384,
+        64-64-64-128-1024 and SIREN width 128 (N_theta = 41,857); sealing starts with the whole
+        band on the block's top ("a randomly placed band")."""
+        values = {"n_points": 1024, "cam_width": 384, "cam_height": 384, "seal_arc": 1.0,
                   "encoder_widths": (64, 64, 64, 128, 1024), "siren_width": 128,
                   "data_pairs_per_type": 10_000, "data_n_surface": 1024, "data_n_near": 1024,
                   "data_n_uniform": 1024}
@@ -1578,9 +1581,13 @@ class DepthCamera:
 # also carries the privileged task state (seated fraction, encircling, signed twist count), which
 # the evaluation reports beside success so the CD check can be audited.
 #   sealing: a square block in a closed square groove whose centre line is longer than the band
-#     (the band must stretch by `seal_stretch`). The band starts lying on the block's top at a
-#     random offset and angle; a particle pulled off the edge over the channel drops in, and the
-#     walls hold it there (LOW) until it is lifted.
+#     (the band must stretch by `seal_stretch`). A particle pulled off the block's edge over the
+#     channel drops in, and the walls hold it there (LOW) until it is lifted. Small-scale start
+#     (CPU default): the band lies in the channel except `seal_arc` = 35 % of it, drawn taut
+#     straight across one random corner of the block's top; one grasp-pull-press seats it (the
+#     expert needs ~38 steps). Paper-scale start (`seal_arc` >= 1, Config.paper): the whole band
+#     lies on the top at a random offset and angle, several grasp-pull-press cycles (~108 steps);
+#     at the CPU budget SAC learned nothing from it (1 % success, README), hence the default.
 #   installation: an O-ring beside a cylinder wider than the ring (by `install_stretch`) on the
 #     x axis; it must be drawn over the cylinder and seat around its base. The cylinder's top rim
 #     is rounded (a lead-in, as O-ring handbooks ask of a shaft): a strand resting on the rim
@@ -1764,6 +1771,9 @@ def text_top_down(sim: BandSim, goal: np.ndarray, cfg: Config, cols: int = 64) -
 # --- the three tasks -----------------------------------------------------------------------------
 
 
+SEAL_ARC_SPLIT = (0.3, 0.7)  # sealing start: the share of the arc before its corner ~ U[lo, hi]
+
+
 class SealingEnv(BandTaskEnv):
     task, action_names = "sealing", ("v_x", "v_y", "v_z", "grip")
 
@@ -1789,16 +1799,35 @@ class SealingEnv(BandTaskEnv):
         walls += [Obstacle("box", (s * out, 0.0), half_size=(wall / 2, out - wall / 2), z_top=rim)
                   for s in (-1, 1)]
         n = particle_count(band, self.cfg)
-        xy = rotate_xy(circle_centres(band, n), rng.uniform(0, 2 * np.pi))
-        xy = xy + rng.uniform(-0.2, 0.2, 2) * band.d_csd  # a random offset on the block's top
+        side = h_in + band.r  # half side of the channel's centre line
+        if self.cfg.seal_arc >= 1.0:  # the whole band on the block's top, randomly placed
+            xy = rotate_xy(circle_centres(band, n), rng.uniform(0, 2 * np.pi))
+            xy = xy + rng.uniform(-0.2, 0.2, 2) * band.d_csd  # a random offset on the block's top
+        else:  # (0.1 mm off the block's wall: touching it, not overlapping it)
+            xy = self._corner_out_start(rng, n, side + 1e-4)
         over_block = block.footprint_distance(xy) < band.r
         centres = np.column_stack([xy, np.where(over_block, top + band.r, band.r)])
         # goal: pressed against the block all round, at the channel floor
-        u = np.linspace(0, 1, n, endpoint=False)
-        side = h_in + band.r
-        goal_xy = square_loop(u, side)
+        goal_xy = square_loop(np.linspace(0, 1, n, endpoint=False), side)
         goal = np.column_stack([goal_xy, np.full(n, band.r)])
         return band, [block, *walls], centres, goal, np.array([0.0, -0.12, 0.08])
+
+    def _corner_out_start(self, rng, n: int, side: float) -> np.ndarray:
+        """(n, 2): the band seated along the channel except an arc of `seal_arc` of the goal's
+        length around a random corner, which is drawn taut straight across the block's top (the
+        chord A -> B cuts the corner; the arc is split at random between the corner's two sides)."""
+        lo, hi = SEAL_ARC_SPLIT
+        if not 0 < self.cfg.seal_arc <= 0.25 / hi:  # each part must fit on its side (1/4 of the loop)
+            raise ValueError(f"seal_arc must be in (0, {0.25 / hi:.3f}] (one corner) or >= 1 (the whole "
+                             f"band), got {self.cfg.seal_arc}")
+        corners = side * np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=float)  # counter-clockwise
+        k = int(rng.integers(4))
+        arc = self.cfg.seal_arc * 8 * side
+        before = arc * rng.uniform(lo, hi)  # of the arc, the part on the side before the corner
+        a = corners[k] + (corners[k - 1] - corners[k]) / (2 * side) * before
+        b = corners[k] + (corners[(k + 1) % 4] - corners[k]) / (2 * side) * (arc - before)
+        path = np.array([a, b, corners[(k + 1) % 4], corners[(k + 2) % 4], corners[(k + 3) % 4]])  # (5, 2)
+        return resample_closed_polyline(np.column_stack([path, np.zeros(5)]), n)[:, :2]
 
     def task_state(self):
         block = self.sim.obstacles[0]
@@ -4867,11 +4896,12 @@ def experiment_table1(cfg: Config, seeds=(0, 1, 2), tasks=TASKS, workers: int = 
 
     table, cd_table = markdown(cells, 0), markdown(final_cd, 1)
     os.makedirs(root, exist_ok=True)
-    with open(os.path.join(root, "table1.md"), "w") as f:
+    name = "table1" if tuple(tasks) == TASKS else "table1-" + "-".join(tasks)  # a column: its own file
+    with open(os.path.join(root, f"{name}.md"), "w") as f:
         f.write(f"Success rate [%] over {cfg.ft_eval_episodes} test episodes, mean +- std over "
                 f"seeds {list(seeds)}\n\n{table}\n\nFinal CD to the goal [mm], the same episodes "
                 f"(lower is closer; progress short of success)\n\n{cd_table}\n")
-    with open(os.path.join(root, "table1.json"), "w") as f:
+    with open(os.path.join(root, f"{name}.json"), "w") as f:
         json.dump([{"task": j[0], "ablation": j[1], "seed": j[2], **r} for j, r in zip(jobs, results)],
                   f, indent=1)
     log(table + "\n\nfinal CD [mm]\n" + cd_table)
@@ -4889,7 +4919,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stage", choices=["pretrain"], help="run only Stage I pre-training")
     p.add_argument("--experiment", choices=["recon", "table1", "figures"], help="recon: the "
                    "leave-one-out reconstruction table (INR-DOM, -skel, copy-the-input floor); table1: "
-                   "the three variants x three tasks x --seeds, to runs/table1/; figures: reward "
+                   "the three variants x three tasks (or --task's column) x --seeds, to runs/table1/; figures: reward "
                    "curves (of table1), a reconstruction panel, the latent map, to runs/figures/")
     p.add_argument("--seeds", type=int, default=3, help="training seeds of --experiment table1")
     p.add_argument("--workers", type=int, default=2, help="parallel trainings (processes) of table1 and recon")
@@ -4969,7 +4999,7 @@ def main(argv=None) -> int:
         if args.experiment == "table1":
             root = "runs/smoke-table1" if args.smoke else "runs/table1"
             experiment_table1(cfg, tuple(range(args.seed, args.seed + args.seeds)),
-                              workers=args.workers, root=root)
+                              tasks=TASKS if args.task is None else (args.task,), workers=args.workers, root=root)
             return 0
         if args.task is not None:
             out = args.out or os.path.join("runs", ("smoke-" if args.smoke else "")

@@ -969,9 +969,35 @@ def test_disentanglement_expert_untwists_each_start(k):
     assert set(steps) <= {0, -int(np.sign(k))}  # each change is one half twist toward 0
 
 
-def test_sealing_expert_seats_the_band():
-    (r,), _ = m.run_episodes("sealing", m.expert_policy, 1, CFG, seed=0)
+@pytest.mark.parametrize("seal_arc", [CFG.seal_arc, 1.0])  # one corner out (default), whole band on top
+def test_sealing_expert_seats_the_band(seal_arc):
+    (r,), _ = m.run_episodes("sealing", m.expert_policy, 1, CFG.replace(seal_arc=seal_arc), seed=0)
     assert r["success"] and r["seated"] > 0.8 and r["truncation"] is None
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_sealing_start_has_one_corner_out_of_the_groove(seed):
+    """Default start: the band lies along the channel except one contiguous run, taut straight
+    across one corner of the block's top (HIGH); with seal_arc >= 1 all of it lies on the top."""
+    env = m.make_env("sealing")
+    env.reset(seed=seed)
+    sim = env.unwrapped.sim
+    on_top = sim.high[:, sim.obstacle_class[0]]
+    assert 0.1 * sim.n < on_top.sum() < CFG.seal_arc * sim.n
+    assert np.count_nonzero(on_top != np.roll(on_top, 1)) == 2  # one contiguous run
+    xy = sim.xy()
+    run = np.roll(xy, -int(np.argmax(on_top & ~np.roll(on_top, 1))), axis=0)[:on_top.sum()]  # in order
+    assert sim.obstacles[0].footprint_distance(run[len(run) // 2][None])[0] < 0  # its middle: on the top
+    chord = xy[on_top] - xy[on_top].mean(0)  # straight: one principal direction
+    assert np.linalg.svd(chord, compute_uv=False)[1] < 0.05 * np.linalg.norm(chord)
+    h_in, width = env.unwrapped.groove(sim.band)
+    low = xy[~on_top]
+    assert np.abs(low).max() <= h_in + width  # the rest inside the outer walls, in the channel
+    whole = m.make_env("sealing", CFG.replace(seal_arc=1.0)).unwrapped
+    whole.reset(seed=seed)
+    assert whole.sim.high[:, whole.sim.obstacle_class[0]].mean() > 0.5
+    with pytest.raises(ValueError, match="seal_arc"):
+        m.make_env("sealing", CFG.replace(seal_arc=0.5)).reset(seed=seed)
 
 
 def test_random_policy_rarely_untangles():
@@ -2410,11 +2436,22 @@ def test_table1_experiment_runs_and_resumes(tmp_path, monkeypatch):
     again = m.experiment_table1(cfg, seeds=(0,), tasks=("disentanglement",), workers=1, root=root,
                                 log=lambda s: None)
     assert again == first  # finished cells are kept: a rerun resumes, same numbers
-    assert (tmp_path / "table1" / "table1.md").exists()
+    assert (tmp_path / "table1" / "table1-disentanglement.md").exists()  # one column: its own file
+    assert not (tmp_path / "table1" / "table1.md").exists()  # (a full table is never overwritten)
     with pytest.raises(ValueError, match="another config"):  # cells of another Stage I are not reused
         m.experiment_table1(cfg.replace(pretrain_steps=cfg.pretrain_steps + 1), seeds=(0,),
                             tasks=("disentanglement",), workers=1, root=root, log=lambda s: None)
 
+
+
+def test_cli_table1_of_one_task(tmp_path, monkeypatch, capsys):
+    """`--experiment table1 --task T`: T's column only, in its own table file."""
+    monkeypatch.chdir(tmp_path)
+    assert m.main(["--experiment", "table1", "--smoke", "--task", "installation", "--seeds", "1",
+                   "--workers", "1"]) == 0
+    table = (tmp_path / "runs" / "smoke-table1" / "table1-installation.md").read_text()
+    assert "| variant | installation |" in table and "sealing" not in table
+    assert "INR-DOM -p" in capsys.readouterr().out
 
 @pytest.mark.parametrize("k", [-1, 1])
 def test_yaw_the_wrong_way_adds_a_half_twist(k):

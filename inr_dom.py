@@ -1777,6 +1777,13 @@ SEAL_ARC_SPLIT = (0.3, 0.7)  # sealing start: the share of the arc before its co
 class SealingEnv(BandTaskEnv):
     task, action_names = "sealing", ("v_x", "v_y", "v_z", "grip")
 
+    def __init__(self, cfg: Config | None = None, render_mode: str | None = None):
+        super().__init__(cfg, render_mode)
+        arc, most = self.cfg.seal_arc, 0.25 / SEAL_ARC_SPLIT[1]  # each part of the arc fits on its side
+        if not (0 < arc <= most or arc >= 1):
+            raise ValueError(f"seal_arc must be in (0, {most:.3f}] (one corner out) or >= 1 (the whole "
+                             f"band on the top), got {arc}")
+
     def _to_command(self, a):
         return a[:3] * self.cfg.v_max, np.zeros(3)
 
@@ -1817,9 +1824,6 @@ class SealingEnv(BandTaskEnv):
         length around a random corner, which is drawn taut straight across the block's top (the
         chord A -> B cuts the corner; the arc is split at random between the corner's two sides)."""
         lo, hi = SEAL_ARC_SPLIT
-        if not 0 < self.cfg.seal_arc <= 0.25 / hi:  # each part must fit on its side (1/4 of the loop)
-            raise ValueError(f"seal_arc must be in (0, {0.25 / hi:.3f}] (one corner) or >= 1 (the whole "
-                             f"band), got {self.cfg.seal_arc}")
         corners = side * np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=float)  # counter-clockwise
         k = int(rng.integers(4))
         arc = self.cfg.seal_arc * 8 * side
@@ -4945,6 +4949,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bench", choices=["sim"], help="print a benchmark and exit")
     p.add_argument("--seed", type=int, default=Config.seed, help="master seed")
     p.add_argument("--n-points", type=int, default=Config.n_points, help="N_p, points per cloud")
+    p.add_argument("--seal-arc", type=float, default=Config.seal_arc, help="sealing's start: the share "
+                   "of the band across one corner of the block's top; >= 1: the whole band on the top")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     return p
 
@@ -4964,23 +4970,23 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     cfg = Config(seed=args.seed, n_points=args.n_points, ft_steps=args.steps,
                  pretrain_steps=args.pretrain_steps, ft_demos=args.demos,
-                 sac_utd_ratio=args.utd, ft_eval_episodes=args.eval_episodes)
+                 sac_utd_ratio=args.utd, ft_eval_episodes=args.eval_episodes, seal_arc=args.seal_arc)
     if args.plain_sac:
         cfg = cfg.replace(sac_critic_layer_norm=False, sac_bc_weight=0.0)
     if args.smoke:
         cfg = cfg.replace(**SMOKE)
-    if args.bench == "sim":
-        print_bench_sim(cfg)
-        return 0
-    for flag in ("expert", "random"):
-        n = getattr(args, flag)
-        if n is not None:
-            if args.task is None or n < 1:
-                print(f"error: --{flag} N needs --task and N >= 1", file=sys.stderr)
-                return 2
-            report_rollouts(args.task, flag, n, cfg, render=args.render)
-            return 0
     try:
+        if args.bench == "sim":
+            print_bench_sim(cfg)
+            return 0
+        for flag in ("expert", "random"):
+            n = getattr(args, flag)
+            if n is not None:
+                if args.task is None or n < 1:
+                    print(f"error: --{flag} N needs --task and N >= 1", file=sys.stderr)
+                    return 2
+                report_rollouts(args.task, flag, n, cfg, render=args.render)
+                return 0
         if args.stage == "pretrain":
             pretrain(cfg, BAND_TYPES, stage1_dir(cfg), resume=True)
             return 0

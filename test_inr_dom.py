@@ -997,7 +997,7 @@ def test_sealing_start_has_one_corner_out_of_the_groove(seed):
     whole.reset(seed=seed)
     assert whole.sim.high[:, whole.sim.obstacle_class[0]].mean() > 0.5
     with pytest.raises(ValueError, match="seal_arc"):
-        m.make_env("sealing", CFG.replace(seal_arc=0.5)).reset(seed=seed)
+        m.make_env("sealing", CFG.replace(seal_arc=0.5))
 
 
 def test_random_policy_rarely_untangles():
@@ -2386,6 +2386,7 @@ def test_ablations_and_bad_budgets_give_clear_errors(tmp_path, capsys):
     assert m.main(["--task", "sealing", "--steps", "-5"]) == 2
     assert "--steps must be >= 1" in capsys.readouterr().err
     assert m.main(["--experiment", "recon", "--workers", "0"]) == 2
+    assert m.main(["--task", "sealing", "--expert", "1", "--seal-arc", "0.5"]) == 2  # impossible start
     assert "--workers must be >= 1" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         m.main(["--task", "sealing", "--ablation", "no-skill"])

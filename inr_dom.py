@@ -3597,8 +3597,8 @@ def leave_one_out(cfg: Config, band_types=BAND_TYPES, held_out=None, steps: int 
 #   normalisation). sac_bc_weight = 0 and sac_critic_layer_norm = False give
 #   the paper's plain SAC (`--plain-sac`). (A development probe, not a command
 #   here: behaviour cloning alone on the 20 demos, 3,000 steps, solved
-#   installation in 18 of 20 test episodes, sealing and disentanglement in 0 of
-#   20: their experts act on privileged state the cloud shows poorly.)
+#   installation in 18 of 20 test episodes, sealing (its whole-band start) and
+#   disentanglement in 0 of 20: their experts act on privileged state the cloud shows poorly.)
 # - encoder_factory=None gives a state-only agent (x = s^p) for testing SAC.
 # - Point clouds are stored as float32 by default (200 steps x 256 points x 3 x
 #   4 B = 600 KB per episode); replay_points_dtype = "float16" halves that.

@@ -1830,7 +1830,7 @@ class SealingEnv(BandTaskEnv):
         before = arc * rng.uniform(lo, hi)  # of the arc, the part on the side before the corner
         a = corners[k] + (corners[k - 1] - corners[k]) / (2 * side) * before
         b = corners[k] + (corners[(k + 1) % 4] - corners[k]) / (2 * side) * (arc - before)
-        path = np.array([a, b, corners[(k + 1) % 4], corners[(k + 2) % 4], corners[(k + 3) % 4]])  # (5, 2)
+        path = np.array([a, b, *(corners[(k + j) % 4] for j in (1, 2, 3))])  # (5, 2), closed loop
         return resample_closed_polyline(np.column_stack([path, np.zeros(5)]), n)[:, :2]
 
     def task_state(self):
@@ -3350,8 +3350,8 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
 #   ID14-CSD1  9.53 / 28.24 |  9.94 / 30.04 |  5.87 / 14.66 |  5.44 / 11.91
 #   mean       8.84 / 17.00 |  8.87 / 17.23 |  8.09 / 16.24 |  6.80 / 12.29
 # The d_CSD 3 cm types and ID6-CSD2 now beat the copy-input floor, the other 2 cm ones do not, nor
-# the thin ones (a 5 mm tube radius, 1/60 of the frame's half size), so the mean does not. History: 700 steps and a random draw of the
-# reconstruction gave 12.8 / 23.6 mm (L_SDF 103; normals at 1 - cos ~ 0.36: the fit, not the
+# the thin ones (a 5 mm tube radius, 1/60 of the frame's half size), so the mean does not.
+# History: 700 steps and a random draw of the reconstruction gave 12.8 / 23.6 mm (L_SDF 103; normals at 1 - cos ~ 0.36: the fit, not the
 # extraction, was the limit); the FPS rule and 4,000 steps (L_SDF ~70, still falling) 8.8 / 17.0.
 # Before the encoder init and the box extraction it was ~50 / ~100 mm. Tried at 300-700 steps, no
 # better: lr 1e-3, sdf_alpha 300; a 1 cm instead of 2 cm box margin gained ~1 mm.
@@ -4923,8 +4923,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stage", choices=["pretrain"], help="run only Stage I pre-training")
     p.add_argument("--experiment", choices=["recon", "table1", "figures"], help="recon: the "
                    "leave-one-out reconstruction table (INR-DOM, -skel, copy-the-input floor); table1: "
-                   "the three variants x three tasks (or --task's column) x --seeds, to runs/table1/; figures: reward "
-                   "curves (of table1), a reconstruction panel, the latent map, to runs/figures/")
+                   "the three variants x three tasks (or --task's column) x --seeds, to runs/table1/; "
+                   "figures: reward curves (of table1), a reconstruction panel, the latent map, to "
+                   "runs/figures/")
     p.add_argument("--seeds", type=int, default=3, help="training seeds of --experiment table1")
     p.add_argument("--workers", type=int, default=2, help="parallel trainings (processes) of table1 and recon")
     p.add_argument("--steps", type=int, default=None, help=f"Stage II environment steps (default "

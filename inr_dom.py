@@ -153,6 +153,7 @@ class Config:
     lambda_weight: float = 1e2  # l3: L_weight weight (SIREN's hypernet fw_weight, same normalisation)
     lambda_cns: float = 1e1  # l4: L_cns weight (error 1 per latent dim costs 10, ~L_SDF/4 when fitted)
     stage1_lr: float = 3e-4  # Adam learning rate of Stage I (SIREN's SDF rate is 1e-4; measured, Sec. 11)
+    stage1_lr_schedule: str = "cosine"  # "cosine": stage1_lr decays to 0 over the run; or "constant"
     stage1_grad_clip: float = 1.0  # gradient-norm clip of a Stage I step (SIREN's hypernet clip_grad)
     extract_candidates: int = 32  # candidate points per requested surface point (extraction)
     extract_iters: int = 10  # Newton projections x <- x - f grad f / |grad f|^2
@@ -2609,6 +2610,19 @@ def make_stage1_optimiser(model: INR, cfg: Config) -> torch.optim.Optimizer:
     return torch.optim.Adam(model.parameters(), lr=cfg.stage1_lr, fused=True)  # fused: ~6x faster on CPU
 
 
+STAGE1_LR_SCHEDULES = ("cosine", "constant")
+
+
+def stage1_learning_rate(cfg: Config, step: int, horizon: int) -> float:
+    """Adam's rate for step `step` + 1 of a run planned for `horizon` steps: stage1_lr, or with
+    the "cosine" schedule stage1_lr * (1 + cos(pi step / horizon)) / 2, from stage1_lr to 0
+    (SGDR without restarts; the paper gives no schedule). Measured (Sec. 11): in 4,000 steps the
+    cosine reaches the L_SDF that the constant rate reaches in 8,000."""
+    if cfg.stage1_lr_schedule == "constant":
+        return cfg.stage1_lr
+    return cfg.stage1_lr * 0.5 * (1.0 + math.cos(math.pi * min(step, horizon) / max(horizon, 1)))
+
+
 def pretrain_step(model: INR, optimiser: torch.optim.Optimizer, batch: dict, cfg: Config,
                   generator: torch.Generator | None = None) -> dict:
     """One Stage I optimiser step on `batch` (leaves the model in training mode).
@@ -3139,11 +3153,13 @@ def _band_list(band_types) -> list:
 
 
 def save_stage1_checkpoint(path, model, optimiser, step, rng, generator, cfg, band_types, seed,
-                    window=None) -> None:
+                           window=None, lr_horizon: int | None = None) -> None:
     """Write the checkpoint atomically (a temporary file renamed over `path`). `window`: the
-    losses of the steps since the last metrics record (so a resumed run averages the same steps)."""
+    losses of the steps since the last metrics record (so a resumed run averages the same steps);
+    `lr_horizon`: the steps the learning-rate schedule spans (default: `step`)."""
     path = Path(path)
     ckpt = {"format": CHECKPOINT_FORMAT, "step": int(step), "window": dict(window or {}),
+            "lr_horizon": int(step if lr_horizon is None else lr_horizon),
             "model": model.state_dict(),
             "optimiser": optimiser.state_dict(), "numpy_rng": rng.bit_generator.state,
             "torch_rng": generator.get_state(), "config": asdict(cfg),
@@ -3239,6 +3255,8 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
         raise ValueError(f"steps must be >= 0, got {steps}")
     if cfg.pretrain_batch < 1 or cfg.pretrain_log_every < 1 or cfg.pretrain_ckpt_every < 1:
         raise ValueError("pretrain_batch, pretrain_log_every and pretrain_ckpt_every must be >= 1")
+    if cfg.stage1_lr_schedule not in STAGE1_LR_SCHEDULES:
+        raise ValueError(f"stage1_lr_schedule must be one of {STAGE1_LR_SCHEDULES}, got {cfg.stage1_lr_schedule!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path, metrics_path = out / CHECKPOINT_NAME, out / METRICS_NAME
@@ -3250,12 +3268,18 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
     optimiser = make_stage1_optimiser(model, cfg)
     rng = np.random.default_rng(seed)
     generator = torch.Generator().manual_seed(seed)
-    step, window = 0, {}
+    step, window, horizon = 0, {}, steps  # horizon: the steps the learning-rate schedule spans
     if resume and ckpt_path.exists():
         ckpt = read_stage1_checkpoint(ckpt_path)
         check_checkpoint_matches(ckpt, ckpt_path, cfg, band_types, seed)
         _restore(ckpt, ckpt_path, model, optimiser, rng, generator)
         step, window = ckpt["step"], {k: list(v) for k, v in ckpt.get("window", {}).items()}
+        horizon = int(ckpt.get("lr_horizon", steps))
+        if cfg.stage1_lr_schedule != "constant" and step < steps != horizon:
+            raise ValueError(f"checkpoint {ckpt_path} was planned for {horizon} steps and its "
+                             f"{cfg.stage1_lr_schedule} learning rate ends there; continuing it to "
+                             f"{steps} would change the schedule: resume with {horizon} steps, or "
+                             f"use another out_dir or resume=False")
         _truncate_metrics(metrics_path, step)
         log(f"[stage1] resumed from {ckpt_path} at step {step}")
     elif metrics_path.exists():
@@ -3265,7 +3289,7 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
 
     def save():
         save_stage1_checkpoint(ckpt_path, model, optimiser, step, rng, generator, cfg, band_types, seed,
-                        window)
+                               window, horizon)
 
     t_start, step0, in_step = time.perf_counter(), step, False
     try:
@@ -3274,6 +3298,8 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
                 in_step = True
                 idx = rng.choice(n_data, size=cfg.pretrain_batch, replace=False)
                 batch = make_batch(data, idx, cfg, rng, resample=cfg.pretrain_resample_queries)
+                for group in optimiser.param_groups:
+                    group["lr"] = stage1_learning_rate(cfg, step, horizon)
                 losses = pretrain_step(model, optimiser, batch, cfg, generator)
                 step += 1
                 in_step = False
@@ -4932,6 +4958,8 @@ def build_parser() -> argparse.ArgumentParser:
                    f"{Config.ft_steps}; {Config.table1_steps} per cell for --experiment table1)")
     p.add_argument("--pretrain-steps", type=int, default=Config.pretrain_steps,
                    help="Stage I optimiser steps")
+    p.add_argument("--stage1-lr-schedule", choices=STAGE1_LR_SCHEDULES, default=Config.stage1_lr_schedule,
+                   help="Stage I learning rate: cosine decay to 0 over the run, or constant (before 2026-12-15)")
     p.add_argument("--demos", type=int, default=Config.ft_demos,
                    help="expert demonstrations in half of each batch (RLPD); 0 = pure SAC")
     p.add_argument("--plain-sac", action="store_true", help="the paper's SAC: no LayerNorm in the "
@@ -4971,7 +4999,8 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     cfg = Config(seed=args.seed, n_points=args.n_points, ft_steps=args.steps,
                  pretrain_steps=args.pretrain_steps, ft_demos=args.demos,
-                 sac_utd_ratio=args.utd, ft_eval_episodes=args.eval_episodes, seal_arc=args.seal_arc)
+                 sac_utd_ratio=args.utd, ft_eval_episodes=args.eval_episodes, seal_arc=args.seal_arc,
+                 stage1_lr_schedule=args.stage1_lr_schedule)
     if args.plain_sac:
         cfg = cfg.replace(sac_critic_layer_norm=False, sac_bc_weight=0.0)
     if args.smoke:

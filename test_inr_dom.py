@@ -2104,15 +2104,40 @@ def test_pretraining_reduces_the_loss_and_is_reproducible(cache, data, tmp_path)
     assert np.mean(total[-5:]) < 0.8 * np.mean(total[:5])
 
 
+def test_stage1_learning_rate_follows_the_cosine_schedule(cache, data, tmp_path, monkeypatch):
+    cfg = tiny_data_cfg(cache, stage1_lr=1e-3)
+    assert m.stage1_learning_rate(cfg, 0, 8) == 1e-3
+    assert m.stage1_learning_rate(cfg, 4, 8) == pytest.approx(5e-4)
+    assert m.stage1_learning_rate(cfg, 8, 8) == pytest.approx(0.0, abs=1e-12)
+    assert m.stage1_learning_rate(cfg.replace(stage1_lr_schedule="constant"), 7, 8) == 1e-3
+    real, seen = m.pretrain_step, []
+
+    def recording_step(model, optimiser, *args, **kw):
+        seen.append(optimiser.param_groups[0]["lr"])
+        return real(model, optimiser, *args, **kw)
+
+    monkeypatch.setattr(m, "pretrain_step", recording_step)
+    m.pretrain(cfg, [BAND], tmp_path / "cos", steps=6, seed=0, log=quiet)  # the rate Adam used
+    assert seen == pytest.approx([1e-3 * (1 + math.cos(math.pi * k / 6)) / 2 for k in range(6)])
+    with pytest.raises(ValueError, match="stage1_lr_schedule must be one of"):
+        m.pretrain(cfg.replace(stage1_lr_schedule="linear"), [BAND], tmp_path / "bad", steps=1, log=quiet)
+
+
 def test_resumed_and_interrupted_training_equal_uninterrupted(cache, data, tmp_path, monkeypatch):
     cfg = tiny_data_cfg(cache, pretrain_log_every=4)  # records at steps 4 and 6
     ref, ref_rec = m.pretrain(cfg, [BAND], tmp_path / "ref", steps=6, seed=1, log=quiet)
     assert [r["step"] for r in ref_rec] == [4, 6]
-    # stopped after 3 steps, then continued to 6
-    m.pretrain(cfg, [BAND], tmp_path / "split", steps=3, seed=1, log=quiet)
+    # at a constant rate the budget may grow: stopped after 3 steps, then continued to 6
+    const = cfg.replace(stage1_lr_schedule="constant")
+    ref_const, _ = m.pretrain(const, [BAND], tmp_path / "ref_const", steps=6, seed=1, log=quiet)
+    m.pretrain(const, [BAND], tmp_path / "split", steps=3, seed=1, log=quiet)
     assert torch.load(tmp_path / "split" / m.CHECKPOINT_NAME, weights_only=True)["step"] == 3
-    resumed, _ = m.pretrain(cfg, [BAND], tmp_path / "split", steps=6, seed=1, log=quiet)
-    assert_same_params(params(ref), params(resumed))
+    resumed, _ = m.pretrain(const, [BAND], tmp_path / "split", steps=6, seed=1, log=quiet)
+    assert_same_params(params(ref_const), params(resumed))
+    # the cosine rate of a 3-step run has ended: continuing it to 6 is refused
+    m.pretrain(cfg, [BAND], tmp_path / "split_cos", steps=3, seed=1, log=quiet)
+    with pytest.raises(ValueError, match="planned for 3 steps"):
+        m.pretrain(cfg, [BAND], tmp_path / "split_cos", steps=6, seed=1, log=quiet)
     # Ctrl-C (a real SIGINT) during step 3: the step finishes, is checkpointed, training stops
     real, calls = m.pretrain_step, []
 
@@ -2137,7 +2162,7 @@ def test_resumed_and_interrupted_training_equal_uninterrupted(cache, data, tmp_p
 
 
 def test_checkpoint_of_another_config_or_corrupt_raises_value_error(cache, data, tmp_path):
-    cfg = tiny_data_cfg(cache)
+    cfg = tiny_data_cfg(cache, stage1_lr_schedule="constant")  # a budget that may grow on resume
     m.pretrain(cfg, [BAND], tmp_path, steps=2, seed=0, log=quiet)
     with pytest.raises(ValueError, match=r"different run.*siren_width: checkpoint 16, now 8"):
         m.pretrain(cfg.replace(siren_width=8), [BAND], tmp_path, steps=4, seed=0, log=quiet)

@@ -2616,8 +2616,8 @@ STAGE1_LR_SCHEDULES = ("cosine", "constant")
 def stage1_learning_rate(cfg: Config, step: int, horizon: int) -> float:
     """Adam's rate for step `step` + 1 of a run planned for `horizon` steps: stage1_lr, or with
     the "cosine" schedule stage1_lr * (1 + cos(pi step / horizon)) / 2, from stage1_lr to 0
-    (SGDR without restarts; the paper gives no schedule). Measured (Sec. 11): in 4,000 steps the
-    cosine reaches the L_SDF that the constant rate reaches in 8,000."""
+    (SGDR without restarts; the paper gives no schedule). Measured (Sec. 11, ID14-CSD1 held out):
+    after 4,000 steps L_SDF 56 with the cosine, 67 at the constant rate, 59 at it after 8,000."""
     if cfg.stage1_lr_schedule == "constant":
         return cfg.stage1_lr
     return cfg.stage1_lr * 0.5 * (1.0 + math.cos(math.pi * min(step, horizon) / max(horizon, 1)))

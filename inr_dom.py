@@ -3368,19 +3368,28 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
 #   exact surface. (Probe at 1,024 points, ID10-CSD2, 700 steps, before the FPS rule: perfect 2.6,
 #   copy-input 4.7, INR-DOM 7.5 mm.)
 # - Randomness: sample i uses np.random.default_rng([seed, i]) for its subsets and candidates.
-# Measured (`--experiment recon`, CPU default: 64 pairs per type, 4,000 steps of batch 8 at lr 3e-4,
-# two trainings side by side at ~11 it/s each, ~6 min per training; 2026-12-15), CD / EMD in mm,
-# INR-DOM | -skel | copy input | perfect, and the mean over the nine folds:
-#   ID6-CSD1   6.36 / 11.84 |  6.35 / 11.25 |  4.77 / 10.58 |  3.73 /  6.82
-#   ID6-CSD3   9.14 / 14.24 |  9.13 / 14.38 |  9.91 / 18.15 |  7.73 / 12.25
-#   ID14-CSD1  9.53 / 28.24 |  9.94 / 30.04 |  5.87 / 14.66 |  5.44 / 11.91
-#   mean       8.84 / 17.00 |  8.87 / 17.23 |  8.09 / 16.24 |  6.80 / 12.29
-# The d_CSD 3 cm types and ID6-CSD2 now beat the copy-input floor, the other 2 cm ones do not, nor
-# the thin ones (a 5 mm tube radius, 1/60 of the frame's half size), so the mean does not.
-# History: 700 steps and a random draw of the reconstruction gave 12.8 / 23.6 mm (L_SDF 103; normals at 1 - cos ~ 0.36: the fit, not the
-# extraction, was the limit); the FPS rule and 4,000 steps (L_SDF ~70, still falling) 8.8 / 17.0.
-# Before the encoder init and the box extraction it was ~50 / ~100 mm. Tried at 300-700 steps, no
-# better: lr 1e-3, sdf_alpha 300; a 1 cm instead of 2 cm box margin gained ~1 mm.
+# Measured (`--experiment recon`, CPU default: 64 pairs per type, 4,000 steps of batch 8, Adam 3e-4
+# with the cosine decay, two trainings side by side at ~11 it/s each, ~6 min per training;
+# 2026-12-15), CD / EMD in mm, INR-DOM | -skel | copy input | perfect, and the mean of nine folds:
+#   ID6-CSD1   5.89 / 10.48 |  5.72 / 10.66 |  4.77 / 10.58 |  3.73 /  6.82
+#   ID6-CSD3   8.91 / 14.05 |  8.90 / 14.15 |  9.91 / 18.15 |  7.73 / 12.25
+#   ID14-CSD1  8.63 / 22.06 |  8.58 / 22.21 |  5.87 / 14.66 |  5.44 / 11.91
+#   mean       8.49 / 15.86 |  8.49 / 15.90 |  8.09 / 16.24 |  6.80 / 12.29
+# The mean EMD beats the copy-input floor, the mean CD does not: the thin types (a 5 mm tube
+# radius, 1/60 of the frame's half size) lose 0.9-2.8 mm CD. At the constant rate
+# (stage1_lr_schedule="constant") the same folds gave, INR-DOM | -skel:
+#   ID6-CSD1   6.36 / 11.84 |  6.35 / 11.25
+#   ID6-CSD3   9.14 / 14.24 |  9.13 / 14.38
+#   ID14-CSD1  9.53 / 28.24 |  9.94 / 30.04
+#   mean       8.84 / 17.00 |  8.87 / 17.23
+# History: 700 steps and a random draw of the reconstruction gave 12.8 / 23.6 mm (L_SDF 103;
+# normals at 1 - cos ~ 0.36: the fit, not the extraction, was the limit); the FPS rule and 4,000
+# steps (L_SDF ~70, still falling) 8.8 / 17.0; the cosine decay (L_SDF 56-62) 8.5 / 15.9. Before
+# the encoder init and the box extraction it was ~50 / ~100 mm. Tried, no better: lr 1e-3 and
+# sdf_alpha 300 at 300-700 steps; omega_0 90 (diverged in the eight-type fit, L_SDF 105) and 45
+# at 4,000; a 1 cm instead of 2 cm box margin gained ~1 mm. The thin types are limited by the fit
+# itself: a model scores its own thin training type worse than copy-input (5.97 vs 5.40 mm), and
+# extraction settings move scores by < 0.3 mm.
 def spread_subset(points: np.ndarray, n: int) -> np.ndarray:
     """The n points (n, 3) of `points` chosen by farthest point sampling: how every scored set is
     reduced to eval_points (the camera's rule for its own cloud)."""

@@ -3087,16 +3087,20 @@ def load_or_generate_dataset(band: BandType, cfg: Config, n_pairs: int | None = 
 #   offsurface = near + uniform, medial = the 128 medial nodes.
 # - Randomness: one np.random.Generator (batches, queries) and one torch.Generator (the VAE's
 #   reparameterisation), both seeded from `seed`; the model is `INR(cfg, seed)`.
-# - Output (out_dir): `stage1.pt`, the last checkpoint (model, optimiser, completed steps, both
-#   generator states, the config dict, band types, seed), written atomically every
-#   pretrain_ckpt_every steps, at the end and on Ctrl-C; `stage1_metrics.jsonl`, one record per
-#   pretrain_log_every steps (step, elapsed s, it/s, and each loss averaged over the window).
+# - Learning rate: Adam's rate is set before each step by `stage1_learning_rate`, by default a
+#   cosine from stage1_lr to 0 over the run's `steps` (its horizon, kept in the checkpoint).
+# - Output (out_dir): `stage1.pt`, the last checkpoint (model, optimiser, completed steps, the
+#   schedule's horizon, both generator states, the config dict, band types, seed), written
+#   atomically every pretrain_ckpt_every steps, at the end and on Ctrl-C; `stage1_metrics.jsonl`,
+#   one record per pretrain_log_every steps (step, elapsed s, it/s, each loss averaged over the
+#   window).
 # - Resumption: with resume=True an existing checkpoint is loaded and training continues the same
 #   sequence (same batches, same noise): a resumed run ends with the same parameters, bit for
 #   bit, as an uninterrupted one (tested). Metrics records past the checkpoint are dropped first.
 #   A checkpoint written with another config (any field that changes the trajectory; the output
 #   cadence, paths and the step budget may differ), other band types or another seed raises a
-#   ValueError naming the differences; an unreadable file raises a ValueError too.
+#   ValueError naming the differences; an unreadable file raises a ValueError too. The budget
+#   may grow only at the constant rate: a cosine run continued past its horizon raises too.
 # - Ctrl-C: in the main thread SIGINT is deferred to the end of the current step, which is then
 #   checkpointed and KeyboardInterrupt re-raised; a second Ctrl-C stops at once. A
 #   KeyboardInterrupt that arrives inside a step some other way (another thread, the second
@@ -3153,13 +3157,13 @@ def _band_list(band_types) -> list:
 
 
 def save_stage1_checkpoint(path, model, optimiser, step, rng, generator, cfg, band_types, seed,
-                           window=None, lr_horizon: int | None = None) -> None:
+                           window: dict, lr_horizon: int) -> None:
     """Write the checkpoint atomically (a temporary file renamed over `path`). `window`: the
     losses of the steps since the last metrics record (so a resumed run averages the same steps);
-    `lr_horizon`: the steps the learning-rate schedule spans (default: `step`)."""
+    `lr_horizon`: the steps the learning-rate schedule spans."""
     path = Path(path)
-    ckpt = {"format": CHECKPOINT_FORMAT, "step": int(step), "window": dict(window or {}),
-            "lr_horizon": int(step if lr_horizon is None else lr_horizon),
+    ckpt = {"format": CHECKPOINT_FORMAT, "step": int(step), "window": dict(window),
+            "lr_horizon": int(lr_horizon),
             "model": model.state_dict(),
             "optimiser": optimiser.state_dict(), "numpy_rng": rng.bit_generator.state,
             "torch_rng": generator.get_state(), "config": asdict(cfg),
@@ -3256,7 +3260,8 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
     if cfg.pretrain_batch < 1 or cfg.pretrain_log_every < 1 or cfg.pretrain_ckpt_every < 1:
         raise ValueError("pretrain_batch, pretrain_log_every and pretrain_ckpt_every must be >= 1")
     if cfg.stage1_lr_schedule not in STAGE1_LR_SCHEDULES:
-        raise ValueError(f"stage1_lr_schedule must be one of {STAGE1_LR_SCHEDULES}, got {cfg.stage1_lr_schedule!r}")
+        raise ValueError(f"stage1_lr_schedule must be one of {STAGE1_LR_SCHEDULES}, "
+                         f"got {cfg.stage1_lr_schedule!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path, metrics_path = out / CHECKPOINT_NAME, out / METRICS_NAME
@@ -4968,7 +4973,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pretrain-steps", type=int, default=Config.pretrain_steps,
                    help="Stage I optimiser steps")
     p.add_argument("--stage1-lr-schedule", choices=STAGE1_LR_SCHEDULES, default=Config.stage1_lr_schedule,
-                   help="Stage I learning rate: cosine decay to 0 over the run, or constant (before 2026-12-15)")
+                   help="Stage I learning rate: cosine decay to 0 over the run, or constant "
+                   "(the earlier runs' rate)")
     p.add_argument("--demos", type=int, default=Config.ft_demos,
                    help="expert demonstrations in half of each batch (RLPD); 0 = pure SAC")
     p.add_argument("--plain-sac", action="store_true", help="the paper's SAC: no LayerNorm in the "

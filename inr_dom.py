@@ -193,7 +193,7 @@ class Config:
     eval_dense_factor: int = 4  # the reconstruction is extracted at this x eval_points, then FPS-reduced
     eval_samples: int = 32  # held-out shapes evaluated per band type (0: all)
     eval_extract_attempts: int = 3  # surface extraction tries, 4x extract_candidates each retry
-    loo_dir: str = "runs/loo"  # output directory of the leave-one-out study
+    loo_dir: str = "runs/loo"  # the leave-one-out folds go to <this>/stage1-<hash of the Stage I config>
     # --- Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A) ---------------------------
     sac_hidden: tuple[int, ...] = (256, 128, 64)  # actor and critic MLP widths, ReLU (Sec. IV-A)
     sac_critic_layer_norm: bool = True  # LayerNorm in the Q heads (RLPD: bounds Q off the data)
@@ -3117,6 +3117,16 @@ _TRAIN_KEYS = ("partial", "complete", "normals", "complete_np", "medial", "near"
                "box_lo", "box_hi")
 
 
+def stage1_dir(cfg: Config, root: str = "runs") -> str:
+    """Where the Stage I checkpoint of this config lives: one directory per Stage I config, so a
+    second `--task` run reuses it (fields of the tasks, of Stage II and of how Stage I reports and
+    is scored do not count)."""
+    keep = {k: v for k, v in asdict(cfg).items()
+            if not k.startswith(TASK_AND_STAGE2_PREFIXES) and k not in STAGE1_REPORTING_FIELDS}
+    digest = hashlib.sha1(json.dumps(keep, sort_keys=True, default=str).encode()).hexdigest()[:10]
+    return os.path.join(root, f"stage1-{digest}")
+
+
 def stage1_training_data(cfg: Config, band_types, log=print) -> dict:
     """The training arrays of all `band_types`, concatenated along the pair axis (metres)."""
     band_types = list(band_types)
@@ -3546,12 +3556,15 @@ def leave_one_out(cfg: Config, band_types=BAND_TYPES, held_out=None, steps: int 
     `workers` at a time (each in its own process, logging to its run directory, when workers > 1).
 
     Returns {"rows": [...], "table": Markdown}; each fold's runs live in out_dir/<type>/{full,
-    noskel} (resumable: a finished run is loaded, not retrained)."""
+    noskel} (resumable: a finished run is loaded, not retrained). The default out_dir is keyed by
+    the Stage I config like `stage1_dir`, so a study of another config starts its own folds."""
     band_types = list(band_types)
     held_out = band_types if held_out is None else list(held_out)
-    out_dir = Path(cfg.loo_dir if out_dir is None else out_dir)
     steps = cfg.pretrain_steps if steps is None else int(steps)
     seed = cfg.seed if seed is None else int(seed)
+    if out_dir is None:
+        out_dir = stage1_dir(cfg.replace(pretrain_steps=steps, seed=seed), cfg.loo_dir)
+    out_dir = Path(out_dir)
     for band in held_out:
         if band not in band_types:
             raise ValueError(f"held-out type {band} is not among the band types")
@@ -4866,16 +4879,6 @@ SMOKE = {  # `--smoke`: every stage at a tiny size, end to end in well under a m
     "eval_samples": 2, "ft_steps": 60, "ft_warmup": 20, "ft_demos": 1, "ft_eval_episodes": 2,
     "max_episode_steps": 20, "sac_batch_size": 16, "cl_batch": 4, "cl_negatives": 2, "cl_top_m": 2,
     "replay_capacity_episodes": 10, "log_every_s": 1.0, "data_cache_dir": "runs/smoke/data"}
-
-
-def stage1_dir(cfg: Config, root: str = "runs") -> str:
-    """Where the Stage I checkpoint of this config lives: one directory per Stage I config, so a
-    second `--task` run reuses it (fields of the tasks, of Stage II and of how Stage I reports and
-    is scored do not count)."""
-    keep = {k: v for k, v in asdict(cfg).items()
-            if not k.startswith(TASK_AND_STAGE2_PREFIXES) and k not in STAGE1_REPORTING_FIELDS}
-    digest = hashlib.sha1(json.dumps(keep, sort_keys=True, default=str).encode()).hexdigest()[:10]
-    return os.path.join(root, f"stage1-{digest}")
 
 
 def run_pipeline(task: str, cfg: Config, ablation: str, out_dir: str, resume: bool,

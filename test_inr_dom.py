@@ -2267,6 +2267,19 @@ def test_leave_one_out_table(cache, tmp_path):
             assert ck["config"]["lambda_skel"] == (0.0 if variant == "noskel" else cfg.lambda_skel)
 
 
+def test_leave_one_out_folds_are_keyed_by_the_stage1_config(cache, tmp_path):
+    cfg = tiny_data_cfg(cache, data_pairs_per_type=2, eval_extract_attempts=1, loo_dir=str(tmp_path))
+    types = [BAND, m.BandType(0.06, 0.01)]
+    m.leave_one_out(cfg, types, held_out=[BAND], steps=2, seed=0, log=quiet)
+    other = cfg.replace(stage1_lr_schedule="constant")  # another Stage I: its own folds, not refused
+    m.leave_one_out(other, types, held_out=[BAND], steps=2, seed=0, log=quiet)
+    for c in (cfg, other):
+        folds = tmp_path / os.path.basename(m.stage1_dir(c.replace(pretrain_steps=2)))
+        ck = torch.load(folds / str(BAND) / "full" / m.CHECKPOINT_NAME, weights_only=True)
+        assert ck["config"]["stage1_lr_schedule"] == c.stage1_lr_schedule
+    assert len(list(tmp_path.glob("stage1-*"))) == 2
+
+
 def test_leave_one_out_in_two_worker_processes_matches_one(cache, tmp_path):
     cfg = tiny_data_cfg(cache, data_pairs_per_type=2, eval_extract_attempts=1)
     types = [BAND, m.BandType(0.06, 0.01)]

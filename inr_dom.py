@@ -4897,20 +4897,29 @@ def run_pipeline(task: str, cfg: Config, ablation: str, out_dir: str, resume: bo
 VARIANTS = {"none": "INR-DOM", "no-contrastive": "INR-DOM -cl", "no-pretrain": "INR-DOM -p"}
 
 
+def _finished_cell(out: str, steps: int) -> dict | None:
+    """The result of a Table I cell that finished at this step budget, or None (to be trained)."""
+    done = os.path.join(out, "result.json")
+    if not os.path.exists(done):
+        return None
+    with open(done) as f:
+        result = json.load(f)
+    return result if result["steps"] == steps else None
+
+
 def _table1_job(job) -> dict:
     """One Table I cell and seed, in a worker process (its own log file under its out dir)."""
     task, ablation, seed, cfg, out = job
-    cfg, done = cfg.replace(seed=seed), os.path.join(out, "result.json")
-    if os.path.exists(done):  # finished before: kept if it is this config's run at this budget
-        try:
+    cfg = cfg.replace(seed=seed)
+    if os.path.exists(os.path.join(out, "result.json")):  # finished before: kept if it is this
+        try:                                              # config's run (at this budget)
             load_checkpoint(os.path.join(out, "checkpoint.pt"), cfg, f"stage2-{task}-{ablation}")
         except ValueError as error:
             raise ValueError(f"{error}: a Table I of another config is in {os.path.dirname(out)}; "
                              "move it away, or rerun with that config's flags") from None
-        with open(done) as f:
-            result = json.load(f)
-        if result["steps"] == cfg.ft_steps:
-            return result
+    result = _finished_cell(out, cfg.ft_steps)
+    if result is not None:
+        return result
     return run_logged(os.path.join(out, "log.txt"), run_pipeline, task, cfg, ablation, out, True)
 
 
@@ -4923,12 +4932,18 @@ def experiment_table1(cfg: Config, seeds=(0, 1, 2), tasks=TASKS, workers: int = 
     pretrain(cfg, BAND_TYPES, stage1_dir(cfg), resume=True, log=log)
     jobs = [(task, ablation, seed, cfg, os.path.join(root, f"{task}-{ablation}-s{seed}"))
             for task in tasks for ablation in VARIANTS for seed in seeds]
+    to_train = [_finished_cell(out, cfg.ft_steps) is None for *_, out in jobs]  # the rest: loaded
+    log(f"[table1] {len(jobs)} cells of {cfg.ft_steps} steps, {sum(to_train)} to train, "
+        f"{workers} at a time; each logs to {root}/<task>-<ablation>-s<seed>/log.txt")
     results, t0 = [], time.perf_counter()
     for k, result in enumerate(parallel_map(_table1_job, jobs, workers), 1):
         results.append(result)
-        elapsed = time.perf_counter() - t0
-        log(f"[table1] {k}/{len(jobs)} {result['task']} {VARIANTS[result['ablation']]}: success "
-            f"{result['success']:.2f} | ETA {(len(jobs) - k) * elapsed / k / 60:.0f} min")
+        trained, left = sum(to_train[:k]), sum(to_train[k:])  # the ETA counts trained cells only
+        per_cell = (time.perf_counter() - t0) / trained if trained else None  # wall time, all workers
+        eta = "ETA 0 min" if not left else f"ETA {left * per_cell / 60:.0f} min" if per_cell else "ETA ?"
+        log(f"[table1] {k}/{len(jobs)} {result['task']} {VARIANTS[result['ablation']]} seed "
+            f"{jobs[k - 1][2]}: success {result['success']:.2f}"
+            f"{'' if to_train[k - 1] else ' (finished before)'} | {left} cells to train, {eta}")
     cells, final_cd = {}, {}
     for (task, ablation, seed, *_), result in zip(jobs, results):
         cells.setdefault((ablation, task), []).append(100 * result["success"])

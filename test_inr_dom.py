@@ -6,6 +6,7 @@ import itertools
 import json
 import math
 import os
+import re
 import signal
 from dataclasses import replace
 
@@ -2466,15 +2467,22 @@ def test_table1_experiment_runs_and_resumes(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     cfg = smoke_cfg(tmp_path)
     root = str(tmp_path / "table1")
+    logs = []
     first = m.experiment_table1(cfg, seeds=(0,), tasks=("disentanglement",), workers=2, root=root,
-                                log=lambda s: None)
+                                log=logs.append)
+    cells = [line for line in logs if line.startswith(("[table1] 1/3", "[table1] 3/3"))]
+    assert re.search(r"seed 0: success \d\.\d\d \| 2 cells to train, ETA \d+ min$", cells[0])
+    assert cells[1].endswith("0 cells to train, ETA 0 min")
     assert first["table"].count("\n") == 4  # header, rule and the three variants
     assert set(first["cells"]) == {f"{a}/disentanglement" for a in m.VARIANTS}
     assert all(0 <= v[0] <= 100 for v in first["cells"].values())
     assert first["cd_table"].count("\n") == 4 and all(v[0] > 0 for v in first["final_cd_mm"].values())
+    logs = []
     again = m.experiment_table1(cfg, seeds=(0,), tasks=("disentanglement",), workers=1, root=root,
-                                log=lambda s: None)
+                                log=logs.append)
     assert again == first  # finished cells are kept: a rerun resumes, same numbers
+    assert "3 cells of 60 steps, 0 to train" in logs[2]  # and says so, with no made-up ETA
+    assert all("(finished before) | 0 cells to train, ETA 0 min" in line for line in logs[3:6])
     assert (tmp_path / "table1" / "table1-disentanglement.md").exists()  # one column: its own file
     assert not (tmp_path / "table1" / "table1.md").exists()  # (a full table is never overwritten)
     with pytest.raises(ValueError, match="another config"):  # cells of another Stage I are not reused

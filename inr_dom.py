@@ -4738,9 +4738,12 @@ def latent_map(encoder: nn.Module, states: dict) -> dict:
 
 def reward_curves(root: str, bins: int = 20) -> dict:
     """{task: {variant: (steps, mean return)}} from root/<task>-<ablation>-s<seed>/metrics.jsonl:
-    episode returns averaged in `bins` step bins, then over seeds."""
+    episode returns averaged in `bins` step bins, then over seeds. Only finished runs (with a
+    result.json) count: a run still training would bin its shorter span on the same axis."""
     curves: dict = {}
     for path in sorted(Path(root).glob("*-s*/metrics.jsonl")):
+        if not (path.parent / "result.json").exists():
+            continue
         task, ablation = path.parent.name.rsplit("-s", 1)[0].split("-", 1)
         rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
         if not rows:

@@ -2548,11 +2548,13 @@ def test_sign_accuracy_is_one_when_separable_and_near_chance_when_not():
 
 
 def test_reward_curves_average_bins_then_seeds(tmp_path):
-    for seed, offset in ((0, 0.0), (1, 10.0)):
+    for seed, offset, finished in ((0, 0.0, True), (1, 10.0, True), (2, 100.0, False)):
         run = tmp_path / f"sealing-none-s{seed}"
         run.mkdir()
-        rows = [{"step": 10 * (k + 1), "return": float(k) + offset} for k in range(4)]
+        rows = [{"step": 10 * (k + 1), "return": float(k) + offset} for k in range(4 if finished else 2)]
         (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        if finished:  # (seed 2 is still training: left out)
+            (run / "result.json").write_text("{}")
     curves = m.reward_curves(str(tmp_path), bins=2)
     steps, ret = curves["sealing"]["INR-DOM"]
     assert steps == [10.0, 30.0]

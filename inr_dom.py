@@ -4834,10 +4834,11 @@ def plot_figures(result: dict, out: Path, log: Callable = print) -> list[str]:
     if curves:
         fig, axes = plt.subplots(1, len(curves), figsize=(4.2 * len(curves), 3.2), squeeze=False)
         for ax, task in zip(axes[0], [t for t in TASKS if t in curves]):
-            for variant, (steps, ret) in curves[task].items():
-                ax.plot(steps, ret, label=variant)
+            for k, variant in enumerate(VARIANTS.values()):  # one colour per variant in every panel
+                if variant in curves[task]:
+                    ax.plot(*curves[task][variant], color=f"C{k}", label=variant)
             ax.set(title=task, xlabel="environment step", ylabel="episode return (mean over seeds)")
-        axes[0][0].legend()
+            ax.legend()
         save(fig, "reward_curves.png")
     rec = result["reconstruction"]
     fig = plt.figure(figsize=(10.5, 3.6))

@@ -3120,7 +3120,7 @@ _TRAIN_KEYS = ("partial", "complete", "normals", "complete_np", "medial", "near"
 def stage1_dir(cfg: Config, root: str = "runs") -> str:
     """Where the Stage I checkpoint of this config lives: one directory per Stage I config, so a
     second `--task` run reuses it (fields of the tasks, of Stage II and of how Stage I reports and
-    is scored do not count)."""
+    is scored do not count). `leave_one_out` keys its folds the same way under cfg.loo_dir."""
     keep = {k: v for k, v in asdict(cfg).items()
             if not k.startswith(TASK_AND_STAGE2_PREFIXES) and k not in STAGE1_REPORTING_FIELDS}
     digest = hashlib.sha1(json.dumps(keep, sort_keys=True, default=str).encode()).hexdigest()[:10]

@@ -4674,7 +4674,9 @@ def print_bench_sim(cfg: Config):
 #                   start), projected to 2-D by PCA (numpy SVD; the paper uses t-SNE), coloured by
 #                   the twist count T. Two numbers test the paper's reading of its t-SNE figure:
 #                   `sign_accuracy`, how often the sign of a T = +-1 state is told by the nearer
-#                   class centroid of the *other* episodes (0.5 = chance), and `convergence`, the
+#                   class centroid of the *other* episodes, beside its chance level (a
+#                   permutation test over the episodes' signs: not 0.5, see
+#                   `sign_accuracy_chance`), and `convergence`, the
 #                   mean pairwise distance of the episodes' last states over that of their first
 #                   (< 1: trajectories converge as the task completes). Both for the Stage I
 #                   encoder and, when a fine-tuned disentanglement run exists, its encoder.
@@ -4698,6 +4700,37 @@ def sign_accuracy(z: np.ndarray, sign: np.ndarray, episode: np.ndarray) -> float
         guess = np.where(np.linalg.norm(z[test] - c_pos, axis=1) < np.linalg.norm(z[test] - c_neg, axis=1), 1, -1)
         hits.append(guess == sign[test])
     return float(np.concatenate(hits).mean()) if hits else float("nan")
+
+
+def sign_accuracy_chance(z: np.ndarray, sign: np.ndarray, episode: np.ndarray,
+                         max_relabelings: int = 4096, seed: int = 0) -> dict:
+    """What `sign_accuracy` scores when z says nothing about the sign: a permutation test. Under
+    that null the episodes' signs are exchangeable, so every rearrangement of them over the
+    episodes (as many + episodes as really are) is as likely as the real one: all of them when
+    there are at most `max_relabelings`, else that many random permutations drawn with `seed`.
+    Returns the mean accuracy over the rearrangements, the rule's chance level (below 0.5 when z
+    clusters by episode: leaving an episode out thins its own sign's centroid, which a point is
+    then farther from), and p, the fraction of them scoring at least the real signs' accuracy
+    (small p: z does carry the sign). Each episode's states must share one sign."""
+    episodes, index = np.unique(episode, return_inverse=True)  # index: (N,) episode as 0..E-1
+    per_episode = np.zeros(len(episodes))
+    np.add.at(per_episode, index, sign)
+    if not np.array_equal(np.abs(per_episode), np.bincount(index)):
+        raise ValueError("sign_accuracy_chance: every episode's states must share one sign")
+    per_episode = np.sign(per_episode)  # (E,) the sign of each episode
+    positives = int((per_episode > 0).sum())
+    if math.comb(len(episodes), positives) <= max_relabelings:
+        arrangements = []
+        for chosen in itertools.combinations(range(len(episodes)), positives):
+            s = -np.ones(len(episodes))
+            s[list(chosen)] = 1
+            arrangements.append(s)
+    else:
+        rng = np.random.default_rng(seed)
+        arrangements = [rng.permutation(per_episode) for _ in range(max_relabelings)]
+    scores = np.array([sign_accuracy(z, s[index], episode) for s in arrangements])
+    observed = sign_accuracy(z, sign, episode)
+    return {"chance": float(scores.mean()), "p": float((scores >= observed - 1e-12).mean())}
 
 
 def mean_pairwise_distance(x: np.ndarray) -> float:
@@ -4730,9 +4763,10 @@ def latent_map(encoder: nn.Module, states: dict) -> dict:
     first = np.array([np.flatnonzero(ep == e)[0] for e in np.unique(ep)])
     last = np.array([np.flatnonzero(ep == e)[-1] for e in np.unique(ep)])
     one = np.abs(states["twist"]) == 1
+    signed = (z[one], np.sign(states["twist"][one]), ep[one])  # the T = +-1 states: z, sign, episode
     return {"xy": pca_2d(z).tolist(), "twist": states["twist"].tolist(), "episode": ep.tolist(),
-            "t": t.tolist(),
-            "sign_accuracy": sign_accuracy(z[one], np.sign(states["twist"][one]), ep[one]),
+            "t": t.tolist(), "sign_accuracy": sign_accuracy(*signed),
+            **{f"sign_{k}": v for k, v in sign_accuracy_chance(*signed).items()},
             "convergence": mean_pairwise_distance(z[last]) / max(mean_pairwise_distance(z[first]), 1e-12)}
 
 
@@ -4803,7 +4837,8 @@ def experiment_figures(cfg: Config, table1_root: str = "runs/table1", log: Calla
         encoders["fine-tuned encoder"].load_state_dict(state["agent"]["modules"]["encoder"])
     result["latent_maps"] = {name: latent_map(enc.eval(), states) for name, enc in encoders.items()}
     for name, mp in result["latent_maps"].items():
-        log(f"[figures] {name}: sign accuracy of T = +-1 states {mp['sign_accuracy']:.2f} (chance 0.5), "
+        log(f"[figures] {name}: sign accuracy of T = +-1 states {mp['sign_accuracy']:.2f} "
+            f"(chance under this rule {mp['sign_chance']:.2f}, permutation p {mp['sign_p']:.2f}), "
             f"convergence (last / first pairwise distance) {mp['convergence']:.2f}")
     out = Path(cfg.fig_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -4861,7 +4896,8 @@ def plot_figures(result: dict, out: Path, log: Callable = print) -> list[str]:
         for e in np.unique(ep):
             ax.plot(*xy[ep == e].T, color="0.8", lw=0.6, zorder=0)
         dots = ax.scatter(*xy.T, c=mp["twist"], cmap="coolwarm", vmin=-2, vmax=2, s=7)
-        ax.set_title(f"{name}: sign acc. {mp['sign_accuracy']:.2f}, conv. {mp['convergence']:.2f}", fontsize=9)
+        ax.set_title(f"{name}: sign acc. {mp['sign_accuracy']:.2f} (chance {mp['sign_chance']:.2f}), "
+                     f"conv. {mp['convergence']:.2f}", fontsize=9)
         ax.set(xlabel="PC 1", ylabel="PC 2")
     fig.colorbar(dots, ax=axes[0].tolist(), label="twist count T (half twists)")
     fig.savefig(out / "latent_map.png", dpi=120)

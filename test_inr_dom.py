@@ -2547,6 +2547,25 @@ def test_sign_accuracy_is_one_when_separable_and_near_chance_when_not():
     assert 0.2 < m.sign_accuracy(noise, sign, episode) < 0.8
 
 
+def test_sign_accuracy_chance_is_a_permutation_test_over_episode_signs():
+    rng = np.random.default_rng(2)
+    episode = np.repeat(np.arange(8), 10)
+    sign = np.where(episode % 2 == 0, 1, -1)
+    separable = rng.normal(size=(80, 4)) + 5.0 * sign[:, None]
+    test = m.sign_accuracy_chance(separable, sign, episode)
+    assert test["p"] == 2 / math.comb(8, 4)  # of the 70 arrangements only the real one and its
+    # negation (the same split of the episodes) score 1.0
+    # z clustered by episode and blind to the sign: the rule's chance level is below 0.5 (leaving
+    # an episode out thins its own sign's centroid only), and the real labels are unremarkable
+    clustered = 3.0 * rng.normal(size=(8, 4))[episode] + 0.1 * rng.normal(size=(80, 4))
+    test = m.sign_accuracy_chance(clustered, sign, episode)
+    assert test["chance"] < 0.48 and test["p"] > 0.1
+    drawn = m.sign_accuracy_chance(clustered, sign, episode, max_relabelings=60, seed=3)
+    assert abs(drawn["chance"] - test["chance"]) < 0.05  # 60 random permutations estimate the 70
+    with pytest.raises(ValueError, match="one sign"):
+        m.sign_accuracy_chance(clustered, np.where(np.arange(80) % 2 == 0, 1, -1), episode)
+
+
 def test_reward_curves_average_bins_then_seeds(tmp_path):
     for seed, offset, finished in ((0, 0.0, True), (1, 10.0, True), (2, 100.0, False)):
         run = tmp_path / f"sealing-none-s{seed}"
@@ -2594,7 +2613,8 @@ def test_plot_figures_draws_three_pngs_when_matplotlib_is_installed(tmp_path):
     rng = np.random.default_rng(0)
     cloud = rng.normal(size=(16, 3)).tolist()
     latent = {"xy": rng.normal(size=(8, 2)).tolist(), "twist": [-2, -1, 0, 1, 2, 1, -1, 0],
-              "episode": [0] * 4 + [1] * 4, "t": [0, 1, 2, 3] * 2, "sign_accuracy": 0.75, "convergence": 0.5}
+              "episode": [0] * 4 + [1] * 4, "t": [0, 1, 2, 3] * 2, "sign_accuracy": 0.75, "sign_chance": 0.4,
+              "sign_p": 0.3, "convergence": 0.5}
     result = {"reward_curves": {"sealing": {"INR-DOM": ([100.0, 200.0], [-3.0, -2.0])}},
               "reconstruction": {"band": "ID8-CSD1.5", "twist": 1, "cd": 0.01, "emd": 0.02, "copy_cd": 0.008,
                                  "copy_emd": 0.015, "partial": cloud, "reconstruction": None, "complete": cloud},

@@ -4405,8 +4405,10 @@ def load_checkpoint(path: str, cfg: Config, kind: str) -> dict:
     if not isinstance(state, dict) or state.get("kind") != kind:
         raise ValueError(f"checkpoint {path} is not a {kind} checkpoint")
     theirs, ours = state.get("config") or {}, asdict(cfg)
+    unread = STAGE1_ONLY_PREFIXES if kind.endswith("-no-pretrain") else ()  # -p trains no Stage I
     diff = sorted(k for k in set(theirs) | set(ours)
-                  if k not in STAGE2_RESUME_FREE_FIELDS and theirs.get(k) != ours.get(k))
+                  if k not in STAGE2_RESUME_FREE_FIELDS and not k.startswith(unread)
+                  and theirs.get(k) != ours.get(k))
     if diff:
         raise ValueError(f"checkpoint {path} was written with another config (differs in {diff[:6]})")
     return state
@@ -4416,6 +4418,11 @@ def load_checkpoint(path: str, cfg: Config, kind: str) -> dict:
 # reports and is scored does not change the encoder it hands over).
 STAGE2_RESUME_FREE_FIELDS = frozenset({"ft_steps", "ft_eval_episodes", "eval_seed", "log_every_s",
                                        "checkpoint_every_episodes"}) | STAGE1_REPORTING_FIELDS
+# Fields read only by Stage I (its data set, decoder, losses, optimiser, surface extraction; they
+# occur in Sec. 8-11 only): an INR-DOM -p run, whose encoder starts random, does not depend on
+# them, so a Stage I change does not refuse its checkpoint. The encoder's own fields still count.
+STAGE1_ONLY_PREFIXES = ("data_", "hyper_", "siren_", "sdf_", "skel_", "lambda_", "stage1_",
+                        "pretrain_", "extract_", "loo_")
 
 
 def agent_state(agent: SACAgent) -> dict:

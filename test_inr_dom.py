@@ -2437,8 +2437,16 @@ def test_checkpoint_from_another_config_or_corrupt_is_a_clear_error(tmp_path):
     path = str(tmp_path / "run" / "checkpoint.pt")
     with pytest.raises(ValueError, match="another config"):
         m.load_checkpoint(path, cfg.replace(sac_gamma=0.9), kind="stage2-sealing-no-pretrain")
-    with pytest.raises(ValueError, match="pretrain_steps"):  # another Stage I encoder
-        m.load_checkpoint(path, cfg.replace(pretrain_steps=7), kind="stage2-sealing-no-pretrain")
+    # -p trains no Stage I: fields only Stage I reads do not refuse its checkpoint, but they do
+    # refuse a run fine-tuned from a Stage I encoder (another Stage I, another encoder)
+    stage1_change = cfg.replace(pretrain_steps=7, stage1_lr_schedule="constant", siren_width=8)
+    m.load_checkpoint(path, stage1_change, kind="stage2-sealing-no-pretrain")
+    with pytest.raises(ValueError, match="another config"):  # the encoder's own fields still count
+        m.load_checkpoint(path, cfg.replace(n_z=8), kind="stage2-sealing-no-pretrain")
+    state = torch.load(path, weights_only=False)
+    torch.save({**state, "kind": "stage2-sealing-none"}, tmp_path / "full.pt")
+    with pytest.raises(ValueError, match="pretrain_steps"):
+        m.load_checkpoint(str(tmp_path / "full.pt"), stage1_change, kind="stage2-sealing-none")
     # how Stage I reports and is scored is not part of the encoder: such a checkpoint still loads
     m.load_checkpoint(path, cfg.replace(pretrain_log_every=3, eval_dense_factor=2),
                       kind="stage2-sealing-no-pretrain")

@@ -4970,16 +4970,31 @@ def _table1_job(job) -> dict:
     return run_logged(os.path.join(out, "log.txt"), run_pipeline, task, cfg, ablation, out, True)
 
 
+def _table1_stage1_job(cfg: Config) -> int:
+    """Stage I of cfg's seed for Table I, in a worker (its log in the Stage I directory)."""
+    out = stage1_dir(cfg)
+    run_logged(os.path.join(out, "log.txt"), pretrain, cfg, BAND_TYPES, out)
+    return cfg.seed
+
+
 def experiment_table1(cfg: Config, seeds=(0, 1, 2), tasks=TASKS, workers: int = 2,
                       root: str = "runs/table1", log: Callable = print) -> dict:
     """Table I at CPU scale: the three variants x tasks, the same budget and seeds for all, success
     over cfg.ft_eval_episodes fresh test episodes, mean and spread over `seeds`. Independent
     trainings run `workers` at a time; finished cells are kept, so a rerun resumes."""
-    log(f"[table1] Stage I once for all cells ({cfg.pretrain_steps} steps; reused when cached)")
-    pretrain(cfg, BAND_TYPES, stage1_dir(cfg), resume=True, log=log)
     jobs = [(task, ablation, seed, cfg, os.path.join(root, f"{task}-{ablation}-s{seed}"))
             for task in tasks for ablation in VARIANTS for seed in seeds]
     to_train = [_finished_cell(out, cfg.ft_steps) is None for *_, out in jobs]  # the rest: loaded
+    # Stage I is part of a training seed: seed s's INR-DOM and -cl cells share the Stage I model
+    # pre-trained with seed s (-p has none). cfg's own seed, the one `--task` shares, trains here;
+    # the other seeds' in the workers, up front, so no two cells ever train one Stage I at once.
+    others = sorted({seed for (_, ablation, seed, *_), train in zip(jobs, to_train)
+                     if train and ablation != "no-pretrain" and seed != cfg.seed})
+    log(f"[table1] Stage I of seed {cfg.seed}{''.join(f', {s}' for s in others)} "
+        f"({cfg.pretrain_steps} steps each; reused when cached)")
+    pretrain(cfg, BAND_TYPES, stage1_dir(cfg), resume=True, log=log)
+    for seed in parallel_map(_table1_stage1_job, [cfg.replace(seed=s) for s in others], workers):
+        log(f"[table1] Stage I of seed {seed} ready")
     log(f"[table1] {len(jobs)} cells of {cfg.ft_steps} steps, {sum(to_train)} to train, "
         f"{workers} at a time; each logs to {root}/<task>-<ablation>-s<seed>/log.txt")
     results, t0 = [], time.perf_counter()

@@ -2476,27 +2476,37 @@ def test_table1_experiment_runs_and_resumes(tmp_path, monkeypatch):
     cfg = smoke_cfg(tmp_path)
     root = str(tmp_path / "table1")
     logs = []
-    first = m.experiment_table1(cfg, seeds=(0,), tasks=("disentanglement",), workers=2, root=root,
+    first = m.experiment_table1(cfg, seeds=(0, 1), tasks=("disentanglement",), workers=2, root=root,
                                 log=logs.append)
-    cells = [line for line in logs if line.startswith(("[table1] 1/3", "[table1] 3/3"))]
-    assert re.search(r"seed 0: success \d\.\d\d \| 2 cells to train, ETA \d+ min$", cells[0])
+    # Stage I of each training seed, seed 1's in a worker before any cell: the cells reuse it
+    assert logs[0] == f"[table1] Stage I of seed 0, 1 ({cfg.pretrain_steps} steps each; reused when cached)"
+    assert "[table1] Stage I of seed 1 ready" in logs
+    seed1 = m.stage1_dir(cfg.replace(seed=1))
+    assert "[stage1] step" in (tmp_path / seed1 / "log.txt").read_text()
+    for variant in ("none", "no-contrastive"):
+        cell_log = (tmp_path / "table1" / f"disentanglement-{variant}-s1" / "log.txt").read_text()
+        assert "[stage1] step" not in cell_log  # loaded, not trained again
+    cells = [line for line in logs if line.startswith(("[table1] 1/6", "[table1] 6/6"))]
+    assert re.search(r"seed 0: success \d\.\d\d \| 5 cells to train, ETA \d+ min$", cells[0])
     assert cells[1].endswith("0 cells to train, ETA 0 min")
     assert first["table"].count("\n") == 4  # header, rule and the three variants
     assert set(first["cells"]) == {f"{a}/disentanglement" for a in m.VARIANTS}
     assert all(0 <= v[0] <= 100 for v in first["cells"].values())
     assert first["cd_table"].count("\n") == 4 and all(v[0] > 0 for v in first["final_cd_mm"].values())
     logs = []
-    again = m.experiment_table1(cfg, seeds=(0,), tasks=("disentanglement",), workers=1, root=root,
+    again = m.experiment_table1(cfg, seeds=(0, 1), tasks=("disentanglement",), workers=1, root=root,
                                 log=logs.append)
     assert again == first  # finished cells are kept: a rerun resumes, same numbers
-    assert "3 cells of 60 steps, 0 to train" in logs[2]  # and says so, with no made-up ETA
-    assert all("(finished before) | 0 cells to train, ETA 0 min" in line for line in logs[3:6])
+    assert logs[0].startswith("[table1] Stage I of seed 0 (")  # no other seed's Stage I is needed
+    counts = [line for line in logs if line.startswith("[table1] 6 cells")]
+    assert counts and "6 cells of 60 steps, 0 to train" in counts[0]  # says so, no made-up ETA
+    done = [line for line in logs if line.startswith("[table1]") and "/6 " in line]
+    assert len(done) == 6 and all("(finished before) | 0 cells to train, ETA 0 min" in line for line in done)
     assert (tmp_path / "table1" / "table1-disentanglement.md").exists()  # one column: its own file
     assert not (tmp_path / "table1" / "table1.md").exists()  # (a full table is never overwritten)
     with pytest.raises(ValueError, match="another config"):  # cells of another Stage I are not reused
         m.experiment_table1(cfg.replace(pretrain_steps=cfg.pretrain_steps + 1), seeds=(0,),
                             tasks=("disentanglement",), workers=1, root=root, log=lambda s: None)
-
 
 
 def test_cli_table1_of_one_task(tmp_path, monkeypatch, capsys):

@@ -3503,16 +3503,65 @@ def loo_table_markdown(rows: list) -> str:
     return head + body + "| **mean** | " + " | ".join(_mm(v) for v in means) + " |\n"
 
 
+# Ctrl-C with workers. The terminal sends SIGINT to every process: each worker's training saves
+# its checkpoint and raises KeyboardInterrupt. Escaping a pool worker, that would kill the
+# process and lose its job (the parent would wait for its result forever); so `_pool_call` turns
+# it into an `_Interrupted` result and sets a stop flag shared by the pool, and no worker starts
+# another job. The parent then waits for the running jobs to finish saving (terminate() would
+# kill them mid-save) and re-raises; a second Ctrl-C stops at once.
+class _Interrupted:
+    """The result of a job that a Ctrl-C stopped (after it saved its checkpoint)."""
+
+
+_POOL_STOP = None  # in a worker process: the pool's shared stop event
+
+
+def _pool_init(stop) -> None:
+    global _POOL_STOP
+    _POOL_STOP = stop
+
+
+def _pool_call(fn_and_job):
+    fn, job = fn_and_job
+    if _POOL_STOP.is_set():
+        return _Interrupted()
+    try:
+        return fn(job)
+    except KeyboardInterrupt:
+        _POOL_STOP.set()
+        return _Interrupted()
+
+
 def parallel_map(fn: Callable, jobs: list, workers: int):
     """Yield fn(job) for each job, in order, running `workers` spawned processes at a time (no
-    state shared with this one). workers = 1 runs the jobs here, one after another."""
+    state shared with this one). workers = 1 runs the jobs here, one after another. A Ctrl-C
+    lets the running jobs save, starts no other, and raises KeyboardInterrupt here."""
     if workers <= 1:
         yield from map(fn, jobs)
         return
     import multiprocessing
 
-    with multiprocessing.get_context("spawn").Pool(workers) as pool:
-        yield from pool.imap(fn, jobs)
+    context = multiprocessing.get_context("spawn")
+    stop = context.Event()
+    pool = context.Pool(workers, initializer=_pool_init, initargs=(stop,))
+    try:
+        for result in pool.imap(_pool_call, [(fn, job) for job in jobs]):
+            if isinstance(result, _Interrupted):
+                raise KeyboardInterrupt
+            yield result
+    except KeyboardInterrupt:
+        stop.set()
+        pool.close()
+        try:
+            pool.join()  # the running jobs finish saving; the queued ones return at once
+        except KeyboardInterrupt:  # a second Ctrl-C: stop now
+            pool.terminate()
+        raise
+    except BaseException:  # an error in a job, or the caller stopped iterating
+        pool.terminate()
+        raise
+    pool.close()
+    pool.join()
 
 
 def run_logged(log_path: str, fn: Callable, *args):
@@ -5138,7 +5187,8 @@ def main(argv=None) -> int:
             run_pipeline(args.task, cfg, args.ablation, out, args.resume)
             return 0
     except KeyboardInterrupt:
-        print("interrupted; the last checkpoint is kept (rerun with --resume)", file=sys.stderr)
+        again = "rerun the same command (it resumes)" if args.experiment else "rerun with --resume"
+        print(f"interrupted; the last checkpoints are kept ({again})", file=sys.stderr)
         return 130
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)

@@ -8,7 +8,9 @@ import math
 import os
 import re
 import signal
+import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -2469,6 +2471,24 @@ def test_resume_continues_from_the_checkpoint(tmp_path):
                           log=logs.append)
     assert any("resumed from" in line and "step 40" in line for line in logs)
     assert resumed["steps"] == cfg.ft_steps
+
+
+def _slow_or_interrupted_job(job):  # for the test below: module level, so workers can import it
+    path, kind = job
+    if kind == "interrupt":
+        raise KeyboardInterrupt  # as a training does after saving its checkpoint on Ctrl-C
+    time.sleep(1.0 if kind == "slow" else 0.0)
+    Path(path).write_text("ran")
+    return path
+
+
+def test_parallel_map_ctrl_c_lets_running_jobs_finish_and_starts_no_other(tmp_path):
+    jobs = [(str(tmp_path / "0"), "slow"), (str(tmp_path / "1"), "interrupt"),
+            (str(tmp_path / "2"), "quick"), (str(tmp_path / "3"), "quick")]
+    with pytest.raises(KeyboardInterrupt):  # not a hang: the job's interrupt reaches the parent
+        list(m.parallel_map(_slow_or_interrupted_job, jobs, workers=2))
+    assert (tmp_path / "0").exists()  # the running job was not killed: it finished
+    assert not (tmp_path / "2").exists() and not (tmp_path / "3").exists()  # no job started after
 
 
 def test_table1_experiment_runs_and_resumes(tmp_path, monkeypatch):

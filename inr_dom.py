@@ -4764,10 +4764,12 @@ def sign_accuracy_chance(z: np.ndarray, sign: np.ndarray, episode: np.ndarray,
     that null the episodes' signs are exchangeable, so every rearrangement of them over the
     episodes (as many + episodes as really are) is as likely as the real one: all of them when
     there are at most `max_relabelings`, else that many random permutations drawn with `seed`.
-    Returns the mean accuracy over the rearrangements, the rule's chance level (below 0.5 when z
-    clusters by episode: leaving an episode out thins its own sign's centroid, which a point is
-    then farther from), and p, the fraction of them scoring at least the real signs' accuracy
-    (small p: z does carry the sign). Each episode's states must share one sign."""
+    Returns the mean accuracy over the rearrangements, the rule's chance level (not exactly 0.5:
+    leaving an episode out thins its own sign's centroid), and p, two-sided: the fraction of them
+    at least as far from that level as the real signs' accuracy. A small p says z groups the
+    states by sign, above chance or below it; below it (accuracy < chance) a held-out episode
+    sits nearer the other sign's centroid, as when one sign's episodes spread wider than the
+    other's around a common centre. Each episode's states must share one sign."""
     episodes, index = np.unique(episode, return_inverse=True)  # index: (N,) episode as 0..E-1
     per_episode = np.zeros(len(episodes))
     np.add.at(per_episode, index, sign)
@@ -4785,8 +4787,9 @@ def sign_accuracy_chance(z: np.ndarray, sign: np.ndarray, episode: np.ndarray,
         rng = np.random.default_rng(seed)
         arrangements = [rng.permutation(per_episode) for _ in range(max_relabelings)]
     scores = np.array([sign_accuracy(z, s[index], episode) for s in arrangements])
-    observed = sign_accuracy(z, sign, episode)
-    return {"chance": float(scores.mean()), "p": float((scores >= observed - 1e-12).mean())}
+    chance, observed = scores.mean(), sign_accuracy(z, sign, episode)
+    return {"chance": float(chance),
+            "p": float((np.abs(scores - chance) >= abs(observed - chance) - 1e-12).mean())}
 
 
 def mean_pairwise_distance(x: np.ndarray) -> float:

@@ -2598,6 +2598,12 @@ def test_sign_accuracy_chance_is_a_permutation_test_over_episode_signs():
     clustered = 3.0 * rng.normal(size=(8, 4))[episode] + 0.1 * rng.normal(size=(80, 4))
     test = m.sign_accuracy_chance(clustered, sign, episode)
     assert test["chance"] < 0.48 and test["p"] > 0.1
+    # one sign's episodes spread wide around the other's: every held-out episode is nearer the
+    # other sign's centroid (accuracy 0); p is two-sided, so far below chance is not p = 1
+    directions = np.array([[1, 0], [-1, 0], [0, 1], [0, -1]], dtype=float)  # each sign's 4 episodes
+    spread = np.where(sign > 0, 10.0, 1.0)[:, None] * directions[episode // 2]  # +: wide, -: compact
+    assert m.sign_accuracy(spread, sign, episode) == 0.0
+    assert m.sign_accuracy_chance(spread, sign, episode)["p"] < 0.5  # (one-sided: 1.0)
     drawn = m.sign_accuracy_chance(clustered, sign, episode, max_relabelings=60, seed=3)
     assert abs(drawn["chance"] - test["chance"]) < 0.05  # 60 random permutations estimate the 70
     with pytest.raises(ValueError, match="one sign"):

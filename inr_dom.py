@@ -4955,8 +4955,8 @@ def plot_figures(result: dict, out: Path, log: Callable = print) -> list[str]:
         for e in np.unique(ep):
             ax.plot(*xy[ep == e].T, color="0.8", lw=0.6, zorder=0)
         dots = ax.scatter(*xy.T, c=mp["twist"], cmap="coolwarm", vmin=-2, vmax=2, s=7)
-        ax.set_title(f"{name}: sign acc. {mp['sign_accuracy']:.2f} (chance {mp['sign_chance']:.2f}), "
-                     f"conv. {mp['convergence']:.2f}", fontsize=9)
+        ax.set_title(f"{name}\nsign acc. {mp['sign_accuracy']:.2f} (chance {mp['sign_chance']:.2f}), "
+                     f"conv. {mp['convergence']:.2f}", fontsize=9)  # two lines: panels side by side
         ax.set(xlabel="PC 1", ylabel="PC 2")
     fig.colorbar(dots, ax=axes[0].tolist(), label="twist count T (half twists)")
     fig.savefig(out / "latent_map.png", dpi=120)

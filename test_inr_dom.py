@@ -2475,19 +2475,26 @@ def test_resume_continues_from_the_checkpoint(tmp_path):
 
 def _slow_or_interrupted_job(job):  # for the test below: module level, so workers can import it
     path, kind = job
-    if kind == "interrupt":
+    if kind == "interrupt":  # once the slow job runs (workers import this module at their own pace)
+        started = Path(path).parent / "1.started"
+        deadline = time.monotonic() + 60.0
+        while not started.exists() and time.monotonic() < deadline:
+            time.sleep(0.01)
         raise KeyboardInterrupt  # as a training does after saving its checkpoint on Ctrl-C
-    time.sleep(1.0 if kind == "slow" else 0.0)
+    if kind == "slow":
+        Path(path + ".started").write_text("")
+        time.sleep(1.0)
     Path(path).write_text("ran")
     return path
 
 
 def test_parallel_map_ctrl_c_lets_running_jobs_finish_and_starts_no_other(tmp_path):
-    jobs = [(str(tmp_path / "0"), "slow"), (str(tmp_path / "1"), "interrupt"),
+    # job 0 is interrupted while job 1 runs: the parent hears of it first (results come in order)
+    jobs = [(str(tmp_path / "0"), "interrupt"), (str(tmp_path / "1"), "slow"),
             (str(tmp_path / "2"), "quick"), (str(tmp_path / "3"), "quick")]
     with pytest.raises(KeyboardInterrupt):  # not a hang: the job's interrupt reaches the parent
         list(m.parallel_map(_slow_or_interrupted_job, jobs, workers=2))
-    assert (tmp_path / "0").exists()  # the running job was not killed: it finished
+    assert (tmp_path / "1").exists()  # the running job was not killed: it finished
     assert not (tmp_path / "2").exists() and not (tmp_path / "3").exists()  # no job started after
 
 

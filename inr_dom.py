@@ -5107,6 +5107,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stage1-lr-schedule", choices=STAGE1_LR_SCHEDULES, default=Config.stage1_lr_schedule,
                    help="Stage I learning rate: cosine decay to 0 over the run, or constant "
                    "(the earlier runs' rate)")
+    p.add_argument("--data-pairs", type=int, default=Config.data_pairs_per_type,
+                   help="Stage I data set: (partial, complete) pairs per band type (paper: 10,000)")
     p.add_argument("--demos", type=int, default=Config.ft_demos,
                    help="expert demonstrations in half of each batch (RLPD); 0 = pure SAC")
     p.add_argument("--plain-sac", action="store_true", help="the paper's SAC: no LayerNorm in the "
@@ -5135,7 +5137,8 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if args.steps is None:
         args.steps = Config.table1_steps if args.experiment == "table1" else Config.ft_steps
-    for name in ("steps", "pretrain_steps", "eval_episodes", "utd", "n_points", "threads", "seeds", "workers"):
+    for name in ("steps", "pretrain_steps", "data_pairs", "eval_episodes", "utd", "n_points", "threads",
+                 "seeds", "workers"):
         if getattr(args, name) < 1:
             print(f"error: --{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}",
                   file=sys.stderr)
@@ -5147,7 +5150,7 @@ def main(argv=None) -> int:
     cfg = Config(seed=args.seed, n_points=args.n_points, ft_steps=args.steps,
                  pretrain_steps=args.pretrain_steps, ft_demos=args.demos,
                  sac_utd_ratio=args.utd, ft_eval_episodes=args.eval_episodes, seal_arc=args.seal_arc,
-                 stage1_lr_schedule=args.stage1_lr_schedule)
+                 stage1_lr_schedule=args.stage1_lr_schedule, data_pairs_per_type=args.data_pairs)
     if args.plain_sac:
         cfg = cfg.replace(sac_critic_layer_norm=False, sac_bc_weight=0.0)
     if args.smoke:

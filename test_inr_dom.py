@@ -2426,6 +2426,8 @@ def test_ablations_and_bad_budgets_give_clear_errors(tmp_path, capsys):
         m.fine_tune("sealing", cfg.replace(ft_steps=0), "no-pretrain", str(tmp_path / "x"))
     assert m.main(["--task", "sealing", "--steps", "-5"]) == 2
     assert "--steps must be >= 1" in capsys.readouterr().err
+    assert m.main(["--stage", "pretrain", "--data-pairs", "0"]) == 2
+    assert "--data-pairs must be >= 1" in capsys.readouterr().err
     assert m.main(["--experiment", "recon", "--workers", "0"]) == 2
     assert m.main(["--task", "sealing", "--expert", "1", "--seal-arc", "0.5"]) == 2  # impossible start
     assert "--workers must be >= 1" in capsys.readouterr().err

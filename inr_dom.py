@@ -3385,11 +3385,11 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
 # - Randomness: sample i uses np.random.default_rng([seed, i]) for its subsets and candidates.
 # Measured (`--experiment recon`, CPU default: 256 pairs per type, 8,000 steps of batch 8, Adam
 # 3e-4 with the cosine decay, two trainings side by side at ~9.3 it/s each, ~15 min per training;
-# 2026-12-16), CD / EMD in mm, INR-DOM | -skel | copy input | perfect, and the mean of 7 folds:
+# 2026-12-16), CD / EMD in mm, INR-DOM | -skel | copy input | perfect, and the mean of nine folds:
 #   ID6-CSD1    5.28 /  9.40 |  5.29 /  9.23 |  4.77 / 10.58 |  3.73 /  6.82
 #   ID6-CSD3    8.43 / 13.11 |  8.39 / 13.19 |  9.91 / 18.15 |  7.73 / 12.25
 #   ID14-CSD1   7.30 / 16.05 |  7.15 / 16.91 |  5.87 / 14.66 |  5.44 / 11.91
-#   mean        7.27 / 12.98 |  7.23 / 13.00 |  7.45 / 15.18 |  6.17 / 11.12
+#   mean        7.89 / 14.17 |  7.86 / 14.18 |  8.09 / 16.24 |  6.80 / 12.29
 # Both means beat the copy-input floor;
 # the thin types (a 5 mm tube radius, 1/60 of the frame's half size) still lose on CD. At the
 # earlier default, 64 pairs and 4,000 steps, the same folds gave, INR-DOM | -skel, and before that
@@ -3401,7 +3401,7 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
 # History: 700 steps and a random draw of the reconstruction gave 12.8 / 23.6 mm (L_SDF 103;
 # normals at 1 - cos ~ 0.36: the fit, not the extraction, was the limit); the FPS rule and 4,000
 # steps (L_SDF ~70, still falling) 8.8 / 17.0; the cosine decay (L_SDF 56-62) 8.5 / 15.9; 256
-# pairs (single-fold probes: better on all nine) and 8,000 steps 7.3 / 13.0. Before
+# pairs (single-fold probes: better on all nine) and 8,000 steps 7.9 / 14.2. Before
 # the encoder init and the box extraction it was ~50 / ~100 mm. Tried, no better: lr 1e-3 and
 # sdf_alpha 300 at 300-700 steps; omega_0 90 (diverged in the eight-type fit, L_SDF 105), 45 and
 # SIREN width 128 at 4,000 (both generalised worse); 512 pairs instead of 256 at 4,000; a 1 cm

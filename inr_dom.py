@@ -110,11 +110,15 @@ class Config:
     cam_depth_noise: float = 0.0  # std [m] of Gaussian range noise (needs an rng)
     # --- tasks (Sec. IV-A; DESIGN Sec. 4) ----------------------------------------------------------
     max_episode_steps: int = 200  # the paper's episode length
-    delta_sealing: float = 0.005  # delta of Eq. (5) per task: CD to the goal cloud that counts ...
-    delta_installation: float = 0.006  # ... as success [m], set between the CD of solved states ...
-    delta_disentanglement: float = 0.006  # ... and of unsolved ones (measured by --expert runs)
+    delta_sealing: float = 0.005  # the paper's success check CD(p_t, p_des) <= delta [m], ...
+    delta_installation: float = 0.006  # ... reported beside the success predicate (it cannot ...
+    delta_disentanglement: float = 0.006  # ... see the twist, README); not in the reward
     reward_alpha: float = 100.0  # alpha of Eq. (5) [1/m]
     random_band_prob: float = 0.3  # share of random band sizes (30 of the paper's 100 test bands)
+    task_rest_speed: float = 0.005  # success needs every particle slower than this [m/s] (at rest)
+    task_settle_steps: int = 50  # control steps that bring the goal configuration to rest (p_des)
+    task_hold_steps: int = 20  # idle steps after a success in which evaluations check it holds
+    seal_seat_tolerance: float = 0.5  # seated: centre >= this x r outside the block (contact slop)
     seal_stretch: float = 1.25  # groove centre line / band rest length (the band must stretch)
     seal_arc: float = 0.35  # share of the band that starts out of the groove, taut across one corner
     # of the block's top (the rest starts seated); >= 1: the whole band lies on the top (Config.paper)
@@ -744,6 +748,7 @@ class BandSim:
         self.gripper = SimGripper(self)
         self.held = np.zeros(self.n, dtype=bool)
         self.events = 0  # jaw events so far (each changes T by exactly one)
+        self.jaw_wait: str | None = None  # why the last jaw event was deferred
         self.truncation: str | None = None  # why the episode must end, once it must
         if centres.shape[1] == 3:
             self._record_initial_crossings(centres)
@@ -771,7 +776,18 @@ class BandSim:
         return np.column_stack([self.xy(), self.z])
 
     def velocities(self) -> np.ndarray:
-        return np.array([b.velocity for b in self.bodies])
+        """Particle velocities in the table plane (n, 2), read from pymunk in one batch call."""
+        self._buffer.clear()
+        pymunk.batch.get_space_bodies(self.space, pymunk.batch.BodyFields.VELOCITY, self._buffer)
+        return np.frombuffer(self._buffer.float_buf(), dtype=np.float64).reshape(-1, 2)[: self.n].copy()
+
+    def max_speed(self) -> float:
+        """The fastest particle's speed [m/s]: the band is at rest when it is small."""
+        return float(np.sqrt((self.velocities() ** 2).sum(axis=1)).max())
+
+    def on_obstacle_top(self) -> np.ndarray:
+        """(n,) bool: the particle is supported by an obstacle's top (it is HIGH over it)."""
+        return self._floor > self.r + 1e-9
 
     def band_length(self) -> float:
         xy = self.xy()
@@ -882,12 +898,13 @@ class BandSim:
                 o, u = pairs[:, 0], pairs[:, 1]
                 gap = np.sqrt(np.maximum((2 * self.r) ** 2 - ((xy[o] - xy[u]) ** 2).sum(1), 0))
                 np.maximum.at(support, o, z[u] + gap)  # sphere resting on sphere
-            support[held] = held_z
+            held_at = np.maximum(held_z, support[held])  # held, but never below its support
+            support[held] = held_at
             raised = np.flatnonzero(support > floor + 1e-9)  # the tent hangs from raised ones
             if len(raised):
                 tent = support[raised][None, :] - self.cfg.tent_slope * self._arc_from(seg, raised)
                 support = np.maximum(support, tent.max(axis=1))
-                support[held] = held_z
+                support[held] = held_at
             if np.array_equal(support, z):
                 break
             z = support
@@ -1023,7 +1040,9 @@ class BandSim:
         sign `direction`.
         If X has the sign the turn adds, the lobe is turned with X inside it and the new crossing
         is put `twist_spacing` particles beyond X (a real, double twist).
-        The event is deferred (returns False) if it would put a resting particle into an obstacle,
+        The event moves the lobe only: it is deferred (returns False, the reason in `jaw_wait`)
+        while a particle it would move still rests on the table or an obstacle (the lobe must be
+        lifted, held or in the grasp's tent), if it would put a resting particle into an obstacle,
         or if it would not change T by exactly `direction` (checked on the moved state before it
         is committed).
         """
@@ -1044,7 +1063,7 @@ class BandSim:
             # real twist are apart and rule 3 (conflicting neighbours collide) keeps them.
             k = max(x[0], x[1]) + self.cfg.twist_spacing
             if k > free:
-                return False
+                return self._defer("no room: the twist's second crossing would pass the band's middle")
             lobe_a = lobe_b = range(1, k + 1)
             axis_end = (xy[A(k)] + xy[B(k)]) / 2
         else:
@@ -1052,7 +1071,7 @@ class BandSim:
             first = self.cfg.jaw_margin + 1  # root at the lobe's narrowest neck past the jaws
             k = min(range(first, max(first, min(self.cfg.lobe_particles, free)) + 1), key=sep)
             if k > free:
-                return False
+                return self._defer("no room: the band is too short for a lobe beside the jaws")
             lobe_a = lobe_b = range(1, k + 1)
             axis_end = (xy[A(k)] + xy[B(k)]) / 2
         lobe = np.array([A(k) for k in lobe_a] + [B(k) for k in lobe_b] + list(np.flatnonzero(self.held)))
@@ -1061,7 +1080,7 @@ class BandSim:
         g = xy[lobe].mean(axis=0)
         u = axis_end - g
         if np.linalg.norm(u) < 1e-6:
-            return False
+            return self._defer("no turn axis: the lobe's centroid is at its root")
         u = u / np.linalg.norm(u)
         new = xy.copy()
         rel = xy[lobe] - g
@@ -1072,7 +1091,7 @@ class BandSim:
         width = np.linalg.norm(xy[A(k)] - xy[B(k)])
         R = max(self.cfg.ramp_particles, math.ceil(width / (1.5 * self.spring_rest)) - 1)
         if not cancel and k + R + 1 > free + self.cfg.ramp_particles:
-            return False
+            return self._defer("no room: the ramp back to the band would pass the band's middle")
         ramp_a = [A(k + m) for m in range(R + 2)]
         ramp_b = [B(k + m) for m in range(R + 2)]
         if cancel:  # each strand's particles near X move at least r + 1 mm to their new side
@@ -1088,12 +1107,17 @@ class BandSim:
                 for m in range(1, R + 1):
                     new[strand(k + m)] = p0 + (p1 - p0) * m / (R + 1)
             lobe = np.concatenate([lobe, ramp_a, ramp_b])
-        # Deferred if a moved particle resting at table height would land inside an obstacle
-        # (deeper than half its radius: resting contact is allowed).
+        moved = np.unique(lobe)
+        resting = moved[~self.held[moved] & (self.z[moved] <= self._floor[moved] + 1e-4)]
+        if len(resting):  # the rest of the band never jumps: only a lifted lobe turns
+            return self._defer(f"{len(resting)} particle(s) of the lobe still rest on the table or "
+                               "an obstacle: lift it higher")
+        # Deferred if a moved particle below an obstacle's top would land inside it (deeper than
+        # half its radius: resting contact is allowed).
         for o, c in zip(self.obstacles, self.obstacle_class):
             inside = o.footprint_distance(new[lobe]) < 0.5 * self.r
             if (inside & ~self.high[lobe, c]).any():
-                return False
+                return self._defer("the turned lobe would land inside an obstacle")
         table = dict(self.crossings)
         if cancel:
             for key in group:
@@ -1118,7 +1142,7 @@ class BandSim:
         after = sum(c[3] for c in self.crossing_list(new, table))
         if self._leak or after != before + direction:
             self._leak = False
-            return False
+            return self._defer("the turn would not change T by exactly one half twist")
         for i in np.unique(lobe):
             self.bodies[i].position = tuple(new[i])
             self.bodies[i].velocity = (0.0, 0.0)
@@ -1129,7 +1153,12 @@ class BandSim:
         self.crossings = table
         self.gripper.repin()
         self.events += 1
+        self.jaw_wait = None
         return True
+
+    def _defer(self, reason: str) -> bool:
+        self.jaw_wait = reason
+        return False
 
 
 # ==================================================================================================
@@ -1141,9 +1170,12 @@ class BandSim:
 #                     twist each physics step, clamped to speed limits, the workspace box and the
 #                     outside of obstacles; closing pins the particles inside the jaws (force-
 #                     limited pivots), opening releases them. Held particles keep their x-y offsets
-#                     and follow the translation; pitch and roll change only their heights; yaw
+#                     and follow the translation, never below their support (table, obstacle
+#                     top, the strand under them); pitch and roll change only their heights; yaw
 #                     acts through jaw events (each passage of k x 180 degrees of yaw since the
-#                     grasp, while the held particles clear every obstacle: BandSim.jaw_event).
+#                     grasp, once the held particles clear every obstacle and the lobe is off the
+#                     table: BandSim.jaw_event). Until then a turn waits, `yaw_status` says why,
+#                     and one still waiting when the jaws open is dropped, and said so.
 #   RealRobotAdapter  the same clamps over user-supplied callables (send a twist, read the state),
 #                     a watchdog that commands zero velocity when no action arrives in time, and
 #                     10 Hz rate control. No robot library is imported.
@@ -1198,11 +1230,13 @@ class SimGripper(VelocityInterface):
         self.yaw_since_grasp = 0.0
         self.pending_passages: list = []
         self.pending_twist_change = 0
+        self.yaw_status: str | None = None  # this control step's word on the yaw (info["yaw"])
         self._tilt = None
 
     # --- VelocityInterface --------------------------------------------------------------------------
     def command(self, v, w, close: bool) -> None:
         self.v, self.w = clamp_twist(v, w, self.cfg)
+        self.yaw_status = self.yaw_status if self.pending_passages else None
         if bool(close) != self.closed:
             self.grasp() if close else self.release()
 
@@ -1243,14 +1277,19 @@ class SimGripper(VelocityInterface):
             self.shape.filter = pymunk.ShapeFilter(categories=self.GRIPPER_BIT, mask=mask)
 
     def after_physics_step(self):
-        """Run one pending jaw event, if the held particles clear every obstacle."""
-        if not (self.pending_passages and self.closed and self.sim.held.any()):
-            self.pending_passages = [] if not self.closed else self.pending_passages
+        """Run one pending jaw event, if the held particles clear every obstacle; else say why not."""
+        if not self.pending_passages:
             return
         tops = [o.z_top for o in self.sim.obstacles] or [0.0]
-        clear = (self.sim.z[self.sim.held] - self.sim.r).min() > max(tops)
-        if clear and self.sim.jaw_event(self.pending_passages[0]):
+        if not self.sim.held.any():
+            self.yaw_status = "waiting: no particle between the jaws"
+        elif (self.sim.z[self.sim.held] - self.sim.r).min() <= max(tops):
+            self.yaw_status = "waiting: the held particles are not above every obstacle's top"
+        elif self.sim.jaw_event(self.pending_passages[0]):
             self.pending_twist_change += self.pending_passages.pop(0)
+            self.yaw_status = "turned" if not self.pending_passages else self.yaw_status
+        else:
+            self.yaw_status = f"waiting: {self.sim.jaw_wait}"
 
     def held_heights(self) -> np.ndarray:
         """Heights of the held particles: the tip height plus their offsets turned by the pitch
@@ -1306,7 +1345,10 @@ class SimGripper(VelocityInterface):
             self.pins.append(pin)
 
     def release(self):
-        """Open the jaws: unpin everything."""
+        """Open the jaws: unpin everything; a half turn that has not run is dropped, and said so."""
+        if self.pending_passages:
+            self.yaw_status = (f"dropped: {len(self.pending_passages)} half turn(s) had not run when "
+                               f"the jaws opened ({self.yaw_status or 'waiting'})")
         self.closed = False
         for pin in self.pins:
             self.sim.space.remove(pin)
@@ -1575,14 +1617,19 @@ class DepthCamera:
 #   sealing          (v_x, v_y, v_z, grip)            in R^4
 #   installation     (v_x, v_z, w_y, grip)            in R^4 (the jaws close along y)
 #   disentanglement  (v_x, v_y, v_z, w_z, grip)       in R^5
-# grip > 0 closes the jaws. The reward is Eq. (5), R = 100 1[CD(p_t, p_des) <= delta] - alpha CD,
-# with p_des the camera's cloud of the goal configuration (built geometrically at reset). Success
-# is the paper's check, CD(p_t, p_des) <= delta, with the jaws open; it ends the episode, 200 steps
-# truncate it, and so does the simulator leaving its valid regime (`info["truncation"]`). `info`
-# also carries the privileged task state (seated fraction, encircling, signed twist count), which
-# the evaluation reports beside success so the CD check can be audited.
+# grip > 0 closes the jaws. Success is one predicate per task, read from the simulator's state
+# (the paper checks CD <= delta on a real robot, which cannot see the topology; ours can, and at
+# N_p = 128 a +k and a -k twisted cloud differ by less than any useful delta): the task's goal
+# (`goal_reached`), the jaws open with nothing held, and the band at rest (every particle slower
+# than `task_rest_speed`, so a success still holds when the band is left alone). The reward is
+# Eq. (5) with that indicator, R = 100 1[success] - alpha CD(p_t, p_des); success ends the episode,
+# so no return exceeds 100. p_des is the camera's cloud of the goal configuration simulated to rest
+# (`settled_goal`). 200 steps truncate an episode, and so does the simulator leaving its valid
+# regime (`info["truncation"]`). `info` carries success, the paper's check (`cd_check`), CD, the
+# yaw's fate (`yaw`: waiting and why, turned, or dropped at release) and the task state.
 #   sealing: a square block in a closed square groove whose centre line is longer than the band
-#     (the band must stretch by `seal_stretch`). A particle pulled off the block's edge over the
+#     (the band must stretch by `seal_stretch`). Goal: every particle seated, its centre in the
+#     channel (`seal_seat_tolerance` r off the block: pymunk's contact slop) and on its floor. A particle pulled off the block's edge over the
 #     channel drops in, and the walls hold it there (LOW) until it is lifted. Small-scale start
 #     (CPU default): the band lies in the channel except `seal_arc` = 35 % of it, drawn taut
 #     straight across one random corner of the block's top; one grasp-pull-press seats it (the
@@ -1592,9 +1639,10 @@ class DepthCamera:
 #   installation: an O-ring beside a cylinder wider than the ring (by `install_stretch`) on the
 #     x axis; it must be drawn over the cylinder and seat around its base. The cylinder's top rim
 #     is rounded (a lead-in, as O-ring handbooks ask of a shaft): a strand resting on the rim
-#     with its centre past the edge tips off it.
+#     with its centre past the edge tips off it. Goal: the ring winds once around the cylinder,
+#     every particle below the rim (none on the top).
 #   disentanglement: a band looped around two poles with |T| in {1, 2} half twists either way;
-#     the goal is T = 0 around both poles.
+#     the goal is T = 0, the band winding once around each pole, none of it on a pole's top.
 
 import gymnasium
 from gymnasium import spaces
@@ -1633,7 +1681,8 @@ class BandTaskEnv(gymnasium.Env):
             "points": spaces.Box(-bound, bound, (cfg.n_points, 3), np.float32)})
         self.action_space = spaces.Box(-1.0, 1.0, (len(self.action_names),), np.float32)
         self.sim: BandSim | None = None
-        self.delta = getattr(cfg, f"delta_{self.task}")  # Eq. (5)'s success threshold
+        self.delta = getattr(cfg, f"delta_{self.task}")  # the paper's CD check (reported only)
+        self._goal_cache: dict = {}  # (band, obstacles) -> settled goal centres
 
     # --- to be defined by each task ----------------------------------------------------------------
     def _scene(self, rng: np.random.Generator):
@@ -1641,22 +1690,58 @@ class BandTaskEnv(gymnasium.Env):
         raise NotImplementedError
 
     def task_state(self) -> dict:
+        """The privileged task state reported in `info` (seated fraction, twist count, ...)."""
+        raise NotImplementedError
+
+    def goal_reached(self, state: dict) -> bool:
+        """The task's own goal, from the simulator's state (the jaws are checked by `success`)."""
         raise NotImplementedError
 
     def _to_command(self, a: np.ndarray):
         """Action in [-1, 1]^A -> (v (3,), w (3,)) in physical units."""
         raise NotImplementedError
 
+    def _check_options(self, options: dict) -> None:
+        if options:
+            raise ValueError(f"{self.task} takes no reset options, got {sorted(options)}")
+
+    # --- the one success predicate: reward, termination and every evaluation use it ----------------
+    def success(self, state: dict) -> bool:
+        """The goal reached, the jaws open with nothing held, and the band at rest."""
+        sim = self.sim
+        return (self.goal_reached(state) and not sim.gripper.closed and not sim.held.any()
+                and sim.max_speed() <= self.cfg.task_rest_speed)
+
+    def settle(self, band: BandType, obstacles: list, centres: np.ndarray) -> BandSim:
+        """A simulator of the band at `centres`, left alone until it comes to rest."""
+        sim = BandSim(band, obstacles, self.cfg, centres=centres)
+        for _ in range(self.cfg.task_settle_steps):
+            sim.step()
+            if sim.max_speed() <= self.cfg.task_rest_speed / 10:
+                break
+        return sim
+
+    def settled_goal(self, band: BandType, obstacles: list, goal: np.ndarray) -> np.ndarray:
+        """The goal configuration at rest (n, 3): p_des is where a band comes to rest."""
+        key = (band, tuple(obstacles))
+        if key in self._goal_cache:
+            return self._goal_cache[key]
+        centres = self.settle(band, obstacles, goal).centres()
+        if band in BAND_TYPES:  # random sizes never repeat: not worth keeping
+            self._goal_cache[key] = centres
+        return centres
+
     # --- gymnasium API -----------------------------------------------------------------------------
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         self.options = dict(options or {})
+        self._check_options(self.options)
         band, obstacles, centres, goal, start = self._scene(self.np_random)
         self.sim = BandSim(band, obstacles, self.cfg, centres=centres)
         self.sim.gripper.position[:] = start
         self.sim.gripper.body.position = tuple(start[:2])
-        self.goal_centres = goal
-        self.p_des = self._cloud(goal)
+        self.goal_centres = self.settled_goal(band, obstacles, goal)
+        self.p_des = self._cloud(self.goal_centres)
         self.t = 0
         obs = self._observation()
         return obs, self._info(obs)
@@ -1677,8 +1762,8 @@ class BandTaskEnv(gymnasium.Env):
         self.t += 1
         obs = self._observation()
         info = self._info(obs)
-        reward = reward_eq5(info["cd"], self.delta, self.cfg.reward_alpha)
-        terminated = bool(info["success"])
+        reward = reward_eq5(info["success"], info["cd"], self.cfg.reward_alpha)
+        terminated = info["success"]
         truncated = self.t >= self.cfg.max_episode_steps or reason is not None
         return obs, reward, terminated, truncated, info
 
@@ -1692,8 +1777,9 @@ class BandTaskEnv(gymnasium.Env):
     def _info(self, obs) -> dict:
         cd = float(chamfer_distance(obs["points"], self.p_des))
         state = self.task_state()
-        return {"success": cd <= self.delta and not self.sim.gripper.closed, "cd": cd,
-                "truncation": self.sim.truncation, "band": str(self.sim.band), **state}
+        return {"success": bool(self.success(state)), "cd": cd, "cd_check": cd <= self.delta,
+                "truncation": self.sim.truncation, "yaw": self.sim.gripper.yaw_status,
+                "band": str(self.sim.band), **state}
 
     # --- pictures ----------------------------------------------------------------------------------
     def render(self):
@@ -1703,9 +1789,9 @@ class BandTaskEnv(gymnasium.Env):
         return draw(self.sim, self.goal_centres, self.cfg)
 
 
-def reward_eq5(cd: float, delta: float, alpha: float) -> float:
-    """Eq. (5): R = +100 1[CD(p_t, p_des) <= delta] - alpha CD(p_t, p_des)."""
-    return 100.0 * float(cd <= delta) - alpha * cd
+def reward_eq5(success: bool, cd: float, alpha: float) -> float:
+    """Eq. (5): R = 100 1[success] - alpha CD(p_t, p_des), its indicator the task's predicate."""
+    return 100.0 * float(success) - alpha * cd
 
 
 VIEW_HALF = 0.2  # pictures show the table this many metres either side of the origin
@@ -1816,7 +1902,7 @@ class SealingEnv(BandTaskEnv):
         over_block = block.footprint_distance(xy) < band.r
         centres = np.column_stack([xy, np.where(over_block, top + band.r, band.r)])
         # goal: pressed against the block all round, at the channel floor
-        goal_xy = square_loop(np.linspace(0, 1, n, endpoint=False), side)
+        goal_xy = square_loop(np.linspace(0, 1, n, endpoint=False), side + 1e-4)
         goal = np.column_stack([goal_xy, np.full(n, band.r)])
         return band, [block, *walls], centres, goal, np.array([0.0, -0.12, 0.08])
 
@@ -1835,10 +1921,16 @@ class SealingEnv(BandTaskEnv):
         return resample_closed_polyline(np.column_stack([path, np.zeros(5)]), n)[:, :2]
 
     def task_state(self):
-        block = self.sim.obstacles[0]
-        d = block.footprint_distance(self.sim.xy())
-        seated = (d >= self.sim.r * 0.5) & ~self.sim.high[:, self.sim.obstacle_class[0]]
-        return {"seated": float(seated.mean())}
+        sim, block = self.sim, self.sim.obstacles[0]
+        xy = sim.xy()
+        h_in, width = self.groove(sim.band)
+        in_channel = ((block.footprint_distance(xy) >= self.cfg.seal_seat_tolerance * sim.r)
+                      & (np.abs(xy).max(axis=1) <= h_in + width))  # between block and outer walls
+        on_floor = (sim.z <= sim.r + 1e-3) & ~sim.high.any(axis=1)  # down in it, on nothing
+        return {"seated": float((in_channel & on_floor).mean())}
+
+    def goal_reached(self, state):
+        return state["seated"] == 1.0  # every particle seated: no corner left on the block
 
 
 def square_loop(u: np.ndarray, half: float) -> np.ndarray:
@@ -1869,7 +1961,7 @@ class InstallationEnv(BandTaskEnv):
         xy = rotate_xy(circle_centres(band, n), rng.uniform(0, 2 * np.pi)) + centre
         centres = np.column_stack([xy, np.full(n, band.r)])
         u = 2 * np.pi * np.arange(n) / n
-        goal = np.column_stack([(radius + band.r) * np.cos(u), (radius + band.r) * np.sin(u),
+        goal = np.column_stack([(radius + band.r + 1e-4) * np.cos(u), (radius + band.r + 1e-4) * np.sin(u),
                                 np.full(n, band.r)])
         return band, [cylinder], centres, goal, np.array([centre[0], 0.0, 0.08])
 
@@ -1881,6 +1973,12 @@ class InstallationEnv(BandTaskEnv):
         return {"seated": float(seated.mean()),
                 "encircles": abs(winding_number(xy, cyl.center)) == 1 and bool(low.all())}
 
+    def goal_reached(self, state):
+        return state["encircles"]  # around the cylinder, every particle below the rim (LOW)
+
+
+START_TWISTS = (-2, -1, 1, 2)  # disentanglement starts: |T| in {1, 2} half twists either way
+
 
 class DisentanglementEnv(BandTaskEnv):
     task, action_names = "disentanglement", ("v_x", "v_y", "v_z", "w_z", "grip")
@@ -1890,10 +1988,8 @@ class DisentanglementEnv(BandTaskEnv):
 
     def _scene(self, rng):
         band = sample_band(rng, self.cfg)
-        k = int(rng.choice([-2, -1, 1, 2]))
+        k = int(rng.choice(START_TWISTS))
         k = int(self.options.get("half_twists", k))  # reset(options={"half_twists": k}) fixes it
-        if k not in (-2, -1, 0, 1, 2):
-            raise ValueError(f"half_twists must be in -2..2, got {k}")
         lobe = self.cfg.pole_radius + band.r + 0.003
         # the strands between the poles as long as the band at `loop_stretch`
         half_gap = max((self.cfg.loop_stretch * band.rest_length - 2 * np.pi * lobe) / 4,
@@ -1906,10 +2002,22 @@ class DisentanglementEnv(BandTaskEnv):
         goal[:, 2] = band.r
         return band, poles, centres, goal, np.array([0.0, -0.1, 0.08])
 
+    def _check_options(self, options):
+        unknown = sorted(set(options) - {"half_twists"})
+        if unknown:
+            raise ValueError(f"disentanglement's only reset option is 'half_twists', got {unknown}")
+        k = options.get("half_twists", START_TWISTS[0])
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k not in START_TWISTS:
+            raise ValueError(f"half_twists must be an integer in {START_TWISTS} (a twisted start), "
+                             f"got {k!r}")
+
     def task_state(self):
         xy = self.sim.xy()
         around = all(abs(winding_number(xy, p.center)) == 1 for p in self.sim.obstacles)
         return {"twist": int(self.sim.twist_count), "around_poles": bool(around)}
+
+    def goal_reached(self, state):  # untwisted, around both poles, none of it on a pole's top
+        return state["twist"] == 0 and state["around_poles"] and not self.sim.on_obstacle_top().any()
 
 
 TASK_ENVS = {"sealing": SealingEnv, "installation": InstallationEnv,
@@ -2065,8 +2173,9 @@ class InstallationExpert(ScriptedExpert):
 
 
 class DisentanglementExpert(ScriptedExpert):
-    """Grasp the right lobe at its tip, lift it just clear of the pole, turn it 180 degrees against
-    the twist until T = 0 (one half twist per turn), lower it beside the pole and let go."""
+    """Grasp the right lobe at its tip, lift it clear of the pole, turn it 180 degrees against the
+    twist (lifting further while the turn waits for the lobe to leave the table) until T = 0, carry
+    it out beyond the pole, lower it there and let go."""
 
     def action(self, v, close, yaw):
         return np.clip(np.r_[v, yaw, 1.0 if close else -1.0], -1, 1).astype(np.float32)
@@ -2076,10 +2185,14 @@ class DisentanglementExpert(ScriptedExpert):
         here = sim.gripper.position
         clear = cfg.pole_height + sim.r + 0.007
         if sim.twist_count == 0:
-            if sim.gripper.closed:
-                return [move([here[0], here[1], sim.r], True), move([here[0], here[1], sim.r], False),
-                        move([here[0], here[1], clear + 0.03], False)]
+            if sim.gripper.closed:  # out beyond the pole first, so the lobe comes down around it
+                pole = max(sim.obstacles, key=lambda o: o.center[0])
+                x = pole.center[0] + pole.radius + 3 * sim.band.d_csd + 0.02
+                return [move([x, 0.0, here[2]], True), move([x, 0.0, sim.r], True),
+                        move([x, 0.0, sim.r], False), move([x, 0.0, clear + 0.03], False)]
             return [move([here[0], here[1], clear + 0.03], False)]
+        if sim.gripper.pending_passages:  # the turn waits for the lobe to leave the table: lift
+            return [move([here[0], here[1], min(here[2] + 0.01, cfg.workspace_hi[2])], True)]
         if sim.held.any() and (sim.z[sim.held] - sim.r).min() > cfg.pole_height:
             return [move(here, True, [-float(np.sign(sim.twist_count)), math.pi])]
         xy = sim.xy()
@@ -2098,11 +2211,21 @@ def expert_policy(env) -> Callable:
     return EXPERTS[env.unwrapped.task](env)
 
 
+def do_nothing_policy(env) -> Callable:
+    """The do-nothing baseline: jaws open, zero velocity (the grip is every task's last action)."""
+    idle = np.zeros(env.action_space.shape, dtype=np.float32)
+    idle[-1] = -1.0
+    return lambda obs: idle
+
+
 def run_episodes(task: str, policy_factory: Callable, episodes: int, cfg: Config, seed: int = 0,
-                 frames_of_first: bool = False):
-    """Roll out `episodes` seeded episodes; returns per-episode results (and frames of the first)."""
+                 frames_of_first: bool = False, log: Callable | None = None):
+    """Roll out `episodes` seeded episodes; returns per-episode results (and frames of the first).
+    After a success the band is left alone for `task_hold_steps` idle steps: `held` says whether
+    the success predicate still holds then (a success that falls apart is not worth much)."""
     env = make_env(task, cfg, render_mode="rgb_array" if frames_of_first else None)
     results, frames = [], []
+    progress = Progress(episodes, cfg.log_every_s, log, unit="episode") if log else None
     for e in range(episodes):
         obs, info = env.reset(seed=seed + e)
         policy = policy_factory(env)
@@ -2114,7 +2237,13 @@ def run_episodes(task: str, policy_factory: Callable, episodes: int, cfg: Config
                 frames.append(env.render())
             if terminated or truncated:
                 break
-        results.append({"success": bool(info["success"]), "steps": steps, "return": ret, **info})
+        held = info["success"]
+        idle = do_nothing_policy(env)
+        for _ in range(cfg.task_hold_steps if held else 0):
+            held = env.step(idle(obs))[4]["success"]
+        results.append({"steps": steps, "return": ret, **info, "held": bool(held)})
+        if progress:
+            progress(e + 1, success=float(np.mean([r["success"] for r in results])))
     return results, frames
 
 
@@ -2123,12 +2252,13 @@ ROLLOUT_STATE_KEYS = ("seated", "encircles", "around_poles", "twist")
 
 
 def summarise_rollouts(results: list) -> dict:
-    """Means over episodes: success, return, length, the final CD to the goal [m] and the task's
+    """Means over episodes: success, success that held through the idle steps, the paper's CD
+    check, return (and its maximum), length, the final CD to the goal [m] and the task's
     privileged end state (seated fraction, encircling, |T|, ...): progress short of success."""
-    out = {"success": float(np.mean([r["success"] for r in results])),
-           "return": float(np.mean([r["return"] for r in results])),
-           "length": float(np.mean([r["steps"] for r in results])),
-           "final_cd": float(np.mean([r["cd"] for r in results]))}
+    mean = lambda key: float(np.mean([float(r[key]) for r in results]))
+    out = {"success": mean("success"), "held": mean("held"), "cd_check": mean("cd_check"),
+           "return": mean("return"), "max_return": float(max(r["return"] for r in results)),
+           "length": mean("steps"), "final_cd": mean("cd")}
     for k in ROLLOUT_STATE_KEYS:
         if k in results[0]:
             out[f"final_{'abs_' if k == 'twist' else ''}{k}"] = float(np.mean([abs(float(r[k])) for r in results]))
@@ -2136,10 +2266,12 @@ def summarise_rollouts(results: list) -> dict:
 
 
 def rollout_summary_line(summary: dict) -> str:
-    """One line of the end-state means beside the success rate (mm for the CD)."""
+    """One line: success, whether it held, the paper's CD check beside it, then the end state."""
     state = " ".join(f"{k[6:]} {v:.2f}" for k, v in summary.items() if k.startswith("final_") and k != "final_cd")
-    line = (f"success {summary['success']:.2f}, mean return {summary['return']:.1f}, mean length "
-            f"{summary['length']:.1f} steps, final CD {1e3 * summary['final_cd']:.1f} mm")
+    line = (f"success {summary['success']:.2f} (held {summary['held']:.2f}; paper's CD check "
+            f"{summary['cd_check']:.2f}), mean return {summary['return']:.1f} (max "
+            f"{summary['max_return']:.1f}), mean length {summary['length']:.1f} steps, final CD "
+            f"{1e3 * summary['final_cd']:.1f} mm")
     return f"{line}, {state}" if state else line
 
 
@@ -2166,12 +2298,15 @@ def random_policy(env) -> Callable:
     return lambda obs: env.action_space.sample()
 
 
+BASELINES = {"expert": expert_policy, "random": random_policy, "do-nothing": do_nothing_policy}
+
+
 def report_rollouts(task: str, policy: str, episodes: int, cfg: Config, out_dir: str = "runs",
                     render: bool = False) -> dict:
-    """`--task T --expert N` / `--random N`: success rate and mean episode length, printed."""
-    factory = expert_policy if policy == "expert" else random_policy
+    """`--task T --expert N` / `--random N` / `--do-nothing N`: the baseline's summary, printed."""
     t0 = time.perf_counter()
-    results, frames = run_episodes(task, factory, episodes, cfg, seed=cfg.seed, frames_of_first=render)
+    results, frames = run_episodes(task, BASELINES[policy], episodes, cfg, seed=cfg.seed,
+                                   frames_of_first=render, log=print)
     summary = summarise_rollouts(results)
     steps = sum(r["steps"] for r in results)
     print(f"{task}, {policy} policy, {episodes} seeded episodes (seeds {cfg.seed}..{cfg.seed + episodes - 1}): "
@@ -2788,7 +2923,7 @@ DATA_FORMAT_VERSION = 1  # bump when the generator below changes what it produce
 # Config fields that cannot change the data set (model, losses, optimiser, training loop,
 # evaluation, paths, the master seed). Every other field is part of the cache key.
 # Fields of the tasks, of Stage II and of the figures: they change neither the data set nor Stage I.
-TASK_AND_STAGE2_PREFIXES = ("max_episode_steps", "delta_", "reward_", "random_band_prob", "seal_",
+TASK_AND_STAGE2_PREFIXES = ("max_episode_steps", "task_", "delta_", "reward_", "random_band_prob", "seal_",
                             "groove_", "install_", "cylinder_", "pole_", "loop_stretch", "sac_",
                             "cl_", "replay_", "rlpd_", "ft_", "checkpoint_every", "log_every", "fig_",
                             "table1_")
@@ -4422,8 +4557,9 @@ class Progress:
     """Progress lines (step, rate, ETA, metrics) at most every `every` seconds; the rate is since
     the last line, and over the whole run on a forced (final) line."""
 
-    def __init__(self, total: int, every: float, log: Callable = print, start: int = 0):
-        self.total, self.every, self.log = total, every, log
+    def __init__(self, total: int, every: float, log: Callable = print, start: int = 0,
+                 unit: str = "step"):
+        self.total, self.every, self.log, self.unit = total, every, log, unit
         self.last_time, self.last_step = time.perf_counter(), start
         self.start_time, self.start_step = self.last_time, start
 
@@ -4436,7 +4572,7 @@ class Progress:
         self.last_time, self.last_step = now, step
         eta = (self.total - step) / rate if rate > 0 else float("inf")
         shown = " ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in metrics.items())
-        self.log(f"step {step}/{self.total} | {rate:.1f}/s | ETA {eta / 60:.1f} min | {shown}")
+        self.log(f"{self.unit} {step}/{self.total} | {rate:.1f}/s | ETA {eta / 60:.1f} min | {shown}")
 
 
 def save_checkpoint(path: str, state: dict) -> None:
@@ -5061,9 +5197,10 @@ def experiment_table1(cfg: Config, seeds=(0, 1, 2), tasks=TASKS, workers: int = 
         log(f"[table1] {k}/{len(jobs)} {result['task']} {VARIANTS[result['ablation']]} seed "
             f"{jobs[k - 1][2]}: success {result['success']:.2f}"
             f"{'' if to_train[k - 1] else ' (finished before)'} | {left} cells to train, {eta}")
-    cells, final_cd = {}, {}
+    cells, cd_check, final_cd = {}, {}, {}
     for (task, ablation, seed, *_), result in zip(jobs, results):
         cells.setdefault((ablation, task), []).append(100 * result["success"])
+        cd_check.setdefault((ablation, task), []).append(100 * result["cd_check"])
         final_cd.setdefault((ablation, task), []).append(1e3 * result["final_cd"])
 
     def markdown(values: dict, digits: int) -> str:  # variants x tasks, mean +- std over seeds
@@ -5073,17 +5210,18 @@ def experiment_table1(cfg: Config, seeds=(0, 1, 2), tasks=TASKS, workers: int = 
             for a, name in VARIANTS.items()]
         return header + "\n" + "\n".join(rows)
 
-    table, cd_table = markdown(cells, 0), markdown(final_cd, 1)
+    table, check_table, cd_table = markdown(cells, 0), markdown(cd_check, 0), markdown(final_cd, 1)
     os.makedirs(root, exist_ok=True)
     name = "table1" if tuple(tasks) == TASKS else "table1-" + "-".join(tasks)  # a column: its own file
     with open(os.path.join(root, f"{name}.md"), "w") as f:
         f.write(f"Success rate [%] over {cfg.ft_eval_episodes} test episodes, mean +- std over "
-                f"seeds {list(seeds)}\n\n{table}\n\nFinal CD to the goal [mm], the same episodes "
+                f"seeds {list(seeds)}\n\n{table}\n\nThe paper's check, CD <= delta at the end [%], the "
+                f"same episodes\n\n{check_table}\n\nFinal CD to the goal [mm], the same episodes "
                 f"(lower is closer; progress short of success)\n\n{cd_table}\n")
     with open(os.path.join(root, f"{name}.json"), "w") as f:
         json.dump([{"task": j[0], "ablation": j[1], "seed": j[2], **r} for j, r in zip(jobs, results)],
                   f, indent=1)
-    log(table + "\n\nfinal CD [mm]\n" + cd_table)
+    log(table + "\n\nthe paper's CD check [%]\n" + check_table + "\n\nfinal CD [mm]\n" + cd_table)
     return {"table": table, "cd_table": cd_table, "cells": {f"{a}/{t}": v for (a, t), v in cells.items()},
             "final_cd_mm": {f"{a}/{t}": v for (a, t), v in final_cd.items()}}
 
@@ -5125,6 +5263,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--expert", type=int, metavar="N", help="run the scripted expert for N seeded "
                    "episodes of --task and print its success rate")
     p.add_argument("--random", type=int, metavar="N", help="the same for a uniform random policy")
+    p.add_argument("--do-nothing", type=int, metavar="N", help="the same for a policy that keeps "
+                   "the jaws open and does not move")
     p.add_argument("--render", action="store_true", help="with --expert/--random: print the first "
                    "episode's start as text and write a picture strip of it under runs/")
     p.add_argument("--bench", choices=["sim"], help="print a benchmark and exit")
@@ -5162,8 +5302,8 @@ def main(argv=None) -> int:
         if args.bench == "sim":
             print_bench_sim(cfg)
             return 0
-        for flag in ("expert", "random"):
-            n = getattr(args, flag)
+        for flag in BASELINES:
+            n = getattr(args, flag.replace("-", "_"))
             if n is not None:
                 if args.task is None or n < 1:
                     print(f"error: --{flag} N needs --task and N >= 1", file=sys.stderr)

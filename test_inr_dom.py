@@ -12,6 +12,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import gymnasium
 import numpy as np
 import pytest
 import torch
@@ -701,19 +702,36 @@ def test_yaw_of_lifted_lobe_changes_twist_by_one_half_twist(direction):
     assert sim.twist() == 0
 
 
+def turn_lifting(sim, angle):
+    """Turn the jaws by `angle`; while the turn waits for the lobe to leave the table, lift 1 cm
+    at a time. Returns the waiting reasons seen."""
+    yaw(sim, angle)
+    waits = []
+    while sim.gripper.pending_passages:
+        waits.append(sim.gripper.yaw_status)
+        goto(sim, sim.gripper.position + [0.0, 0.0, 0.01])
+    return waits
+
+
 @pytest.mark.parametrize("k", [-2, -1, 1, 2])
 def test_yaw_the_right_way_removes_half_twists_around_the_pole(k):
-    """Lift the lobe's tip just clear of the pole and turn it: the lobe stays around its pole."""
+    """Lift the lobe's tip clear of the pole and turn it: the turn waits, and says why, while part
+    of the lobe still rests on the table, and runs once the lobe is lifted; carried out beyond the
+    pole and lowered, the lobe goes back around it."""
     sim = looped_sim(k)
     xy = sim.xy()
     i = int(np.argmax(xy[:, 0]))
     goto(sim, [xy[i, 0], xy[i, 1], sim.r], close=False)
     sim.gripper.command(np.zeros(3), np.zeros(3), True)
     goto(sim, [xy[i, 0], xy[i, 1], 0.03 + sim.r + 0.007])
+    waits = []
     for expected in range(abs(k) - 1, -1, -1):
-        yaw(sim, -np.sign(k) * math.pi)
+        waits += turn_lifting(sim, -np.sign(k) * math.pi)
         assert sim.twist() == np.sign(k) * expected
-    goto(sim, [xy[i, 0], xy[i, 1], sim.r])  # lowered beside the pole, then let go
+    assert waits and all(w.startswith("waiting: ") and "lift it higher" in w for w in waits)
+    x = sim.obstacles[1].center[0] + 0.01 + 3 * sim.band.d_csd + 0.02  # out beyond the pole
+    goto(sim, [x, 0.0, sim.gripper.position[2]])
+    goto(sim, [x, 0.0, sim.r])
     sim.gripper.command(np.zeros(3), np.zeros(3), False)
     for _ in range(10):
         assert sim.step() is None
@@ -907,10 +925,10 @@ def test_reward_is_eq5_by_hand():
     d_ba = np.sqrt(((b[:, None] - a[None]) ** 2).sum(-1)).min(1).mean()
     cd = (d_ab + d_ba) / 2
     assert info["cd"] == pytest.approx(cd, rel=1e-6)
-    expected = 100.0 * (cd <= CFG.delta_sealing) - CFG.reward_alpha * cd
-    assert reward == pytest.approx(expected, rel=1e-6)
-    assert m.reward_eq5(0.003, 0.004, 100.0) == pytest.approx(100 - 0.3)
-    assert m.reward_eq5(0.005, 0.004, 100.0) == pytest.approx(-0.5)
+    assert not info["success"] and info["cd_check"] == (cd <= CFG.delta_sealing)
+    assert reward == pytest.approx(-CFG.reward_alpha * cd, rel=1e-6)
+    assert m.reward_eq5(True, 0.003, 100.0) == pytest.approx(100 - 0.3)
+    assert m.reward_eq5(False, 0.003, 100.0) == pytest.approx(-0.3)  # the indicator is success, not CD
 
 
 def test_bad_actions_and_tasks():
@@ -1009,12 +1027,16 @@ def test_random_policy_rarely_untangles():
 
 
 def test_rollout_summary_means_by_hand():
-    results = [{"success": True, "return": 10.0, "steps": 50, "cd": 0.004, "twist": -2, "around_poles": True},
-               {"success": False, "return": -30.0, "steps": 200, "cd": 0.010, "twist": 1, "around_poles": False}]
+    results = [{"success": True, "held": True, "cd_check": True, "return": 10.0, "steps": 50, "cd": 0.004,
+                "twist": -2, "around_poles": True},
+               {"success": False, "held": False, "cd_check": True, "return": -30.0, "steps": 200, "cd": 0.010,
+                "twist": 1, "around_poles": False}]
     s = m.summarise_rollouts(results)
-    assert s == pytest.approx({"success": 0.5, "return": -10.0, "length": 125.0, "final_cd": 0.007,
-                               "final_abs_twist": 1.5, "final_around_poles": 0.5})
-    assert "final CD 7.0 mm" in m.rollout_summary_line(s) and "abs_twist 1.50" in m.rollout_summary_line(s)
+    assert s == pytest.approx({"success": 0.5, "held": 0.5, "cd_check": 1.0, "return": -10.0, "max_return": 10.0,
+                               "length": 125.0, "final_cd": 0.007, "final_abs_twist": 1.5, "final_around_poles": 0.5})
+    line = m.rollout_summary_line(s)
+    assert "success 0.50 (held 0.50; paper's CD check 1.00)" in line and "(max 10.0)" in line
+    assert "final CD 7.0 mm" in line and "abs_twist 1.50" in line
     bare = m.summarise_rollouts([{k: v for k, v in r.items() if k not in ("twist", "around_poles")} for r in results])
     assert m.rollout_summary_line(bare).endswith("final CD 7.0 mm")  # no task state: no dangling comma
 
@@ -2552,10 +2574,10 @@ def test_yaw_the_wrong_way_adds_a_half_twist(k):
     """From T = k, a turn in k's own direction makes T = 2k (a real twist), then undoing works."""
     sim = looped_sim(k)
     grasp_right_tip_and_lift(sim)
-    yaw(sim, np.sign(k) * math.pi)
+    turn_lifting(sim, np.sign(k) * math.pi)
     assert sim.twist() == 2 * k and sim.events == 1
     for expected in (k, 0):
-        yaw(sim, -np.sign(k) * math.pi)
+        turn_lifting(sim, -np.sign(k) * math.pi)
         assert sim.twist() == expected
 
 
@@ -2720,3 +2742,293 @@ def test_interrupted_and_resumed_fine_tuning_equals_uninterrupted(tmp_path, monk
         for k in a[name]:
             assert torch.equal(a[name][k], b[name][k]), (name, k)
     assert (tmp_path / "ref" / "metrics.jsonl").read_text() == (tmp_path / "cut" / "metrics.jsonl").read_text()
+
+
+# --------------------------------------------------------------------------------------------------
+# Honest tasks: attempts to game the success predicate and Eq. (5) (each failed on 6bbf043)
+# --------------------------------------------------------------------------------------------------
+def never_lets_go(env):
+    """The scripted expert, except that once the jaws close they never open again."""
+    expert = m.expert_policy(env)
+
+    def policy(obs):
+        a = expert(obs)
+        if env.unwrapped.sim.gripper.closed:
+            a[-1] = 1.0
+        return a
+    return policy
+
+
+@pytest.mark.parametrize("task", m.TASKS)
+def test_expert_that_never_lets_go_gets_no_success_and_no_return_above_100(task):
+    (r,), _ = m.run_episodes(task, never_lets_go, 1, CFG, seed=0)
+    assert not r["success"] and r["steps"] == CFG.max_episode_steps and r["return"] < 100
+
+
+@pytest.mark.parametrize("task", m.TASKS)
+def test_no_baseline_episode_returns_more_than_100(task):
+    short = CFG.replace(max_episode_steps=40)
+    for factory in m.BASELINES.values():
+        results, _ = m.run_episodes(task, factory, 1, short, seed=3)
+        assert all(r["return"] <= 100 for r in results)
+
+
+@pytest.mark.parametrize("task", m.TASKS)
+def test_reset_never_returns_a_success_state(task):
+    env = m.make_env(task)
+    for seed in range(90_000, 90_012):
+        _, info = env.reset(seed=seed)
+        assert not info["success"]
+
+
+def goal_scene(task, seed=0):
+    """A reset env and its scene's geometric goal: (env, band, obstacles, goal centres (n, 3))."""
+    env = m.make_env(task)
+    env.reset(seed=seed)
+    gymnasium.Env.reset(env, seed=seed)  # the same draws again
+    band, obstacles, _, goal, _ = env._scene(env.np_random)
+    return env, band, obstacles, goal
+
+
+def goal_state_env(task, seed=0):
+    """An env whose band is in the settled goal configuration, jaws open far above it."""
+    env, band, obstacles, goal = goal_scene(task, seed)
+    env.sim = env.settle(band, obstacles, goal)
+    np.testing.assert_array_equal(env.sim.centres(), env.goal_centres)
+    return env
+
+
+def info_now(env):
+    return env._info(env._observation())
+
+
+@pytest.mark.parametrize("task", m.TASKS)
+def test_the_settled_goal_is_a_success_and_closed_jaws_or_a_held_particle_are_not(task):
+    env = goal_state_env(task)
+    info = info_now(env)
+    assert info["success"] and info["cd"] == 0.0 and info["cd_check"]
+    env.sim.gripper.command(np.zeros(3), np.zeros(3), True)  # closed on nothing
+    assert not env.sim.held.any() and not info_now(env)["success"]
+    env.sim.gripper.command(np.zeros(3), np.zeros(3), False)
+    assert info_now(env)["success"]
+    sim = env.sim
+    sim.gripper.position[:] = sim.centres()[0]  # the tip on a particle: closing grasps it
+    sim.gripper.body.position = tuple(sim.centres()[0, :2])
+    sim.gripper.command(np.zeros(3), np.zeros(3), True)
+    assert sim.held.any() and not info_now(env)["success"]
+
+
+def test_the_goal_is_the_band_at_rest():
+    sim = goal_state_env("disentanglement").sim
+    before = sim.centres()
+    for _ in range(10):
+        sim.step()
+    assert np.abs(sim.centres() - before).max() < 1e-3 and sim.max_speed() <= CFG.task_rest_speed
+
+
+def test_twisted_band_at_small_cd_is_not_a_success():
+    """The paper's CD check cannot see the twist's sign: twisted starts that pass it are no success."""
+    env = m.make_env("disentanglement")
+    fooled = 0
+    for seed in range(90_000, 90_040):
+        _, info = env.reset(seed=seed)
+        if info["cd_check"]:
+            fooled += 1
+            assert info["twist"] != 0 and not info["success"]
+    assert fooled > 0  # the check is fooled on some starts, so this test tests something
+
+
+def test_sealing_with_a_corner_on_the_block_is_not_a_success():
+    env, band, obstacles, goal = goal_scene("sealing")
+    corner = int(np.argmax(goal[:, 0] + goal[:, 1]))  # the (+x, +y) corner of the channel
+    top = CFG.groove_height
+    for i in (corner - 1, corner, corner + 1):  # three particles pulled in onto the block's top
+        i %= len(goal)
+        goal[i, :2] -= np.sign(goal[i, :2]) * (band.r + 0.004)
+        goal[i, 2] = top + band.r
+    env.sim = m.BandSim(band, obstacles, CFG, centres=goal)
+    info = info_now(env)
+    assert info["seated"] < 1 and not info["success"]
+    assert info["cd_check"]  # the paper's check would have counted it
+
+
+def test_success_needs_the_band_at_rest():
+    env = goal_state_env("installation")
+    env.sim.bodies[0].velocity = (0.05, 0.0)
+    assert not info_now(env)["success"]
+
+
+def test_reset_options_are_checked():
+    env = m.make_env("disentanglement")
+    for bad, match in (({"half_twist": 1}, "only reset option is 'half_twists'"),
+                       ({"half_twists": 1.5}, "integer"), ({"half_twists": 3}, "integer in"),
+                       ({"half_twists": 0}, "twisted start"), ({"half_twists": True}, "integer")):
+        with pytest.raises(ValueError, match=match):
+            env.reset(seed=0, options=bad)
+    _, info = env.reset(seed=0, options={"half_twists": np.int64(-2)})
+    assert info["twist"] == -2
+    with pytest.raises(ValueError, match="sealing takes no reset options"):
+        m.make_env("sealing").reset(seed=0, options={"half_twists": 1})
+
+
+def test_do_nothing_baseline_keeps_the_jaws_open_and_still():
+    env = m.make_env("disentanglement")
+    env.reset(seed=0)
+    policy = m.do_nothing_policy(env)
+    start = env.sim.gripper.position.copy()
+    for _ in range(3):
+        _, reward, _, _, info = env.step(policy(None))
+    assert not env.sim.gripper.closed and np.allclose(env.sim.gripper.position, start)
+    assert not info["success"] and reward < 0
+
+
+# --- physics a policy could exploit -----------------------------------------------------------------
+def test_held_particle_never_goes_below_the_table_or_into_the_block():
+    env = m.make_env("sealing")
+    env.reset(seed=0)
+    sim = env.sim
+    on_top = np.flatnonzero(sim.high[:, 0])
+    for i, floor in ((on_top[len(on_top) // 2], CFG.groove_height + sim.r),
+                     (int(np.flatnonzero(~sim.high[:, 0])[0]), sim.r)):
+        sim.gripper.release()
+        sim.gripper.position[:] = sim.centres()[i]
+        sim.gripper.body.position = tuple(sim.centres()[i, :2])
+        sim.gripper.command(np.zeros(3), np.zeros(3), True)
+        assert sim.held[i]
+        for _ in range(5):  # pressed straight down, hard
+            sim.gripper.command(np.array([0.0, 0.0, -CFG.v_max]), np.zeros(3), True)
+            sim.step()
+        held = np.flatnonzero(sim.held)
+        over = sim.obstacles[0].footprint_distance(sim.xy()[held]) < sim.r  # still over the block
+        assert (sim.z[held] >= sim.r - 1e-9).all() and (sim.z[held[over]] >= floor - 1e-9).all()
+        points = env._observation()["points"]
+        assert points[:, 2].min() > -1e-6  # no cloud point below the table
+
+
+def test_jaw_event_moves_the_lifted_lobe_only():
+    sim = looped_sim(1)
+    moves = []
+    event = sim.jaw_event
+
+    def recording(direction):
+        xy, resting = sim.xy(), ~sim.held & (sim.z <= sim._floor + 1e-4)
+        fired = event(direction)
+        if fired:
+            moves.append(np.linalg.norm(sim.xy() - xy, axis=1)[resting])
+        return fired
+    sim.jaw_event = recording
+    xy = sim.xy()
+    i = int(np.argmax(xy[:, 0]))
+    goto(sim, [xy[i, 0], xy[i, 1], sim.r], close=False)
+    sim.gripper.command(np.zeros(3), np.zeros(3), True)
+    goto(sim, [xy[i, 0], xy[i, 1], 0.03 + sim.r + 0.007])
+    turn_lifting(sim, -math.pi)
+    assert sim.twist() == 0 and len(moves) == 1 and moves[0].max() < 1e-9
+
+
+def test_a_yaw_that_cannot_fire_says_so_and_is_dropped_at_release():
+    env = m.make_env("disentanglement")
+    env.reset(seed=0, options={"half_twists": 1})
+    sim = env.sim
+    xy = sim.xy()
+    i = int(np.argmax(xy[:, 0]))
+    goto(sim, [xy[i, 0], xy[i, 1], sim.r], close=False)
+    for _ in range(21):  # grasped at table height and turned: below the pole's top, no event
+        _, _, _, _, info = env.step(np.array([0, 0, 0, 1, 1], dtype=np.float32))
+    assert info["yaw"].startswith("waiting: the held particles are not above") and info["twist"] == 1
+    _, _, _, _, info = env.step(np.array([0, 0, 0, 0, -1], dtype=np.float32))
+    assert info["yaw"].startswith("dropped: 1 half turn(s)") and info["twist"] == 1
+    _, _, _, _, info = env.step(np.array([0, 0, 0, 0, -1], dtype=np.float32))
+    assert info["yaw"] is None
+
+
+def test_yaw_one_way_and_back_leaves_no_crossing():
+    sim = looped_sim(0)
+    grasp_right_tip_and_lift(sim)
+    turn_lifting(sim, math.pi)
+    assert len(sim.crossing_list()) == 1
+    turn_lifting(sim, -math.pi)
+    assert sim.twist() == 0 and sim.crossing_list() == [] and sim.events == 2
+
+
+# --------------------------------------------------------------------------------------------------
+# Six bugs the suite once let through, each planted by hand against its test
+# --------------------------------------------------------------------------------------------------
+def test_time_limit_and_guards_truncate_and_only_success_terminates():
+    env = m.make_env("sealing", CFG.replace(max_episode_steps=2))
+    env.reset(seed=0)
+    idle = m.do_nothing_policy(env)(None)
+    assert env.step(idle)[2:4] == (False, False)
+    assert env.step(idle)[2:4] == (False, True)  # the time limit: truncated, not terminated
+    env.reset(seed=0)
+    env.sim.truncation = "overstretch: planted"
+    assert env.step(idle)[2:4] == (False, True)  # a guard: truncated, not terminated
+    env = goal_state_env("sealing")
+    env.t = 0
+    assert env.step(idle)[2:4] == (True, False)  # success: terminated
+
+
+def test_eikonal_term_is_the_mean_over_all_queries():
+    cfg = CFG.replace(sdf_w_eikonal=1.0)
+    unit = torch.tensor([[[1.0, 0.0, 0.0]] * 2])  # (1, 2, 3): |grad f| = 1 on the surface
+    triple = torch.tensor([[[0.0, 3.0, 0.0]] * 6])  # (1, 6, 3): |grad f| = 3 off it
+    terms = m.sdf_loss_terms(torch.zeros(1, 2, 1), unit, unit, torch.ones(1, 6, 1), triple, cfg)
+    assert terms["sdf_eikonal"].item() == pytest.approx((0 * 2 + 2 * 6) / 8)
+
+
+def test_dtw_breaks_ties_toward_the_diagonal():
+    _, path = m.dtw(np.zeros((3, 1)), np.zeros((2, 1)))
+    assert path == [(0, 0), (1, 0), (2, 1)]  # tslearn's rule
+    _, path = m.dtw(np.zeros((2, 1)), np.zeros((3, 1)))
+    assert path == [(0, 0), (0, 1), (1, 2)]
+
+
+def test_negatives_come_from_the_batch_of_query_episodes():
+    cfg = CFG.replace(cl_batch=3, cl_negatives=4, cl_top_m=2)
+    buffer = m.EpisodeReplay(100, 2, 1, 4, "float32")
+    rng = np.random.default_rng(0)
+    for e in range(30):
+        T = 5
+        buffer.add_episode(proprio=rng.normal(size=(T + 1, 2)), actions=np.zeros((T, 1)),
+                           rewards=np.zeros(T), terminated=np.zeros(T, dtype=bool),
+                           points=rng.normal(size=(T + 1, 4, 3)) + e)
+    cache = m.EmbeddingCache(lambda pts: pts.reshape(len(pts), -1)[:, :8].astype(np.float64), 1000)
+    cache.sync(buffer, 0)
+    for _ in range(20):
+        keys = m.assign_keys(buffer, cache, rng, cfg)
+        batch = set(keys["query_episode"].tolist())
+        for b in range(cfg.cl_batch):
+            negatives = set(keys["negative_episode"][b].tolist())
+            if len(batch) > 1:
+                assert negatives <= batch - {keys["query_episode"][b]}
+
+
+def test_fine_tuning_stores_time_outs_as_not_terminal(tmp_path):
+    cfg = smoke_cfg(tmp_path, max_episode_steps=8, ft_steps=24, ft_warmup=24)
+    m.fine_tune("sealing", cfg, "no-pretrain", str(tmp_path / "run"), log=lambda s: None)
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    episodes = state["online"]["episodes"]
+    assert len(episodes) == 3 and all(len(e["terminated"]) == 8 for e in episodes)
+    assert not any(np.asarray(e["terminated"]).any() for e in episodes)
+
+
+def test_critic_target_is_the_soft_bellman_backup_by_hand():
+    cfg = CFG.replace(sac_hidden=(16,))
+    agent = m.SACAgent(3, 2, cfg, encoder_factory=None, seed=0)
+    rng = np.random.default_rng(0)
+    batch = {"proprio": rng.normal(size=(5, 3)), "actions": rng.uniform(-1, 1, (5, 2)),
+             "rewards": rng.normal(size=5), "terminated": np.array([0, 1, 0, 0, 1.0]),
+             "next_proprio": rng.normal(size=(5, 3))}
+    t = agent._tensors(batch)
+    state = agent.generator.get_state()
+    loss, _ = agent.critic_loss(t)
+    agent.generator.set_state(state)
+    with torch.no_grad():
+        a2, logp2 = agent.actor.sample(t["next_proprio"], agent.generator)  # the same noise
+        q1t, q2t = agent.critic_target(t["next_proprio"], a2)
+        soft = torch.min(q1t, q2t) - agent.alpha * logp2  # min Q'(s', a') - alpha log pi(a' | s')
+        y = t["rewards"] + cfg.sac_gamma * (1 - t["terminated"]) * soft
+        q1, q2 = agent.critic(t["proprio"], t["actions"])
+        expected = ((q1 - y) ** 2).mean() + ((q2 - y) ** 2).mean()
+    assert abs(agent.alpha * logp2).max() > 1e-3  # the entropy term matters here
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-6)

@@ -2887,22 +2887,25 @@ def test_held_particle_never_goes_below_the_table_or_into_the_block():
     env = m.make_env("sealing")
     env.reset(seed=0)
     sim = env.sim
+    i = int(np.flatnonzero(~sim.high[:, 0])[0])  # a particle in the channel, on the table
+    sim.gripper.position[:] = sim.centres()[i]
+    sim.gripper.body.position = tuple(sim.centres()[i, :2])
+    sim.gripper.command(np.zeros(3), np.zeros(3), True)
+    for _ in range(3):  # pressed straight down, into the table
+        sim.gripper.command(np.array([0.0, 0.0, -CFG.v_max]), np.zeros(3), True)
+        assert sim.step() is None
+    assert sim.held[i] and sim.gripper.position[2] == 0.0 and sim.z[sim.held].min() >= sim.r - 1e-12
+    assert env._observation()["points"][:, 2].min() > -1e-6  # no cloud point below the table
+    env.reset(seed=0)
+    sim = env.sim
     on_top = np.flatnonzero(sim.high[:, 0])
-    for i, floor in ((on_top[len(on_top) // 2], CFG.groove_height + sim.r),
-                     (int(np.flatnonzero(~sim.high[:, 0])[0]), sim.r)):
-        sim.gripper.release()
-        sim.gripper.position[:] = sim.centres()[i]
-        sim.gripper.body.position = tuple(sim.centres()[i, :2])
-        sim.gripper.command(np.zeros(3), np.zeros(3), True)
-        assert sim.held[i]
-        for _ in range(5):  # pressed straight down, hard
-            sim.gripper.command(np.array([0.0, 0.0, -CFG.v_max]), np.zeros(3), True)
-            sim.step()
-        held = np.flatnonzero(sim.held)
-        over = sim.obstacles[0].footprint_distance(sim.xy()[held]) < sim.r  # still over the block
-        assert (sim.z[held] >= sim.r - 1e-9).all() and (sim.z[held[over]] >= floor - 1e-9).all()
-        points = env._observation()["points"]
-        assert points[:, 2].min() > -1e-6  # no cloud point below the table
+    i = int(on_top[len(on_top) // 2])  # a particle on the block's top
+    sim.gripper.position[:] = sim.centres()[i]
+    sim.gripper.body.position = tuple(sim.centres()[i, :2])
+    sim.gripper.command(np.zeros(3), np.zeros(3), True)
+    sim.gripper.offsets[:, 2] -= 0.01  # held 1 cm lower than the tip, as a tilted grasp holds them
+    assert sim.step() is None
+    assert sim.held[i] and sim.z[i] >= CFG.groove_height + sim.r - 1e-12  # on the top, not in it
 
 
 def test_jaw_event_moves_the_lifted_lobe_only():

@@ -4547,9 +4547,10 @@ def record_episode(env, policy: Callable, seed: int):
             return rec, info, ret
 
 
-def evaluate_policy(task: str, policy_factory: Callable, cfg: Config, episodes: int, seed: int) -> dict:
+def evaluate_policy(task: str, policy_factory: Callable, cfg: Config, episodes: int, seed: int,
+                    log: Callable | None = None) -> dict:
     """Success rate, mean return and end state over `episodes` fresh seeded episodes (Sec. IV-A)."""
-    results, _ = run_episodes(task, policy_factory, episodes, cfg, seed=seed)
+    results, _ = run_episodes(task, policy_factory, episodes, cfg, seed=seed, log=log)
     return summarise_rollouts(results)
 
 
@@ -4728,7 +4729,8 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
             episode += 1
             with open(metrics_path, "a") as f:
                 f.write(json.dumps({"step": step, "episode": episode, "return": ret,
-                                    "success": bool(info["success"]), "cd": info["cd"], **logs}) + "\n")
+                                    "success": bool(info["success"]), "cd_check": bool(info["cd_check"]),
+                                    "cd": info["cd"], **logs}) + "\n")
             boundary = boundary_state()
             if episode % cfg.checkpoint_every_episodes == 0:
                 save_checkpoint(ckpt_path, boundary)
@@ -4739,8 +4741,9 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
         raise
     save_checkpoint(ckpt_path, boundary)
     progress(step, force=True, **recent_metrics(), **logs)
+    log(f"[evaluation] the deterministic policy on {cfg.ft_eval_episodes} fresh seeded episodes")
     result = evaluate_policy(task, lambda e: (lambda o: agent.act(o, deterministic=True)), cfg,
-                             cfg.ft_eval_episodes, seed=cfg.eval_seed)
+                             cfg.ft_eval_episodes, seed=cfg.eval_seed, log=log)
     result.update(task=task, ablation=ablation, steps=step, updates=agent.n_updates)
     with open(os.path.join(out_dir, "result.json"), "w") as f:
         json.dump(result, f, indent=1)

@@ -1629,13 +1629,13 @@ class DepthCamera:
 # yaw's fate (`yaw`: waiting and why, turned, or dropped at release) and the task state.
 #   sealing: a square block in a closed square groove whose centre line is longer than the band
 #     (the band must stretch by `seal_stretch`). Goal: every particle seated, its centre in the
-#     channel (`seal_seat_tolerance` r off the block: pymunk's contact slop) and on its floor. A particle pulled off the block's edge over the
-#     channel drops in, and the walls hold it there (LOW) until it is lifted. Small-scale start
-#     (CPU default): the band lies in the channel except `seal_arc` = 35 % of it, drawn taut
-#     straight across one random corner of the block's top; one grasp-pull-press seats it (the
-#     expert needs ~38 steps). Paper-scale start (`seal_arc` >= 1, Config.paper): the whole band
-#     lies on the top at a random offset and angle, several grasp-pull-press cycles (~108 steps);
-#     at the CPU budget SAC learned nothing from it (1 % success, README), hence the default.
+#     channel (`seal_seat_tolerance` r off the block: pymunk's contact slop) and on its floor. A
+#     particle pulled off the block's edge over the channel drops in, and the walls hold it there
+#     (LOW) until it is lifted. Small-scale start (CPU default): the band lies in the channel
+#     except `seal_arc` = 35 % of it, drawn taut straight across one random corner of the block's
+#     top; one grasp-pull-press seats it. Paper-scale start (`seal_arc` >= 1, Config.paper): the
+#     whole band lies on the top at a random offset and angle, several grasp-pull-press cycles;
+#     at the CPU budget SAC learned nothing from it (README, Deviations), hence the default.
 #   installation: an O-ring beside a cylinder wider than the ring (by `install_stretch`) on the
 #     x axis; it must be drawn over the cylinder and seat around its base. The cylinder's top rim
 #     is rounded (a lead-in, as O-ring handbooks ask of a shaft): a strand resting on the rim

@@ -233,7 +233,8 @@ class Config:
     log_every_s: float = 10.0  # seconds between progress lines
     # --- figures (`--experiment figures`) -----------------------------------------------------------
     fig_dir: str = "runs/figures"  # where figures.json and the PNGs go
-    fig_episodes: int = 12  # scripted disentanglement episodes of the latent map (T = -2, -1, 1, 2 in turn)
+    fig_episodes: int = 16  # scripted held-out episodes of the latent map and the probe (T = -2, -1, 1, 2 in turn)
+    fig_probe_ridge: float = 100.0  # ridge penalty of the probe's linear read-outs (standardised z, every encoder)
     fig_band: tuple = (0.08, 0.015)  # (d_ID, d_CSD) [m] of the reconstruction panel: no training type
     # ----------------------------------------------------------------------------------------------
     seed: int = 0  # master seed
@@ -4938,22 +4939,27 @@ def mean_pairwise_distance(x: np.ndarray) -> float:
     return float(cdist(x, x).sum() / max(len(x) * (len(x) - 1), 1))
 
 
-def disentanglement_states(cfg: Config, episodes: int) -> dict:
-    """Clouds (S, N_p, 3), twist counts (S,), episode index (S,) and step (S,) of every state of
-    `episodes` scripted-expert disentanglement episodes, T = -2, -1, 1, 2 at the start in turn."""
-    env = make_env("disentanglement", cfg)
+def expert_states(task: str, cfg: Config, episodes: int) -> dict:
+    """Clouds (S, N_p, 3), twist counts (S,), episode index (S,), step (S,) and time fraction
+    (S,) of every state of `episodes` scripted-expert episodes on the test seeds (never trained
+    on); disentanglement starts with T = -2, -1, 1, 2 in turn."""
+    env = make_env(task, cfg)
     out = {"points": [], "twist": [], "episode": [], "t": []}
     for e in range(episodes):
-        obs, info = env.reset(seed=cfg.eval_seed + e, options={"half_twists": (-2, -1, 1, 2)[e % 4]})
+        options = {"half_twists": START_TWISTS[e % 4]} if task == "disentanglement" else None
+        obs, info = env.reset(seed=cfg.eval_seed + e, options=options)
         policy, t, done = expert_policy(env), 0, False
         while True:
-            for k, v in (("points", obs["points"]), ("twist", info["twist"]), ("episode", e), ("t", t)):
+            for k, v in (("points", obs["points"]), ("twist", info.get("twist", 0)), ("episode", e), ("t", t)):
                 out[k].append(v)
             if done:
                 break
             obs, _, terminated, truncated, info = env.step(policy(obs))
             t, done = t + 1, terminated or truncated
-    return {k: np.asarray(v) for k, v in out.items()}
+    states = {k: np.asarray(v) for k, v in out.items()}
+    length = np.array([states["t"][states["episode"] == e].max() for e in range(episodes)])
+    states["progress"] = states["t"] / np.maximum(length[states["episode"]], 1)
+    return states
 
 
 def latent_map(encoder: nn.Module, states: dict) -> dict:
@@ -5024,7 +5030,7 @@ def experiment_figures(cfg: Config, table1_root: str = "runs/table1", log: Calla
     log(f"[figures] reconstruction of an unseen band size {BandType(*cfg.fig_band)}")
     result["reconstruction"] = reconstruction_example(model, cfg, BandType(*cfg.fig_band))
     log(f"[figures] latent map of {cfg.fig_episodes} scripted disentanglement episodes")
-    states = disentanglement_states(cfg, cfg.fig_episodes)
+    states = expert_states("disentanglement", cfg, cfg.fig_episodes)
     encoders = {"Stage I encoder": FramedEncoder(cfg)}
     encoders["Stage I encoder"].phi.load_state_dict(model.encoder.state_dict())
     tuned = Path(table1_root) / f"disentanglement-none-s{cfg.seed}" / "checkpoint.pt"
@@ -5047,6 +5053,104 @@ def experiment_figures(cfg: Config, table1_root: str = "runs/table1", log: Calla
     result["written"] = [str(out / "figures.json"), *plot_figures(result, out, log)]
     log("[figures] wrote " + ", ".join(result["written"]))
     return result
+
+
+# --- the latent-space probe (`--experiment probe`): the t-SNE figure's claims as numbers ----------
+# On held-out scripted episodes (alternate blocks of four fit and score): a closed-form
+# ridge read-out of the twist sign (T = +-k, states with T = 0 left out) and of task progress (the
+# episode's time fraction) from z; and cross-episode alignment, the gap in progress between a state
+# and its nearest state (cosine, in z) in another scored episode (chance: any state of another).
+
+
+def ridge_fit(x: np.ndarray, y: np.ndarray, penalty: float) -> np.ndarray:
+    """w (D + 1,) minimising |[x, 1] w - y|^2 + penalty |w[:D]|^2, in closed form."""
+    xb = np.column_stack([x, np.ones(len(x))])
+    reg = penalty * np.eye(xb.shape[1])
+    reg[-1, -1] = 0.0  # the bias is not penalised
+    return np.linalg.solve(xb.T @ xb + reg, xb.T @ y)
+
+
+def ridge_predict(w: np.ndarray, x: np.ndarray) -> np.ndarray:
+    return np.column_stack([x, np.ones(len(x))]) @ w
+
+
+def probe_scores(z: np.ndarray, states: dict, penalty: float) -> dict:
+    """Twist-sign accuracy, progress R^2 and cross-episode alignment error of embeddings z (S, D)."""
+    fit = states["episode"] // 4 % 2 == 0  # blocks of four episodes: each split has every start T
+    score = ~fit
+    mean, std = z[fit].mean(0), z[fit].std(0) + 1e-8
+    zs = (z - mean) / std  # standardised by the fitting episodes
+    progress, twist = states["progress"], states["twist"]
+    out = {"sign_accuracy": float("nan")}
+    signed = twist != 0
+    if len(np.unique(np.sign(twist[fit & signed]))) == 2:
+        w = ridge_fit(zs[fit & signed], np.sign(twist[fit & signed]), penalty)
+        guess = np.sign(ridge_predict(w, zs[score & signed]))
+        out["sign_accuracy"] = float(np.mean(guess == np.sign(twist[score & signed])))
+    w = ridge_fit(zs[fit], progress[fit], penalty)
+    residual = progress[score] - ridge_predict(w, zs[score])
+    out["progress_r2"] = float(1 - (residual ** 2).sum() / ((progress[score] - progress[score].mean()) ** 2).sum())
+    zn = z[score] / (np.linalg.norm(z[score], axis=1, keepdims=True) + 1e-12)
+    ep, prog = states["episode"][score], progress[score]
+    other = ep[:, None] != ep[None, :]  # (S', S'): pairs from different episodes
+    nearest = np.argmax(np.where(other, zn @ zn.T, -np.inf), axis=1)
+    out["alignment_error"] = float(np.abs(prog - prog[nearest]).mean())
+    gaps = np.abs(prog[:, None] - prog[None, :])
+    out["alignment_chance"] = float((gaps * other).sum() / other.sum())
+    return out
+
+
+def probe_encoders(task: str, cfg: Config, root: str = "runs") -> dict:
+    """name -> FramedEncoder, or a string saying why it is missing: random init, the Stage I
+    encoder of cfg's Stage I config, and the encoders of `--task` runs of cfg.seed."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(cfg.seed)
+        found: dict = {"random init": FramedEncoder(cfg)}
+    path = Path(stage1_dir(cfg, root)) / CHECKPOINT_NAME
+    if path.exists():
+        model = INR(cfg)
+        model.load_state_dict(read_stage1_checkpoint(path)["model"])
+        found["Stage I"] = FramedEncoder(cfg)
+        found["Stage I"].phi.load_state_dict(model.encoder.state_dict())
+    else:
+        found["Stage I"] = f"no Stage I checkpoint at {path} (python inr_dom.py --stage pretrain)"
+    for ablation, name in VARIANTS.items():
+        run = Path(root) / f"{task}-{ablation}-s{cfg.seed}" / "checkpoint.pt"
+        if not run.exists():
+            found[name] = f"no run at {run} (python inr_dom.py --task {task} --ablation {ablation})"
+            continue
+        state = load_checkpoint(str(run), cfg, kind=f"stage2-{task}-{ablation}")
+        found[name] = FramedEncoder(cfg)
+        found[name].load_state_dict(state["agent"]["modules"]["encoder"])
+    return found
+
+
+def experiment_probe(task: str, cfg: Config, root: str = "runs", log: Callable = print) -> dict:
+    """`--experiment probe`: probe_scores of each encoder on held-out expert episodes of `task`;
+    prints one table, writes root/probe-<task>.json."""
+    log(f"[probe] {cfg.fig_episodes} scripted {task} episodes (test seeds {cfg.eval_seed}..)")
+    states = expert_states(task, cfg, cfg.fig_episodes)
+    rows = {}
+    for name, encoder in probe_encoders(task, cfg, root).items():
+        if isinstance(encoder, str):
+            rows[name] = {"missing": encoder}
+            continue
+        with torch.no_grad():
+            z = embed_mean(encoder.eval(), torch.as_tensor(states["points"], dtype=torch.float32)).numpy()
+        rows[name] = probe_scores(z, states, cfg.fig_probe_ridge)
+    lines = ["| encoder | twist-sign accuracy | progress R^2 | alignment error (chance) |", "|---|---|---|---|"]
+    for name, r in rows.items():
+        if "missing" in r:
+            lines.append(f"| {name} | {r['missing']} | | |")
+        else:
+            lines.append(f"| {name} | {r['sign_accuracy']:.2f} | {r['progress_r2']:.2f} | "
+                         f"{r['alignment_error']:.3f} ({r['alignment_chance']:.3f}) |")
+    table = "\n".join(lines)
+    log(table)
+    Path(root).mkdir(parents=True, exist_ok=True)
+    (Path(root) / f"probe-{task}.json").write_text(json.dumps({"task": task, "states": len(states["t"]),
+                                                                "rows": rows}, indent=1))
+    return {"table": table, "rows": rows}
 
 
 def plot_figures(result: dict, out: Path, log: Callable = print) -> list[str]:
@@ -5237,11 +5341,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ablation", choices=ABLATIONS, default="none",
                    help="none = INR-DOM, no-pretrain = INR-DOM -p, no-contrastive = INR-DOM -cl")
     p.add_argument("--stage", choices=["pretrain"], help="run only Stage I pre-training")
-    p.add_argument("--experiment", choices=["recon", "table1", "figures"], help="recon: the "
+    p.add_argument("--experiment", choices=["recon", "table1", "figures", "probe"], help="recon: the "
                    "leave-one-out reconstruction table (INR-DOM, -skel, copy-the-input floor); table1: "
                    "the three variants x three tasks (or --task's column) x --seeds, to runs/table1/; "
                    "figures: reward curves (of table1), a reconstruction panel, the latent map, to "
-                   "runs/figures/")
+                   "runs/figures/; probe: linear read-outs of twist sign and progress from z, and "
+                   "cross-episode alignment, for each encoder found (--task, default disentanglement)")
     p.add_argument("--seeds", type=int, default=3, help="training seeds of --experiment table1")
     p.add_argument("--workers", type=int, default=2, help="parallel trainings (processes) of table1 and recon")
     p.add_argument("--steps", type=int, default=None, help=f"Stage II environment steps (default "
@@ -5324,6 +5429,9 @@ def main(argv=None) -> int:
             with open("runs/recon.json", "w") as f:
                 json.dump(result["rows"], f, indent=1)
             print("wrote runs/recon.md and runs/recon.json")
+            return 0
+        if args.experiment == "probe":
+            experiment_probe(args.task or "disentanglement", cfg, "runs/smoke" if args.smoke else "runs")
             return 0
         if args.experiment == "figures":
             experiment_figures(cfg, "runs/smoke-table1" if args.smoke else "runs/table1")

@@ -3035,3 +3035,47 @@ def test_critic_target_is_the_soft_bellman_backup_by_hand():
         expected = ((q1 - y) ** 2).mean() + ((q2 - y) ** 2).mean()
     assert abs(agent.alpha * logp2).max() > 1e-3  # the entropy term matters here
     assert loss.item() == pytest.approx(expected.item(), rel=1e-6)
+
+
+# --------------------------------------------------------------------------------------------------
+# The latent-space probe (`--experiment probe`)
+# --------------------------------------------------------------------------------------------------
+def test_ridge_fit_is_least_squares_at_zero_penalty_and_shrinks_with_it():
+    rng = np.random.default_rng(0)
+    x, w_true = rng.normal(size=(50, 3)), np.array([1.0, -2.0, 0.5])
+    y = x @ w_true + 3.0
+    np.testing.assert_allclose(m.ridge_fit(x, y, 0.0), [*w_true, 3.0], atol=1e-10)
+    noisy = y + rng.normal(size=50)
+    lstsq = np.linalg.lstsq(np.column_stack([x, np.ones(50)]), noisy, rcond=None)[0]
+    np.testing.assert_allclose(m.ridge_fit(x, noisy, 0.0), lstsq, atol=1e-10)
+    assert np.linalg.norm(m.ridge_fit(x, y, 1e4)[:3]) < 0.1 * np.linalg.norm(w_true)
+
+
+def synthetic_states(episodes=8, length=10):
+    ep = np.repeat(np.arange(episodes), length + 1)
+    t = np.tile(np.arange(length + 1), episodes)
+    twist = np.where(ep % 2 == 0, 1, -1) * np.where(t < length, 1, 0)
+    return {"episode": ep, "t": t, "progress": t / length, "twist": twist}
+
+
+def test_probe_scores_on_embeddings_that_hold_the_answer_or_nothing():
+    states = synthetic_states()
+    rng = np.random.default_rng(0)
+    angle = states["progress"] * np.pi / 2  # z turns with progress: cosine nearest = same progress
+    told = np.column_stack([np.cos(angle), np.sin(angle), np.sign(states["twist"]), rng.normal(size=(len(angle), 2)) * 1e-3])
+    good = m.probe_scores(told, states, penalty=1e-3)
+    assert good["sign_accuracy"] == 1.0 and good["progress_r2"] > 0.9 and good["alignment_error"] < 0.05
+    noise = m.probe_scores(rng.normal(size=(len(angle), 5)), states, penalty=1e-3)
+    assert noise["alignment_error"] > 0.5 * noise["alignment_chance"] and noise["progress_r2"] < 0.5
+    assert good["alignment_chance"] == pytest.approx(noise["alignment_chance"])
+
+
+def test_probe_experiment_lists_every_encoder_and_says_what_is_missing(tmp_path):
+    cfg = smoke_cfg(tmp_path, fig_episodes=8)
+    result = m.experiment_probe("disentanglement", cfg, root=str(tmp_path), log=lambda s: None)
+    rows = result["rows"]
+    assert list(rows) == ["random init", "Stage I", "INR-DOM", "INR-DOM -cl", "INR-DOM -p"]
+    assert 0.0 <= rows["random init"]["sign_accuracy"] <= 1.0
+    assert "--stage pretrain" in rows["Stage I"]["missing"] and "--ablation none" in rows["INR-DOM"]["missing"]
+    saved = json.loads((tmp_path / "probe-disentanglement.json").read_text())
+    assert saved["rows"]["random init"] == pytest.approx(rows["random init"], nan_ok=True)

@@ -1209,6 +1209,12 @@ class VelocityInterface:
         raise NotImplementedError
 
 
+def half_turns(yaw: float, tol: float = math.radians(2.0)) -> int:
+    """Signed count of completed 180-degree turns in `yaw` [rad], the same either way; a turn
+    that falls `tol` short of 180 degrees counts (a commanded turn is not exact)."""
+    return int(math.copysign(math.floor((abs(yaw) + tol) / math.pi), yaw))
+
+
 class SimGripper(VelocityInterface):
     """The simulated backend: a kinematic parallel-jaw gripper in a BandSim."""
 
@@ -1262,9 +1268,7 @@ class SimGripper(VelocityInterface):
         if self.closed:
             before = self.yaw_since_grasp
             self.yaw_since_grasp += self.w[2] * dt
-            tol = math.radians(2.0)  # a commanded 180-degree turn counts even if it falls short
-            k0 = math.floor((before + tol) / math.pi)
-            k1 = math.floor((self.yaw_since_grasp + tol) / math.pi)
+            k0, k1 = half_turns(before), half_turns(self.yaw_since_grasp)
             for passage in [1] * max(k1 - k0, 0) + [-1] * max(k0 - k1, 0):
                 if self.pending_passages and self.pending_passages[-1] == -passage:
                     self.pending_passages.pop()  # turned back before the event could run
@@ -1708,10 +1712,10 @@ class BandTaskEnv(gymnasium.Env):
 
     # --- the one success predicate: reward, termination and every evaluation use it ----------------
     def success(self, state: dict) -> bool:
-        """The goal reached, the jaws open with nothing held, and the band at rest."""
+        """The goal reached, the jaws open with nothing held, the band at rest, no guard fired."""
         sim = self.sim
-        return (self.goal_reached(state) and not sim.gripper.closed and not sim.held.any()
-                and sim.max_speed() <= self.cfg.task_rest_speed)
+        return (sim.truncation is None and self.goal_reached(state) and not sim.gripper.closed
+                and not sim.held.any() and sim.max_speed() <= self.cfg.task_rest_speed)
 
     def settle(self, band: BandType, obstacles: list, centres: np.ndarray) -> BandSim:
         """A simulator of the band at `centres`, left alone until it comes to rest."""
@@ -1930,8 +1934,8 @@ class SealingEnv(BandTaskEnv):
         on_floor = (sim.z <= sim.r + 1e-3) & ~sim.high.any(axis=1)  # down in it, on nothing
         return {"seated": float((in_channel & on_floor).mean())}
 
-    def goal_reached(self, state):
-        return state["seated"] == 1.0  # every particle seated: no corner left on the block
+    def goal_reached(self, state):  # every particle seated (no corner on the block), around it
+        return state["seated"] == 1.0 and abs(winding_number(self.sim.xy(), (0.0, 0.0))) == 1
 
 
 def square_loop(u: np.ndarray, half: float) -> np.ndarray:
@@ -2014,7 +2018,8 @@ class DisentanglementEnv(BandTaskEnv):
 
     def task_state(self):
         xy = self.sim.xy()
-        around = all(abs(winding_number(xy, p.center)) == 1 for p in self.sim.obstacles)
+        windings = {winding_number(xy, p.center) for p in self.sim.obstacles}
+        around = windings in ({1}, {-1})  # once around each pole, the same way (a figure-8 is not)
         return {"twist": int(self.sim.twist_count), "around_poles": bool(around)}
 
     def goal_reached(self, state):  # untwisted, around both poles, none of it on a pole's top
@@ -2223,7 +2228,7 @@ def run_episodes(task: str, policy_factory: Callable, episodes: int, cfg: Config
                  frames_of_first: bool = False, log: Callable | None = None):
     """Roll out `episodes` seeded episodes; returns per-episode results (and frames of the first).
     After a success the band is left alone for `task_hold_steps` idle steps: `held` says whether
-    the success predicate still holds then (a success that falls apart is not worth much)."""
+    the success predicate held at every one of them (a success that falls apart is worth little)."""
     env = make_env(task, cfg, render_mode="rgb_array" if frames_of_first else None)
     results, frames = [], []
     progress = Progress(episodes, cfg.log_every_s, log, unit="episode") if log else None
@@ -2241,7 +2246,7 @@ def run_episodes(task: str, policy_factory: Callable, episodes: int, cfg: Config
         held = info["success"]
         idle = do_nothing_policy(env)
         for _ in range(cfg.task_hold_steps if held else 0):
-            held = env.step(idle(obs))[4]["success"]
+            held = held and env.step(idle(obs))[4]["success"]
         results.append({"steps": steps, "return": ret, **info, "held": bool(held)})
         if progress:
             progress(e + 1, success=float(np.mean([r["success"] for r in results])))

@@ -3079,3 +3079,41 @@ def test_probe_experiment_lists_every_encoder_and_says_what_is_missing(tmp_path)
     assert "--stage pretrain" in rows["Stage I"]["missing"] and "--ablation none" in rows["INR-DOM"]["missing"]
     saved = json.loads((tmp_path / "probe-disentanglement.json").read_text())
     assert saved["rows"]["random init"] == pytest.approx(rows["random init"], nan_ok=True)
+
+
+# --- found by a sceptical review of the predicates ------------------------------------------------
+def test_half_turns_count_the_same_either_way():
+    deg = math.radians
+    assert [m.half_turns(deg(a)) for a in (3, -3, 177, -177, 179, -179, 359, -359)] == [0, 0, 0, 0, 1, -1, 2, -2]
+    sim = looped_sim(1)
+    grasp_right_tip_and_lift(sim)
+    sim.gripper.command(np.zeros(3), np.array([0, 0, -0.05]), True)  # a 5-degree wiggle
+    sim.step()
+    assert sim.gripper.pending_passages == [] and sim.events == 0
+
+
+def test_sealing_needs_the_band_around_the_block():
+    env = goal_state_env("sealing")
+    assert env.goal_reached({"seated": 1.0})
+    xy = env.sim.xy()
+    side = xy[xy[:, 1] < xy[:, 1].min() + 1e-3]  # one straight side of the channel, folded double
+    folded = np.concatenate([side, side[::-1] - [0.0, 2 * env.sim.r]])
+    env.sim.xy = lambda: folded
+    assert m.winding_number(folded, (0.0, 0.0)) == 0 and not env.goal_reached({"seated": 1.0})
+
+
+def test_a_figure_eight_is_not_around_both_poles():
+    env = goal_state_env("disentanglement")
+    assert env.task_state()["around_poles"]
+    half_gap, lobe = env.sim.obstacles[1].center[0], CFG.pole_radius + env.sim.r + 0.003
+    eight = m.looped_centres(env.sim.n, half_gap, lobe, 1)[:, :2]
+    assert sorted(m.winding_number(eight, p.center) for p in env.sim.obstacles) == [-1, 1]
+    env.sim.xy = lambda: eight
+    assert not env.task_state()["around_poles"]
+
+
+def test_no_success_once_a_guard_has_fired():
+    env = goal_state_env("installation")
+    assert info_now(env)["success"]
+    env.sim.truncation = "topology: planted"
+    assert not info_now(env)["success"]

@@ -115,7 +115,7 @@ class Config:
     delta_disentanglement: float = 0.006  # ... see the twist, README); not in the reward
     reward_alpha: float = 100.0  # alpha of Eq. (5) [1/m]
     random_band_prob: float = 0.3  # share of random band sizes (30 of the paper's 100 test bands)
-    task_rest_speed: float = 0.005  # success needs every particle slower than this [m/s] (at rest)
+    task_rest_speed: float = 0.005  # success needs every particle slower than this [m/s] all step
     task_settle_steps: int = 50  # control steps that bring the goal configuration to rest (p_des)
     task_hold_steps: int = 20  # idle steps after a success in which evaluations check it holds
     seal_seat_tolerance: float = 0.5  # seated: centre >= this x r outside the block (contact slop)
@@ -750,6 +750,7 @@ class BandSim:
         self.held = np.zeros(self.n, dtype=bool)
         self.events = 0  # jaw events so far (each changes T by exactly one)
         self.jaw_wait: str | None = None  # why the last jaw event was deferred
+        self.peak_speed = math.inf  # the fastest particle during the last control step [m/s]
         self.truncation: str | None = None  # why the episode must end, once it must
         if centres.shape[1] == 3:
             self._record_initial_crossings(centres)
@@ -783,8 +784,12 @@ class BandSim:
         return np.frombuffer(self._buffer.float_buf(), dtype=np.float64).reshape(-1, 2)[: self.n].copy()
 
     def max_speed(self) -> float:
-        """The fastest particle's speed [m/s]: the band is at rest when it is small."""
+        """The fastest particle's speed now [m/s]."""
         return float(np.sqrt((self.velocities() ** 2).sum(axis=1)).max())
+
+    def at_rest(self, speed: float) -> bool:
+        """No particle faster than `speed` [m/s], now or at any physics step of the last control step."""
+        return max(self.peak_speed, self.max_speed()) <= speed
 
     def on_obstacle_top(self) -> np.ndarray:
         """(n,) bool: the particle is supported by an obstacle's top (it is HIGH over it)."""
@@ -965,10 +970,12 @@ class BandSim:
     def step(self, substeps: int | None = None) -> str | None:
         """Run one control step of the gripper's current command. Returns the truncation reason
         once the band has left the simulator's valid regime (NaN, over-stretch, topology leak)."""
+        self.peak_speed = 0.0
         for _ in range(substeps or self.cfg.substeps):
             self.physics_step()
             if self.truncation:
                 return self.truncation
+            self.peak_speed = max(self.peak_speed, self.max_speed())
         self._check_topology()
         return self.truncation
 
@@ -1715,14 +1722,14 @@ class BandTaskEnv(gymnasium.Env):
         """The goal reached, the jaws open with nothing held, the band at rest, no guard fired."""
         sim = self.sim
         return (sim.truncation is None and self.goal_reached(state) and not sim.gripper.closed
-                and not sim.held.any() and sim.max_speed() <= self.cfg.task_rest_speed)
+                and not sim.held.any() and sim.at_rest(self.cfg.task_rest_speed))
 
     def settle(self, band: BandType, obstacles: list, centres: np.ndarray) -> BandSim:
         """A simulator of the band at `centres`, left alone until it comes to rest."""
         sim = BandSim(band, obstacles, self.cfg, centres=centres)
         for _ in range(self.cfg.task_settle_steps):
             sim.step()
-            if sim.max_speed() <= self.cfg.task_rest_speed / 10:
+            if sim.at_rest(self.cfg.task_rest_speed / 10):
                 break
         return sim
 

@@ -166,7 +166,7 @@ class Config:
     extract_box_margin: float = 0.02  # candidates uniform in the partial cloud's box +- this [m]; <0: whole cube
     extract_link_radius: float = 0.05  # level-set points closer than this are one component
     # --- Stage I data set (Sec. IV-A "Occlusion recovery") -----------------------------------------
-    data_pairs_per_type: int = 256  # (partial, complete) pairs per band type (paper: 10,000; 64 until 2026-12-16)
+    data_pairs_per_type: int = 256  # (partial, complete) pairs per band type (paper: 10,000)
     data_seed: int = 0  # seed of the data set (fixed across training seeds)
     data_cache_dir: str = "runs/data"  # one .npz per band type, keyed by the config
     data_max_half_twists: int = 1  # |k| <= this many half twists (paper: one twist each way)
@@ -187,7 +187,7 @@ class Config:
     data_box_margin: float = 0.05  # uniform queries: bounding box of p-bar +- this [m] ...
     data_uniform_frame_fraction: float = 0.1  # ... except this share, uniform in the whole frame cube
     # --- Stage I pre-training loop ------------------------------------------------------------------
-    pretrain_steps: int = 8_000  # optimiser steps of `pretrain` (~13 min on one core; 4,000 until 2026-12-16)
+    pretrain_steps: int = 8_000  # optimiser steps of `pretrain` (README, Measured)
     pretrain_batch: int = 8  # shapes per batch (drawn without replacement within a batch)
     pretrain_resample_queries: bool = True  # fresh queries per batch from the stored p-bar
     pretrain_log_every: int = 100  # progress line + metrics record every this many steps
@@ -3531,31 +3531,9 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
 #   exact surface. (Probe at 1,024 points, ID10-CSD2, 700 steps, before the FPS rule: perfect 2.6,
 #   copy-input 4.7, INR-DOM 7.5 mm.)
 # - Randomness: sample i uses np.random.default_rng([seed, i]) for its subsets and candidates.
-# Measured (`--experiment recon`, CPU default: 256 pairs per type, 8,000 steps of batch 8, Adam
-# 3e-4 with the cosine decay, two trainings side by side at ~9.3 it/s each, ~15 min per training;
-# 2026-12-16), CD / EMD in mm, INR-DOM | -skel | copy input | perfect, and the mean of nine folds:
-#   ID6-CSD1    5.28 /  9.40 |  5.29 /  9.23 |  4.77 / 10.58 |  3.73 /  6.82
-#   ID6-CSD3    8.43 / 13.11 |  8.39 / 13.19 |  9.91 / 18.15 |  7.73 / 12.25
-#   ID14-CSD1   7.30 / 16.05 |  7.15 / 16.91 |  5.87 / 14.66 |  5.44 / 11.91
-#   mean        7.89 / 14.17 |  7.86 / 14.18 |  8.09 / 16.24 |  6.80 / 12.29
-# Both means beat the copy-input floor; the thin types (a 5 mm tube radius, 1/60 of the frame's
-# half size) still lose on CD. At the earlier default, 64 pairs and 4,000 steps, the same folds
-# gave, INR-DOM | -skel, and before that at the constant rate (stage1_lr_schedule="constant"):
-#   ID6-CSD1    5.89 / 10.48 |  5.72 / 10.66     6.36 / 11.84 |  6.35 / 11.25
-#   ID6-CSD3    8.91 / 14.05 |  8.90 / 14.15     9.14 / 14.24 |  9.13 / 14.38
-#   ID14-CSD1   8.63 / 22.06 |  8.58 / 22.21     9.53 / 28.24 |  9.94 / 30.04
-#   mean        8.49 / 15.86 |  8.49 / 15.90     8.84 / 17.00 |  8.87 / 17.23
-# History: 700 steps and a random draw of the reconstruction gave 12.8 / 23.6 mm (L_SDF 103;
-# normals at 1 - cos ~ 0.36: the fit, not the extraction, was the limit); the FPS rule and 4,000
-# steps (L_SDF ~70, still falling) 8.8 / 17.0; the cosine decay (L_SDF 56-62) 8.5 / 15.9; 256
-# pairs (single-fold probes: better on all nine) and 8,000 steps 7.9 / 14.2. Before the encoder
-# init and the box extraction it was ~50 / ~100 mm. Tried, no better: lr 1e-3 and
-# sdf_alpha 300 at 300-700 steps; omega_0 90 (diverged in the eight-type fit, L_SDF 105), 45 and
-# SIREN width 128 at 4,000 (both generalised worse); 512 pairs instead of 256 at 4,000; a 1 cm
-# instead of 2 cm box margin gained ~1 mm. The thin types are limited by the precision of the fit:
-# a fold model (ID6-CSD1 held out, 512 pairs, 4,000 steps) scores its thin training type ID10-CSD1
-# as badly as the held-out one (5.97 vs copy-input 5.36 mm; its surface a median 3.1 mm off on
-# both, the ID6-CSD1 tube ~1.7 mm too fat), and extraction settings move scores by < 0.3 mm.
+# Measured: the README's reconstruction table (`--experiment recon`).
+
+
 def spread_subset(points: np.ndarray, n: int) -> np.ndarray:
     """The n points (n, 3) of `points` chosen by farthest point sampling: how every scored set is
     reduced to eval_points (the camera's rule for its own cloud)."""

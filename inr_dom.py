@@ -234,7 +234,7 @@ class Config:
     # --- figures (`--experiment figures`) -----------------------------------------------------------
     fig_dir: str = "runs/figures"  # where figures.json and the PNGs go
     fig_episodes: int = 16  # scripted held-out episodes of the latent map and the probe (T = -2, -1, 1, 2 in turn)
-    fig_probe_ridge: float = 100.0  # ridge penalty of the probe's linear read-outs (standardised z, every encoder)
+    fig_probe_ridge: float = 100.0  # ridge penalty of the probe's read-outs (standardised z)
     fig_band: tuple = (0.08, 0.015)  # (d_ID, d_CSD) [m] of the reconstruction panel: no training type
     # ----------------------------------------------------------------------------------------------
     seed: int = 0  # master seed
@@ -1802,7 +1802,8 @@ class BandTaskEnv(gymnasium.Env):
 
 
 def reward_eq5(success: bool, cd: float, alpha: float) -> float:
-    """Eq. (5): R = 100 1[success] - alpha CD(p_t, p_des), its indicator the task's predicate."""
+    """Eq. (5) with the task's success predicate as its indicator, R = 100 1[success] - alpha CD
+    (the paper's indicator is CD <= delta, which cannot see the topology: README, Deviations)."""
     return 100.0 * float(success) - alpha * cd
 
 
@@ -1973,8 +1974,8 @@ class InstallationEnv(BandTaskEnv):
         xy = rotate_xy(circle_centres(band, n), rng.uniform(0, 2 * np.pi)) + centre
         centres = np.column_stack([xy, np.full(n, band.r)])
         u = 2 * np.pi * np.arange(n) / n
-        goal = np.column_stack([(radius + band.r + 1e-4) * np.cos(u), (radius + band.r + 1e-4) * np.sin(u),
-                                np.full(n, band.r)])
+        rim = radius + band.r + 1e-4  # against the wall, 0.1 mm clear of it (no start overlap)
+        goal = np.column_stack([rim * np.cos(u), rim * np.sin(u), np.full(n, band.r)])
         return band, [cylinder], centres, goal, np.array([centre[0], 0.0, 0.08])
 
     def task_state(self):

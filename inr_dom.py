@@ -201,7 +201,7 @@ class Config:
     # --- Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A) ---------------------------
     sac_hidden: tuple[int, ...] = (256, 128, 64)  # actor and critic MLP widths, ReLU (Sec. IV-A)
     sac_critic_layer_norm: bool = True  # LayerNorm in the Q heads (RLPD: bounds Q off the data)
-    sac_bc_weight: float = 0.4  # weight of a BC term on demonstration rows, x mean |Q| (TD3+BC: 1 / 2.5); 0 = off
+    sac_bc_weight: float = 0.4  # BC on demonstration rows x mean |Q| (TD3+BC: 1 / alpha, alpha 2.5); 0 = off
     sac_gamma: float = 0.99  # discount factor
     sac_tau: float = 0.005  # Polyak rate of the target Q heads
     sac_lr_critic: float = 3e-4  # Adam learning rate of the Q heads and the encoder
@@ -214,11 +214,13 @@ class Config:
     sac_utd_ratio: int = 1  # gradient updates per environment step (paper's real robot: 4)
     cl_tau: float = 0.1  # InfoNCE temperature tau (Eq. 6)
     cl_momentum: float = 0.95  # EMA momentum m of the key / target encoder (CURL: 1 - 0.05)
-    cl_weight: float = 1.0  # weight of L_infoNCE added to the critic loss for the encoder
+    cl_lr: float = 3e-4  # Adam rate of the encoder's own InfoNCE step (CURL: the critic's rate)
     cl_batch: int = 16  # contrastive queries per update
     cl_negatives: int = 8  # K negative keys per query (Eq. 6)
     cl_top_m: int = 5  # M episodes kept by d_sg before the DTW search (Sec. III-C)
-    cl_refresh_every: int = 1000  # updates between full re-embeddings of the buffer
+    cl_episodes: int = 4  # |B'|: episodes the queries come from, drawn as the RL batch draws
+    cl_pool: int = 12  # episodes of B searched for positives per update (B' included)
+    cl_frames: int = 8  # observations per episode embedded for d_sg and DTW (first, last, random)
     replay_capacity_episodes: int = 200  # whole episodes kept; the oldest is dropped
     replay_points_dtype: str = "float32"  # storage dtype of point clouds ("float16" halves memory)
     rlpd_demo_fraction: float = 0.5  # share of each batch drawn from demonstrations (RLPD)
@@ -3799,38 +3801,26 @@ def leave_one_out(cfg: Config, band_types=BAND_TYPES, held_out=None, steps: int 
 #   T steps stores T + 1 observations o_0..o_T (the next observation of step t is
 #   o_{t+1}), T actions, rewards and terminated flags (only the last step may be
 #   terminal). Episodes become sampleable when they end.
-# - Key assignment (Sec. III-C): query (i, t) at random; rank the other buffered
-#   episodes by d_sg = z_1^i . z_1^j + z_T^i . z_T^j (larger = more similar) and
-#   keep the top M; the positive episode is the one with the smallest DTW
-#   distance over embedding sequences; t' is the lower median of the time steps
-#   that the DTW path matches to t. Negatives: K clouds drawn uniformly from the
-#   other episodes of the contrastive batch B' (the query episodes), never from i.
-#   Choice: the search uses L2-normalised key-encoder embeddings, so the dot
-#   product is a cosine and d_sg = 2 - (|z_1^i - z_1^j|^2 + |z_T^i - z_T^j|^2)/2,
-#   i.e. "largest dot product" and the paper's "minimal start-and-goal distance"
-#   agree (a raw dot product would favour large-norm embeddings instead).
-#   Sequences cover all T + 1 observations (z_1 = embedding of o_0, z_T of o_T).
-#   As in the paper (B' minus E^i), a negative may come from the positive's
-#   episode at another time step.
-# - EmbeddingCache keeps those sequences (computed by the key encoder) and the
-#   DTW matches, so an update does not re-encode the buffer: new episodes are
-#   embedded when they arrive, all episodes every cl_refresh_every updates
-#   (between refreshes the search mixes slightly stale embeddings, by design).
+# - Key assignment (Sec. III-C), `assign_keys`, one draw per update from its own generator (so
+#   the -cl ablation sees the same RL batches): B holds the online episodes and the
+#   demonstrations; B' and a search pool are drawn from B as the RL batch is (half
+#   demonstrations); a few observations of each pool episode (always o_0 and o_T) are embedded
+#   by the current key encoder, so d_sg and DTW never compare embeddings of different encoders.
+#   Query (i, t) from B'; the positive episode is the top-M by d_sg with the smallest DTW
+#   distance, t' the lower median of the steps DTW matches to t; K negatives from B' without
+#   the query's and the positive's episodes. Embeddings are L2-normalised, so d_sg's dot product
+#   is a cosine and "largest d_sg" is the paper's "minimal start-and-goal distance".
+# - InfoNCE updates the encoder in its own Adam step after the SAC step (CURL's order); the
+#   gradient norms of both losses on the encoder are logged (grad_rl, grad_nce, grad_ratio).
 # - The paper gives no momentum m; cl_momentum = 0.95 is CURL's encoder_tau 0.05
 #   (MoCo's 0.999 would freeze the target critic's encoder for too long).
 # - InfoNCE uses L2-normalised embeddings and tau = 0.1 (MoCo's convention).
 # - Option (Sec. IV-B, RLPD): half of each batch from demonstrations
 #   (sample_mixed); the update-to-data ratio is the caller's loop.
-# - Two additions beyond the paper, both measured at the CPU budget (README):
-#   the Q heads have LayerNorm after each hidden layer (RLPD's fix: without it
-#   Q grew without bound on the demonstration data, actor loss -200..-500 where
-#   returns are <= 100), and the actor loss gets a behaviour-cloning term on the
-#   demonstration rows, weighted by sac_bc_weight x mean|Q| (TD3+BC's
-#   normalisation). sac_bc_weight = 0 and sac_critic_layer_norm = False give
-#   the paper's plain SAC (`--plain-sac`). (A development probe, not a command
-#   here: behaviour cloning alone on the 20 demos, 3,000 steps, solved
-#   installation in 18 of 20 test episodes, sealing (its whole-band start) and
-#   disentanglement in 0 of 20: their experts act on privileged state the cloud shows poorly.)
+# - Two additions beyond the paper: LayerNorm after each hidden layer of the Q heads (RLPD), and
+#   a behaviour-cloning term on the demonstration rows of the actor loss, normalised as TD3+BC
+#   does (sac_bc_weight x mean|Q|). `--plain-sac` removes both; README, Results, measures them.
+# - DemoWatch logs Q on fixed demonstration transitions beside their Monte-Carlo returns.
 # - encoder_factory=None gives a state-only agent (x = s^p) for testing SAC.
 # - Point clouds are stored as float32 by default (200 steps x 256 points x 3 x
 #   4 B = 600 KB per episode); replay_points_dtype = "float16" halves that.
@@ -4082,7 +4072,10 @@ class EpisodeReplay:
             raise ValueError("cannot sample from an empty replay buffer")
         if batch < 1:
             raise ValueError(f"batch must be >= 1, got {batch}")
-        idx = rng.integers(self.n_transitions, size=batch)
+        return self.transitions(rng.integers(self.n_transitions, size=batch))
+
+    def transitions(self, idx: np.ndarray) -> dict:
+        """The transitions at global indices idx (in buffer order), float32 numpy arrays."""
         pos = np.searchsorted(self._starts, idx, side="right") - 1
         t = idx - self._starts[pos]
         eps = [self.episodes[p] for p in pos]
@@ -4136,131 +4129,98 @@ def dtw_time_map(path: list[tuple[int, int]], length: int) -> np.ndarray:
     return p[(lo + hi) // 2, 1]
 
 
-class EmbeddingCache:
-    """Key-encoder embedding sequences of the buffered episodes, plus memoised DTW matches.
+def match_episode(z_seqs: list[np.ndarray], i: int, top_m: int) -> tuple[int, np.ndarray]:
+    """Positive episode j != i for episode i and its time map t -> t' (Sec. III-C): the top-M
+    other episodes by d_sg, then the one with the smallest DTW distance. z_seqs: (T_j, N_z) each."""
+    first = np.stack([z[0] for z in z_seqs])  # (n_ep, N_z)
+    last = np.stack([z[-1] for z in z_seqs])
+    sim = start_goal_similarity(z_seqs[i], first, last)  # (n_ep,)
+    sim[i] = -np.inf
+    candidates = np.argsort(-sim, kind="stable")[:min(top_m, len(z_seqs) - 1)]
+    accs = {int(j): dtw_accumulated_cost(z_seqs[i], z_seqs[j]) for j in candidates}
+    best = min(accs, key=lambda j: accs[j][-1, -1])  # ties: the first by d_sg
+    return best, dtw_time_map(dtw_path(accs[best]), len(z_seqs[i]))
 
-    embed_fn maps clouds (T, N_p, 3) to embeddings (T, N_z); the cache stores them L2-normalised.
-    `sync(buffer, update_step)` drops episodes that left the buffer, embeds new ones, and
-    re-embeds all episodes when cl_refresh_every updates have passed since the last refresh.
-    Matches are valid until the embeddings or the set of episodes change.
+
+def key_frames(n_obs: int, n_frames: int, rng: np.random.Generator) -> np.ndarray:
+    """Observation indices embedded for one episode: o_0 and o_T (d_sg needs them) and
+    n_frames - 2 distinct others drawn uniformly, sorted; every index if the episode is shorter."""
+    if n_obs <= n_frames:
+        return np.arange(n_obs)
+    inner = rng.choice(np.arange(1, n_obs - 1), size=n_frames - 2, replace=False)
+    return np.concatenate([[0], np.sort(inner), [n_obs - 1]])
+
+
+def draw_episodes(is_demo: np.ndarray, lengths: np.ndarray, n: int, demo_fraction: float,
+                  rng: np.random.Generator, exclude: tuple | np.ndarray = ()) -> np.ndarray:
+    """n distinct episodes (indices) drawn as an RL batch draws transitions (sample_mixed):
+    round(demo_fraction n) demonstrations, the rest online, each with probability proportional
+    to its length; a source with too few episodes left is topped up from the other."""
+    free = np.ones(len(lengths), dtype=bool)
+    free[np.asarray(exclude, dtype=np.int64)] = False
+    n_demo_free, n_online_free = int((free & is_demo).sum()), int((free & ~is_demo).sum())
+    n_demo = min(n_demo_free, max(round(demo_fraction * n), n - n_online_free))
+    picks = [np.zeros(0, dtype=np.int64)]
+    for mask, k in ((free & is_demo, n_demo), (free & ~is_demo, min(n_online_free, n - n_demo))):
+        if k > 0:
+            idx = np.flatnonzero(mask)
+            picks.append(rng.choice(idx, size=k, replace=False, p=lengths[idx] / lengths[idx].sum()))
+    return np.concatenate(picks)
+
+
+def assign_keys(online: EpisodeReplay, demos: EpisodeReplay, embed_fn: Callable[[np.ndarray], np.ndarray],
+                rng: np.random.Generator, cfg: Config) -> dict:
+    """Queries and their positive and negative keys for one InfoNCE step (Sec. III-C, Eq. 6).
+
+    B is the online episodes and the demonstrations (which move the band, so DTW has something to
+    align). B' (cfg.cl_episodes) and a search pool (cfg.cl_pool, B' included) are drawn from B as
+    the RL batch is drawn; cfg.cl_frames observations of each pool episode are embedded now by
+    embed_fn (the current key encoder), so every embedding compared is of one encoder. A query is
+    an embedded observation of a B' episode; its positive is the DTW-matched observation of the
+    pool episode that match_episode picks; negatives are embedded observations of B' episodes
+    other than the query's and the positive's (of the pool if B' has none).
+    Returns "query" clouds (B, N_p, 3), key embeddings "positive_z" (B, N_z) and "negative_z"
+    (B, K, N_z), the episode ids and observation indices of all three, and the ids of B'
+    ("batch_episodes"; demonstrations have ids -1 - their demo buffer id).
     """
+    episodes = demos.episodes + online.episodes
+    if len(episodes) < 3:
+        raise ValueError("key assignment needs three episodes in B (query, positive, negative)")
+    ids = np.array([-1 - e for e in demos.episode_ids] + list(online.episode_ids))
+    is_demo = np.arange(len(episodes)) < len(demos)
+    lengths = np.array([len(e["actions"]) for e in episodes], dtype=np.float64)
+    batch = draw_episodes(is_demo, lengths, min(cfg.cl_episodes, len(episodes)), cfg.rlpd_demo_fraction, rng)
+    rest = draw_episodes(is_demo, lengths, min(cfg.cl_pool, len(episodes)) - len(batch),
+                         cfg.rlpd_demo_fraction, rng, exclude=batch)
+    pool = np.concatenate([batch, rest])  # B' first
+    frames = [key_frames(int(lengths[e]) + 1, cfg.cl_frames, rng) for e in pool]
+    clouds = np.concatenate([episodes[e]["points"][f] for e, f in zip(pool, frames)]).astype(np.float32)
+    z = np.asarray(embed_fn(clouds), dtype=np.float64)  # (sum of frames, N_z)
+    z /= np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-12)
+    offsets = np.cumsum([0] + [len(f) for f in frames])
+    z_seqs = [z[offsets[e]:offsets[e + 1]] for e in range(len(pool))]
+    matches = [match_episode(z_seqs, a, cfg.cl_top_m) for a in range(len(batch))]
 
-    def __init__(self, embed_fn: Callable[[np.ndarray], np.ndarray], refresh_every: int):
-        if refresh_every < 1:
-            raise ValueError(f"refresh_every must be >= 1, got {refresh_every}")
-        self.embed_fn = embed_fn
-        self.refresh_every = refresh_every
-        self.ids: list[int] = []
-        self._z: dict[int, np.ndarray] = {}
-        self._last_refresh: int | None = None
-        self._matches: dict[tuple[int, int], tuple[int, np.ndarray]] = {}
-        self._first = self._last = np.zeros((0, 0))
-        self.n_embedded = 0  # episodes embedded so far (for tests and logs)
-
-    def _embed(self, points: np.ndarray) -> np.ndarray:
-        z = np.asarray(self.embed_fn(points), dtype=np.float64)
-        if z.ndim != 2 or z.shape[0] != points.shape[0] or not np.isfinite(z).all():
-            raise ValueError(f"embed_fn must return finite (T, N_z) with T = {points.shape[0]}, got {z.shape}")
-        self.n_embedded += 1
-        return z / np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-12)
-
-    def sync(self, buffer: EpisodeReplay, update_step: int) -> None:
-        refresh = self._last_refresh is None or update_step - self._last_refresh >= self.refresh_every
-        if refresh:
-            self._last_refresh = update_step
-        ids = list(buffer.episode_ids)
-        changed = refresh or ids != self.ids
-        z = {}
-        for pos, eid in enumerate(ids):
-            z[eid] = self._embed(buffer.points_sequence(pos)) if refresh or eid not in self._z else self._z[eid]
-        self._z, self.ids = z, ids
-        if changed:
-            self._reindex()
-
-    def _reindex(self) -> None:
-        """Forget the DTW matches; stack the first and last embeddings of every episode."""
-        self._matches = {}
-        self._first = np.stack([self._z[e][0] for e in self.ids]) if self.ids else np.zeros((0, 0))
-        self._last = np.stack([self._z[e][-1] for e in self.ids]) if self.ids else np.zeros((0, 0))
-
-    def embeddings(self, episode_id: int) -> np.ndarray:
-        return self._z[episode_id]
-
-    def state_dict(self) -> dict:
-        """The embeddings and the refresh clock (the DTW matches are recomputed on demand)."""
-        return {"ids": list(self.ids), "z": dict(self._z), "last_refresh": self._last_refresh,
-                "n_embedded": self.n_embedded}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.ids, self._z = list(state["ids"]), dict(state["z"])
-        self._last_refresh, self.n_embedded = state["last_refresh"], state["n_embedded"]
-        self._reindex()
-
-    def match(self, episode_id: int, top_m: int) -> tuple[int, np.ndarray]:
-        """Positive episode for episode_id and its time map t -> t' (Sec. III-C).
-
-        Top-M other episodes by d_sg, then the smallest DTW distance over embedding sequences.
-        """
-        key = (episode_id, top_m)
-        if key in self._matches:
-            return self._matches[key]
-        if len(self.ids) < 2:
-            raise ValueError("key assignment needs at least two episodes in the buffer")
-        i = self.ids.index(episode_id)
-        z_i = self._z[episode_id]
-        sim = start_goal_similarity(z_i, self._first, self._last)  # (n_ep,)
-        sim[i] = -np.inf
-        candidates = np.argsort(-sim, kind="stable")[:min(top_m, len(self.ids) - 1)]
-        best_acc, best_j = None, -1
-        for j in candidates:
-            acc = dtw_accumulated_cost(z_i, self._z[self.ids[j]])
-            if best_acc is None or acc[-1, -1] < best_acc[-1, -1]:
-                best_acc, best_j = acc, int(j)
-        result = (self.ids[best_j], dtw_time_map(dtw_path(best_acc), len(z_i)))
-        self._matches[key] = result
-        return result
-
-
-def assign_keys(buffer: EpisodeReplay, embed_cache: EmbeddingCache, rng: np.random.Generator,
-                cfg: Config) -> dict:
-    """Query, positive and negative clouds for one InfoNCE step (Sec. III-C, Eq. 6).
-
-    Draws cfg.cl_batch queries (episode uniform, observation index uniform); their episodes form
-    the batch B'. Returns float32 arrays "query" (B, N_p, 3), "positive" (B, N_p, 3), "negatives"
-    (B, K, N_p, 3) and the episode ids / observation indices of each ("query_episode", "query_t",
-    "positive_episode", "positive_t", "negative_episode" (B, K), "negative_t" (B, K)).
-    """
-    n = len(buffer)
-    if n < 2:
-        raise ValueError("key assignment needs at least two episodes in the buffer")
-    if embed_cache.ids != buffer.episode_ids:
-        raise ValueError("EmbeddingCache is out of sync with the buffer: call embed_cache.sync(buffer, step)")
     B, K = cfg.cl_batch, cfg.cl_negatives
-    n_obs = np.array([buffer.episode_length(p) + 1 for p in range(n)])
-    q_pos = rng.integers(n, size=B)
-    q_t = (rng.random(B) * n_obs[q_pos]).astype(np.int64)
-    id_to_pos = {eid: p for p, eid in enumerate(buffer.episode_ids)}
-    p_pos, p_t = np.empty(B, dtype=np.int64), np.empty(B, dtype=np.int64)
+    q_ep = rng.integers(len(batch), size=B)  # pool index of each query's episode
+    q_f = (rng.random(B) * np.array([len(frames[a]) for a in q_ep])).astype(np.int64)
+    p_ep = np.array([matches[a][0] for a in q_ep])
+    p_f = np.array([matches[a][1][f] for a, f in zip(q_ep, q_f)])
+    owner = np.repeat(np.arange(len(pool)), np.diff(offsets))  # pool episode of each embedded row
+    n_row = np.empty((B, K), dtype=np.int64)
     for b in range(B):
-        match_id, t_map = embed_cache.match(buffer.episode_ids[q_pos[b]], cfg.cl_top_m)
-        p_pos[b], p_t[b] = id_to_pos[match_id], t_map[q_t[b]]
-    batch_eps = np.unique(q_pos)
-    n_pos = np.empty((B, K), dtype=np.int64)
-    for b in range(B):
-        others = batch_eps[batch_eps != q_pos[b]]
-        if others.size == 0:  # every query fell in one episode: use the rest of the buffer
-            others = np.delete(np.arange(n), q_pos[b])
-        n_pos[b] = rng.choice(others, size=K)
-    n_t = (rng.random((B, K)) * n_obs[n_pos]).astype(np.int64)
-    ids = np.asarray(buffer.episode_ids)
-    N = buffer.n_points
+        allowed = (owner != q_ep[b]) & (owner != p_ep[b])
+        in_batch = allowed & (owner < len(batch))
+        n_row[b] = rng.choice(np.flatnonzero(in_batch if in_batch.any() else allowed), size=K)
+    q_row, p_row = offsets[q_ep] + q_f, offsets[p_ep] + p_f
+    row_episode = ids[pool[owner]]
+    row_t = np.concatenate(frames)
     return {
-        "query": buffer.gather_points(q_pos, q_t),
-        "positive": buffer.gather_points(p_pos, p_t),
-        "negatives": buffer.gather_points(n_pos.ravel(), n_t.ravel()).reshape(B, K, N, 3),
-        "query_episode": ids[q_pos], "query_t": q_t,
-        "positive_episode": ids[p_pos], "positive_t": p_t,
-        "negative_episode": ids[n_pos], "negative_t": n_t,
+        "query": clouds[q_row], "positive_z": z[p_row].astype(np.float32),  # (B, N_p, 3), (B, N_z)
+        "negative_z": z[n_row].astype(np.float32),  # (B, K, N_z)
+        "query_episode": row_episode[q_row], "query_t": row_t[q_row],
+        "positive_episode": row_episode[p_row], "positive_t": row_t[p_row],
+        "negative_episode": row_episode[n_row], "negative_t": row_t[n_row], "batch_episodes": ids[batch],
     }
 
 
@@ -4347,6 +4307,7 @@ class SACAgent:
         self.encoder_target = copy.deepcopy(self.encoder).requires_grad_(False) if self.has_encoder else None
         critic_params = list(self.critic.parameters()) + (list(self.encoder.parameters()) if self.has_encoder else [])
         self.critic_opt = torch.optim.Adam(critic_params, lr=cfg.sac_lr_critic)
+        self.cl_opt = torch.optim.Adam(self.encoder.parameters(), lr=cfg.cl_lr) if self.has_encoder else None
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.sac_lr_actor)
         self.log_alpha = torch.tensor(math.log(cfg.sac_init_alpha), requires_grad=True)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.sac_lr_alpha)
@@ -4390,7 +4351,7 @@ class SACAgent:
 
     @torch.no_grad()
     def key_embeddings(self, points: np.ndarray, chunk: int = 256) -> np.ndarray:
-        """Key-encoder embeddings of clouds (T, N_p, 3) -> (T, N_z), for EmbeddingCache."""
+        """Key-encoder embeddings of clouds (T, N_p, 3) -> (T, N_z), for assign_keys."""
         if not self.has_encoder:
             raise ValueError("a state-only agent has no encoder")
         pts = torch.as_tensor(np.asarray(points, dtype=np.float32))
@@ -4434,48 +4395,42 @@ class SACAgent:
     def actor_loss(self, proprio: torch.Tensor, z: torch.Tensor | None, demo_actions: torch.Tensor | None = None,
                    demo: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """E[alpha log pi - min Q] on a detached z (the actor never updates the encoder), plus, on
-        the demonstration rows (demo (B,) = 1), sac_bc_weight x mean|Q| x |tanh(mean) - a_demo|^2
-        (TD3+BC's normalisation: the BC term keeps its weight relative to Q whatever the reward scale)."""
+        the demonstration rows (demo (B,) = 1), sac_bc_weight x mean|Q| x mean_A (tanh(mean) - a_demo)^2
+        (TD3+BC: lambda = alpha / mean|Q| on Q, i.e. 1 / alpha = 0.4 on BC; the weight holds whatever the reward scale)."""
         x = proprio if z is None else torch.cat([proprio, z.detach()], dim=-1)
         a, logp = self.actor.sample(x, self.generator)
         q = torch.min(*self.critic(x, a))
         loss = (self.alpha * logp - q).mean()
         if demo is not None and self.cfg.sac_bc_weight > 0 and demo.sum() > 0:
-            error = (torch.tanh(self.actor(x)[0]) - demo_actions).pow(2).sum(-1)  # (B,)
+            error = (torch.tanh(self.actor(x)[0]) - demo_actions).pow(2).mean(-1)  # (B,) TD3+BC's mse
             bc = (error * demo).sum() / demo.sum()
             loss = loss + self.cfg.sac_bc_weight * q.abs().mean().detach() * bc
         return loss, logp
 
     def contrastive_loss(self, cb: dict) -> torch.Tensor:
-        """InfoNCE (Eq. 6): queries by the online encoder, keys by the EMA key encoder."""
+        """InfoNCE (Eq. 6): queries by the online encoder; the keys came from the key encoder."""
         query = torch.as_tensor(np.asarray(cb["query"], dtype=np.float32))
-        positive = torch.as_tensor(np.asarray(cb["positive"], dtype=np.float32))
-        negatives = torch.as_tensor(np.asarray(cb["negatives"], dtype=np.float32))
-        if query.ndim != 3 or positive.shape != query.shape or negatives.ndim != 4 \
-                or negatives.shape[0] != query.shape[0] or negatives.shape[2:] != query.shape[1:]:
-            raise ValueError(f"contrastive batch must be query/positive (B, N_p, 3) and negatives (B, K, N_p, 3), "
-                             f"got {tuple(query.shape)}, {tuple(positive.shape)}, {tuple(negatives.shape)}")
-        B, K = negatives.shape[:2]
-        z_q = self._z(self.encoder, query)
-        with torch.no_grad():
-            z_pos = self._z(self.encoder_target, positive)
-            z_neg = self._z(self.encoder_target, negatives.reshape(B * K, *negatives.shape[2:])).reshape(B, K, -1)
-        return info_nce(z_q, z_pos, z_neg, self.cfg.cl_tau)
+        z_pos = torch.as_tensor(np.asarray(cb["positive_z"], dtype=np.float32))
+        z_neg = torch.as_tensor(np.asarray(cb["negative_z"], dtype=np.float32))
+        if query.ndim != 3 or query.shape[2] != 3:
+            raise ValueError(f"contrastive batch: query must be (B, N_p, 3), got {tuple(query.shape)}")
+        return info_nce(self._z(self.encoder, query), z_pos, z_neg, self.cfg.cl_tau)
+
+    def _encoder_grad_norm(self) -> float:
+        return torch.linalg.vector_norm(torch.stack(
+            [p.grad.norm() for p in self.encoder.parameters() if p.grad is not None])).item()
 
     def update(self, batch: dict, contrastive_batch: dict | None = None) -> dict:
-        """One SAC (+ InfoNCE) gradient step. Returns losses as floats ("infonce" only if given)."""
+        """One SAC step, then (given keys) the encoder's own InfoNCE step, as CURL orders them.
+        Returns losses as floats and, with keys, the encoder gradient norms of both losses."""
         cfg = self.cfg
         t = self._tensors(batch)
         critic_loss, z = self.critic_loss(t)
-        loss, logs = critic_loss, {"critic_loss": critic_loss.item()}
-        if contrastive_batch is not None:
-            if not self.has_encoder:
-                raise ValueError("a state-only agent cannot take a contrastive batch")
-            nce = self.contrastive_loss(contrastive_batch)
-            loss = loss + cfg.cl_weight * nce
-            logs["infonce_loss"] = nce.item()
         self.critic_opt.zero_grad()
-        loss.backward()
+        critic_loss.backward()
+        logs = {"critic_loss": critic_loss.item()}
+        if self.has_encoder:
+            logs["grad_rl"] = self._encoder_grad_norm()
         self.critic_opt.step()
 
         actor_loss, logp = self.actor_loss(t["proprio"], z, t["actions"], t.get("demo"))
@@ -4487,6 +4442,16 @@ class SACAgent:
         self.alpha_opt.zero_grad()
         alpha_loss.backward()
         self.alpha_opt.step()
+
+        if contrastive_batch is not None:
+            if not self.has_encoder:
+                raise ValueError("a state-only agent cannot take a contrastive batch")
+            nce = self.contrastive_loss(contrastive_batch)
+            self.cl_opt.zero_grad()
+            nce.backward()
+            logs.update(infonce_loss=nce.item(), grad_nce=self._encoder_grad_norm())
+            logs["grad_ratio"] = logs["grad_rl"] / max(logs["grad_nce"], 1e-12)
+            self.cl_opt.step()
 
         ema_update(self.critic_target, self.critic, 1.0 - cfg.sac_tau)
         if self.has_encoder:
@@ -4611,7 +4576,8 @@ def agent_state(agent: SACAgent) -> dict:
     if agent.has_encoder:
         modules.update(encoder=agent.encoder, encoder_target=agent.encoder_target)
     return {"modules": {k: v.state_dict() for k, v in modules.items()},
-            "optims": {k: getattr(agent, k).state_dict() for k in ("critic_opt", "actor_opt", "alpha_opt")},
+            "optims": {k: getattr(agent, k).state_dict() for k in ("critic_opt", "actor_opt", "alpha_opt", "cl_opt")
+                       if getattr(agent, k) is not None},
             "log_alpha": agent.log_alpha.detach().clone(), "generator": agent.generator.get_state(),
             "n_updates": agent.n_updates}
 
@@ -4625,6 +4591,38 @@ def load_agent_state(agent: SACAgent, state: dict) -> None:
         agent.log_alpha.copy_(state["log_alpha"])
     agent.generator.set_state(state["generator"])
     agent.n_updates = state["n_updates"]
+
+
+class DemoWatch:
+    """Per-episode diagnostics on 64 fixed demonstration transitions (never trained on more than
+    the rest): Q of the online critic beside the Monte-Carlo return, and the key encoder's drift
+    since the last call, 1 - cos of its embeddings (what a key cache refreshed once per episode
+    would be off by; assign_keys embeds fresh, so its own keys have none)."""
+
+    def __init__(self, demos: EpisodeReplay, cfg: Config, n: int = 64):
+        idx = np.random.default_rng([cfg.seed, 2]).integers(demos.n_transitions, size=n)
+        mc = np.concatenate([discounted_returns(e["rewards"], cfg.sac_gamma) for e in demos.episodes])
+        self.batch, self.mc = demos.transitions(idx), mc[idx]
+        self.previous = None
+
+    @torch.no_grad()
+    def __call__(self, agent: SACAgent) -> dict:
+        t = agent._tensors(self.batch)
+        x = agent._features(t["proprio"], t["points"], agent.encoder)
+        q = torch.min(*agent.critic(x, t["actions"])).numpy()
+        z = F.normalize(torch.as_tensor(agent.key_embeddings(self.batch["points"])), dim=-1).numpy()
+        drift = float("nan") if self.previous is None else float(1.0 - (z * self.previous).sum(1).mean())
+        self.previous = z
+        return {"q_demo": float(q.mean()), "mc_demo": float(self.mc.mean()), "key_drift": drift}
+
+
+def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
+    """G_t = sum_k gamma^k r_(t+k) to the episode's end. (T,)"""
+    g, out = 0.0, np.empty(len(rewards))
+    for t in range(len(rewards) - 1, -1, -1):
+        g = rewards[t] + gamma * g
+        out[t] = g
+    return out
 
 
 def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "runs",
@@ -4654,8 +4652,9 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
         demo_env = make_env(task, cfg)
         rec, _, _ = record_episode(demo_env, expert_policy(demo_env), seed=cfg.ft_demo_seed + d)
         demos.add_episode(**rec.arrays())
-    cache = EmbeddingCache(agent.key_embeddings, cfg.cl_refresh_every)
-    rng = np.random.default_rng(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)  # warm-up actions and RL batches
+    key_rng = np.random.default_rng([cfg.seed, 1])  # key assignment only: -cl sees the same RL batches
+    watch = DemoWatch(demos, cfg) if len(demos) else None
     step, episode = 0, 0
     logs, recent = {}, []  # recent: (success, return) of each finished training episode
     kind = f"stage2-{task}-{ablation}"
@@ -4665,11 +4664,11 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
         state = load_checkpoint(ckpt_path, cfg, kind=kind)
         load_agent_state(agent, state["agent"])
         online.load_state_dict(state["online"])
-        if "cache" in state:  # (checkpoints of older versions lack it: the cache is rebuilt)
-            cache.load_state_dict(state["cache"])
-        rng.bit_generator.state = state["rng"]
+        rng.bit_generator.state, key_rng.bit_generator.state = state["rng"], state["key_rng"]
         step, episode = state["step"], state["episode"]
         logs, recent = dict(state.get("logs", {})), list(state.get("recent", []))
+        if watch:
+            watch(agent)  # its reference: the key encoder at the checkpoint's boundary
         _truncate_metrics(Path(metrics_path), step)  # lines of episodes after the checkpoint go
         log(f"resumed from {ckpt_path} at step {step}, episode {episode}")
     elif os.path.exists(metrics_path):
@@ -4679,8 +4678,8 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
         """Everything a resume needs, copied at an episode boundary: what a checkpoint holds.
         Resuming from it continues the run bit for bit."""
         return {"kind": kind, "config": asdict(cfg), "agent": copy.deepcopy(agent_state(agent)),
-                "online": online.state_dict(), "cache": cache.state_dict(),
-                "rng": rng.bit_generator.state, "step": step, "episode": episode,
+                "online": online.state_dict(), "rng": rng.bit_generator.state,
+                "key_rng": key_rng.bit_generator.state, "step": step, "episode": episode,
                 "logs": dict(logs), "recent": list(recent)}
 
     progress = Progress(cfg.ft_steps, cfg.log_every_s, log, start=step)
@@ -4708,10 +4707,8 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
                     for _ in range(cfg.sac_utd_ratio):
                         batch = (sample_mixed(online, demos, cfg.sac_batch_size, rng, cfg.rlpd_demo_fraction)
                                  if len(demos) else online.sample_transitions(cfg.sac_batch_size, rng))
-                        keys = None
-                        if use_cl and len(online) >= 2:
-                            cache.sync(online, agent.n_updates)
-                            keys = assign_keys(online, cache, rng, cfg)
+                        keys = (assign_keys(online, demos, agent.key_embeddings, key_rng, cfg)
+                                if use_cl and len(online) + len(demos) >= 3 else None)
                         logs = agent.update(batch, keys)
                 progress(step, **recent_metrics(), **logs)
                 if terminated or truncated or step >= cfg.ft_steps:
@@ -4722,7 +4719,7 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
             with open(metrics_path, "a") as f:
                 f.write(json.dumps({"step": step, "episode": episode, "return": ret,
                                     "success": bool(info["success"]), "cd_check": bool(info["cd_check"]),
-                                    "cd": info["cd"], **logs}) + "\n")
+                                    "cd": info["cd"], **logs, **(watch(agent) if watch else {})}) + "\n")
             boundary = boundary_state()
             if episode % cfg.checkpoint_every_episodes == 0:
                 save_checkpoint(ckpt_path, boundary)
@@ -4813,22 +4810,20 @@ def bench_sac(cfg: Config, updates: int = 30, action_dim: int = 4) -> dict:
     agent = SACAgent(PROPRIO_DIM, action_dim, cfg, lambda: FramedEncoder(cfg).eval(), seed=cfg.seed)
     buffer = EpisodeReplay.from_config(cfg, PROPRIO_DIM, action_dim, cfg.n_points)
     T = cfg.max_episode_steps
-    for _ in range(4):
+    no_demos = EpisodeReplay.from_config(cfg, PROPRIO_DIM, action_dim, cfg.n_points)
+    for _ in range(max(cfg.cl_pool, 3)):
         buffer.add_episode(proprio=rng.normal(size=(T + 1, PROPRIO_DIM)).astype(np.float32),
                            points=rng.uniform(-0.1, 0.1, size=(T + 1, cfg.n_points, 3)).astype(np.float32),
                            actions=rng.uniform(-1, 1, size=(T, action_dim)).astype(np.float32),
                            rewards=rng.normal(size=T).astype(np.float32), terminated=np.zeros(T, dtype=bool))
-    cache = EmbeddingCache(agent.key_embeddings, cfg.cl_refresh_every)
-    cache.sync(buffer, 0)
-    assign_keys(buffer, cache, rng, cfg)  # the DTW matches, memoised from here on (as in training)
-    split = {"sampling": 0.0, "gradient step": 0.0}
+    split = {"sampling and key assignment": 0.0, "gradient steps": 0.0}
     for _ in range(updates):
         t0 = time.perf_counter()
-        batch, keys = buffer.sample_transitions(cfg.sac_batch_size, rng), assign_keys(buffer, cache, rng, cfg)
+        batch, keys = buffer.sample_transitions(cfg.sac_batch_size, rng), assign_keys(buffer, no_demos, agent.key_embeddings, rng, cfg)
         t1 = time.perf_counter()
         agent.update(batch, keys)
-        split["sampling"] += t1 - t0
-        split["gradient step"] += time.perf_counter() - t1
+        split["sampling and key assignment"] += t1 - t0
+        split["gradient steps"] += time.perf_counter() - t1
     return {"updates_per_s": updates / sum(split.values()),
             "ms_per_update": {k: 1e3 * v / updates for k, v in split.items()}}
 
@@ -5214,7 +5209,7 @@ SMOKE = {  # `--smoke`: every stage at a tiny size, end to end in well under a m
     "pretrain_batch": 2, "pretrain_log_every": 2, "pretrain_ckpt_every": 2, "eval_points": 32,
     "eval_samples": 2, "ft_steps": 60, "ft_warmup": 20, "ft_demos": 1, "ft_eval_episodes": 2,
     "max_episode_steps": 20, "sac_batch_size": 16, "cl_batch": 4, "cl_negatives": 2, "cl_top_m": 2,
-    "replay_capacity_episodes": 10, "log_every_s": 1.0, "data_cache_dir": "runs/smoke/data"}
+    "cl_pool": 4, "cl_frames": 4, "replay_capacity_episodes": 10, "log_every_s": 1.0, "data_cache_dir": "runs/smoke/data"}
 
 
 def run_pipeline(task: str, cfg: Config, ablation: str, out_dir: str, resume: bool,

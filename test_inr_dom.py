@@ -1666,7 +1666,8 @@ def test_critic_has_layer_norm_and_actor_has_none():
 
 
 def test_bc_term_matches_hand_computation_on_demo_rows():
-    """actor loss = SAC loss + w mean|Q| x mean over demo rows of |tanh(mean) - a_demo|^2."""
+    """actor loss = SAC loss + w mean|Q| x mean over demo rows and action dims of (tanh(mean) - a_demo)^2
+    (TD3+BC's F.mse_loss)."""
     cfg = CFG.replace(sac_bc_weight=0.7)
     agent = m.SACAgent(3, 2, cfg, seed=0)
     x = torch.randn(6, 3, generator=torch.Generator().manual_seed(1))
@@ -1677,7 +1678,7 @@ def test_bc_term_matches_hand_computation_on_demo_rows():
     agent.generator.set_state(state)  # the same policy noise
     a, logp = agent.actor.sample(x, agent.generator)
     q = torch.min(*agent.critic(x, a))
-    err = ((torch.tanh(agent.actor(x)[0]) - a_demo) ** 2).sum(-1)
+    err = ((torch.tanh(agent.actor(x)[0]) - a_demo) ** 2).mean(-1)
     expected = (agent.alpha * logp - q).mean() + 0.7 * q.abs().mean() * err[demo > 0].mean()
     assert with_bc.item() == pytest.approx(expected.item(), rel=1e-6)
     agent.generator.set_state(state)
@@ -1717,128 +1718,136 @@ def naive_match(z_seqs, i, top_m):
 def test_match_agrees_with_naive_search():
     rng = np.random.default_rng(9)
     buf, _ = filled_buffer(rng, 8)
-    encoder = TinyPointNet(8)
-    cache = m.EmbeddingCache(encoder_embed_fn(encoder), refresh_every=100)
-    cache.sync(buf, 0)
-    z_seqs = [encoder_embed_fn(encoder)(buf.points_sequence(p)) for p in range(len(buf))]
+    embed = encoder_embed_fn(TinyPointNet(8))
+    z_seqs = [embed(buf.points_sequence(p)) for p in range(len(buf))]
+    normed = [z / np.linalg.norm(z, axis=1, keepdims=True) for z in z_seqs]
     for i in range(len(buf)):
         j, t_map = naive_match(z_seqs, i, top_m=3)
-        got_id, got_map = cache.match(buf.episode_ids[i], 3)
-        assert got_id == buf.episode_ids[j]
-        assert got_map.tolist() == t_map
+        got_j, got_map = m.match_episode(normed, i, 3)
+        assert got_j == j and got_map.tolist() == t_map
+
+
+def key_setup(n_online=6, n_demos=0, seed=10, **cfg_changes):
+    rng = np.random.default_rng(seed)
+    online, _ = filled_buffer(rng, n_online)
+    demos, _ = filled_buffer(rng, n_demos) if n_demos else (m.EpisodeReplay(50, 14, 2, 16, "float32"), None)
+    encoder = TinyPointNet(8)
+    cfg = replace(m.Config(), **{"cl_batch": 32, "cl_negatives": 5, "cl_top_m": 3, **cfg_changes})
+    return online, demos, encoder, cfg
+
+
+def cloud_of(online, demos, episode_id, t):
+    buf, eid = (demos, -1 - episode_id) if episode_id < 0 else (online, episode_id)
+    return buf.points_sequence(buf.episode_ids.index(eid))[t]
+
+
+def test_keys_are_the_current_key_encoders_embeddings_of_their_clouds():
+    """Item 1 of issue 16: every key embedding assign_keys returns is the embedding, by the encoder
+    it was given now, of the cloud its ids name; the query cloud too."""
+    online, demos, encoder, cfg = key_setup(n_online=5, n_demos=4)
+    keys = m.assign_keys(online, demos, encoder_embed_fn(encoder), np.random.default_rng(0), cfg)
+    unit = encoder_embed_fn(encoder)
+    for b in (0, 7, 31):
+        np.testing.assert_array_equal(keys["query"][b], cloud_of(online, demos, keys["query_episode"][b],
+                                                                 keys["query_t"][b]))
+        for z, e, t in ((keys["positive_z"][b], keys["positive_episode"][b], keys["positive_t"][b]),
+                        (keys["negative_z"][b, 2], keys["negative_episode"][b, 2], keys["negative_t"][b, 2])):
+            ref = unit(cloud_of(online, demos, e, t)[None])[0]
+            np.testing.assert_allclose(z, ref / np.linalg.norm(ref), rtol=1e-5, atol=1e-6)
 
 
 def test_duplicate_episode_is_the_positive_at_the_same_time():
-    rng = np.random.default_rng(10)
-    buf, episodes = filled_buffer(rng, 6)
-    dup_id = buf.add_episode(**copy.deepcopy(episodes[2]))
-    orig_id = buf.episode_ids[2]
-    cache = m.EmbeddingCache(encoder_embed_fn(TinyPointNet(8)), refresh_every=100)
-    cache.sync(buf, 0)
-    T1 = len(episodes[2]["actions"]) + 1
-    for query, other in ((orig_id, dup_id), (dup_id, orig_id)):
-        match_id, t_map = cache.match(query, 3)
-        assert match_id == other and t_map.tolist() == list(range(T1))
-    cfg = replace(m.Config(), cl_batch=64, cl_negatives=5, cl_top_m=3)
-    keys = m.assign_keys(buf, cache, np.random.default_rng(11), cfg)
+    online, demos, encoder, cfg = key_setup(cl_frames=20, cl_pool=20, cl_episodes=7)
+    episodes = [{k: online.episodes[2][k] for k in ("proprio", "actions", "rewards", "terminated", "points")}]
+    dup_id, orig_id = online.add_episode(**copy.deepcopy(episodes[0])), online.episode_ids[2]
+    keys = m.assign_keys(online, demos, encoder_embed_fn(encoder), np.random.default_rng(11), cfg)
     hit = np.isin(keys["query_episode"], [orig_id, dup_id])
     assert hit.sum() > 0
     assert np.all(keys["positive_episode"][hit] + keys["query_episode"][hit] == orig_id + dup_id)
     assert np.array_equal(keys["positive_t"][hit], keys["query_t"][hit])
-    np.testing.assert_array_equal(keys["positive"][hit], keys["query"][hit])
-    # shapes, negatives never from the query's own episode, and always from the batch B'
-    assert keys["query"].shape == (64, 16, 3) and keys["negatives"].shape == (64, 5, 16, 3)
-    assert np.all(keys["negative_episode"] != keys["query_episode"][:, None])
-    assert set(keys["negative_episode"].ravel()) <= set(keys["query_episode"])
-    pos = {eid: p for p, eid in enumerate(buf.episode_ids)}
-    b, k = 7, 3
-    np.testing.assert_array_equal(
-        keys["negatives"][b, k],
-        buf.points_sequence(pos[keys["negative_episode"][b, k]])[keys["negative_t"][b, k]])
+    assert keys["query"].shape == (32, 16, 3) and keys["negative_z"].shape == (32, 5, 8)
 
 
-def test_assign_keys_is_deterministic_and_checks_sync():
-    rng = np.random.default_rng(12)
-    buf, _ = filled_buffer(rng, 4)
-    cache = m.EmbeddingCache(encoder_embed_fn(TinyPointNet(8)), refresh_every=100)
-    cfg = replace(m.Config(), cl_batch=8, cl_negatives=3, cl_top_m=2)
-    with pytest.raises(ValueError, match="out of sync"):
-        m.assign_keys(buf, cache, np.random.default_rng(0), cfg)
-    cache.sync(buf, 0)
-    k1 = m.assign_keys(buf, cache, np.random.default_rng(0), cfg)
-    k2 = m.assign_keys(buf, cache, np.random.default_rng(0), cfg)
+def test_negatives_come_from_b_prime_without_the_query_and_positive_episodes():
+    """Item 3 of issue 16 (a negative from the positive's episode is a near-copy of the positive)."""
+    online, demos, encoder, cfg = key_setup(n_online=30, n_demos=6, cl_batch=12, cl_negatives=6,
+                                            cl_episodes=4, cl_pool=10, cl_top_m=3)
+    rng, embed = np.random.default_rng(3), encoder_embed_fn(encoder)
+    seen_positive_in_batch = 0
+    for _ in range(20):
+        keys = m.assign_keys(online, demos, embed, rng, cfg)
+        batch = set(keys["batch_episodes"].tolist())
+        assert len(batch) == 4 and set(keys["query_episode"].tolist()) <= batch
+        for b in range(cfg.cl_batch):
+            negatives = set(keys["negative_episode"][b].tolist())
+            assert keys["query_episode"][b] not in negatives
+            assert keys["positive_episode"][b] not in negatives
+            assert keys["positive_episode"][b] != keys["query_episode"][b]
+            assert negatives <= batch  # B' has 4 episodes: there is always one left
+            seen_positive_in_batch += keys["positive_episode"][b] in batch
+    assert seen_positive_in_batch > 0  # the positive's exclusion was exercised
+
+
+def test_key_buffer_holds_the_demonstrations_drawn_as_the_rl_batch_draws():
+    """Item 2 of issue 16: B' and the pool are half demonstrations (rlpd_demo_fraction), so
+    queries and positives come from demonstrations too; with no demos, all online."""
+    online, demos, encoder, cfg = key_setup(n_online=12, n_demos=12, cl_episodes=4, cl_pool=8)
+    rng, embed = np.random.default_rng(4), encoder_embed_fn(encoder)
+    queries, positives = [], []
+    for _ in range(30):
+        keys = m.assign_keys(online, demos, embed, rng, cfg)
+        assert (keys["batch_episodes"] < 0).sum() == 2
+        queries += keys["query_episode"].tolist()
+        positives += keys["positive_episode"].tolist()
+    assert 0.3 < np.mean(np.array(queries) < 0) < 0.7 and 0.2 < np.mean(np.array(positives) < 0) < 0.8
+    none = m.EpisodeReplay(50, 14, 2, 16, "float32")
+    keys = m.assign_keys(online, none, embed, rng, cfg)
+    assert (keys["query_episode"] >= 0).all() and (keys["positive_episode"] >= 0).all()
+
+
+def test_draw_episodes_is_length_weighted_distinct_and_tops_up():
+    is_demo = np.array([True, True, False, False, False])
+    lengths = np.array([1.0, 3.0, 5.0, 5.0, 90.0])
+    rng = np.random.default_rng(0)
+    draws = np.array([m.draw_episodes(is_demo, lengths, 2, 0.5, rng) for _ in range(2000)])
+    assert all(len(set(d)) == 2 and is_demo[d[0]] and not is_demo[d[1]] for d in draws)
+    assert np.mean(draws[:, 0] == 1) == pytest.approx(0.75, abs=0.04)
+    assert np.mean(draws[:, 1] == 4) == pytest.approx(0.9, abs=0.03)
+    top_up = m.draw_episodes(is_demo, lengths, 4, 0.5, rng, exclude=np.array([0, 1]))
+    assert sorted(top_up.tolist()) == [2, 3, 4]  # no demos left: only three episodes exist
+
+
+def test_key_frames_hold_the_first_and_last_observation():
+    rng = np.random.default_rng(0)
+    f = m.key_frames(50, 8, rng)
+    assert len(f) == 8 and f[0] == 0 and f[-1] == 49 and np.all(np.diff(f) > 0)
+    assert m.key_frames(5, 8, rng).tolist() == [0, 1, 2, 3, 4]
+
+
+def test_assign_keys_is_deterministic_and_needs_three_episodes():
+    online, demos, encoder, cfg = key_setup(n_online=4, cl_batch=8, cl_negatives=3, cl_top_m=2)
+    embed = encoder_embed_fn(encoder)
+    k1 = m.assign_keys(online, demos, embed, np.random.default_rng(0), cfg)
+    k2 = m.assign_keys(online, demos, embed, np.random.default_rng(0), cfg)
     assert all(np.array_equal(k1[k], k2[k]) for k in k1)
-    single = m.EpisodeReplay(3, 14, 2, 16, "float32")
-    single.add_episode(**random_episode(rng, 4))
-    with pytest.raises(ValueError, match="two episodes"):
-        m.assign_keys(single, cache, np.random.default_rng(0), cfg)
+    two = m.EpisodeReplay(3, 14, 2, 16, "float32")
+    for _ in range(2):
+        two.add_episode(**random_episode(np.random.default_rng(1), 4))
+    with pytest.raises(ValueError, match="three episodes"):
+        m.assign_keys(two, demos, embed, np.random.default_rng(0), cfg)
 
 
-def test_embedding_cache_refresh_schedule():
-    rng = np.random.default_rng(13)
-    calls = []
-
-    def embed(points):
-        calls.append(len(points))
-        return points.reshape(len(points), -1)[:, :4] * scale[0]
-
-    scale = [1.0]
-    buf, _ = filled_buffer(rng, 3, capacity=4)
-    cache = m.EmbeddingCache(embed, refresh_every=10)
-    cache.sync(buf, 0)
-    assert len(calls) == 3
-    buf.add_episode(**random_episode(rng, 5))
-    cache.sync(buf, 5)
-    assert len(calls) == 4  # only the new episode
-    cache.sync(buf, 9)
-    assert len(calls) == 4  # nothing new, no refresh due
-    old = cache.embeddings(buf.episode_ids[0]).copy()
-    scale[0] = -1.0  # "the key encoder changed"
-    cache.sync(buf, 10)
-    assert len(calls) == 8  # full refresh
-    np.testing.assert_allclose(cache.embeddings(buf.episode_ids[0]), -old)
-    buf.add_episode(**random_episode(rng, 5))  # capacity 4: episode 0 leaves
-    cache.sync(buf, 11)
-    assert len(calls) == 9 and cache.ids == buf.episode_ids == [1, 2, 3, 4]
-    z = cache.embeddings(4)
-    np.testing.assert_allclose(np.linalg.norm(z, axis=1), 1.0)  # stored L2-normalised
-
-
-
-def test_embedding_cache_and_replay_state_round_trip():
-    """What a Stage II checkpoint stores: a cache restored from its state_dict embeds, refreshes
-    and matches exactly as the original does from then on; a replay's state is a copy."""
+def test_replay_state_round_trip():
+    """What a Stage II checkpoint stores of the replay: a copy later additions leave alone."""
     rng = np.random.default_rng(14)
-    scale = [1.0]
-
-    def embed(points):  # changes with `scale`, as the key encoder changes between refreshes
-        return points.reshape(len(points), -1)[:, :4] * scale[0] + scale[0] ** 2
-
     buf, _ = filled_buffer(rng, 3, capacity=4)
-    cache = m.EmbeddingCache(embed, refresh_every=10)
-    cache.sync(buf, 3)
-    scale[0] = 2.0
+    saved = buf.state_dict()
     buf.add_episode(**random_episode(rng, 7))
-    cache.sync(buf, 5)  # episode 3 embedded at scale 2, the others still at scale 1
-    saved_buf, saved = buf.state_dict(), cache.state_dict()
-    buf.add_episode(**random_episode(rng, 7))  # later additions do not reach the saved state
-    assert len(saved_buf["episodes"]) == 4 and saved_buf["episode_ids"] == [0, 1, 2, 3]
-    restored = m.EmbeddingCache(embed, refresh_every=10)
+    assert len(saved["episodes"]) == 3 and saved["episode_ids"] == [0, 1, 2]
+    restored = m.EpisodeReplay(4, 14, 2, 16, "float32")
     restored.load_state_dict(saved)
-    assert restored.ids == [0, 1, 2, 3] and restored.n_embedded == cache.n_embedded
-    for e in range(4):
-        (j, t_map), (j_ref, t_map_ref) = restored.match(e, 2), cache.match(e, 2)
-        assert j == j_ref and np.array_equal(t_map, t_map_ref)
-    extra = random_episode(rng, 6)
-    for c in (cache, restored):  # the same next steps on both, each on the restored buffer
-        b = m.EpisodeReplay(4, 14, 2, 16, "float32")
-        b.load_state_dict(saved_buf)
-        b.add_episode(**extra)
-        c.sync(b, 9)  # no refresh due (last at 3): only the new episode is embedded
-        c.sync(b, 13)  # due: all re-embedded
-    assert restored.n_embedded == cache.n_embedded == saved["n_embedded"] + 5
-    for e in restored.ids:
-        np.testing.assert_array_equal(restored.embeddings(e), cache.embeddings(e))
+    restored.add_episode(**random_episode(rng, 7))
+    assert restored.episode_ids == [0, 1, 2, 3] and len(saved["episodes"]) == 3
 
 
 # ----------------------------------------------------------------------------
@@ -1903,16 +1912,15 @@ def test_actor_loss_never_reaches_encoder_but_critic_loss_does():
 def test_update_trains_infonce_and_keeps_key_encoder_an_ema():
     rng = np.random.default_rng(15)
     buf, _ = filled_buffer(rng, 6)
-    agent, cfg = encoder_agent(sac_lr_critic=1e-3)
-    cache = m.EmbeddingCache(agent.key_embeddings, cfg.cl_refresh_every)
-    cache.sync(buf, agent.n_updates)
-    keys = m.assign_keys(buf, cache, rng, cfg)
+    agent, cfg = encoder_agent(cl_lr=1e-3)
+    keys = m.assign_keys(buf, m.EpisodeReplay(5, 14, 2, 16, "float32"), agent.key_embeddings, rng, cfg)
     batch = buf.sample_transitions(32, rng)
     losses = []
     for _ in range(40):
         key_old = [p.clone() for p in agent.encoder_target.parameters()]
         logs = agent.update(batch, keys)
         losses.append(logs["infonce_loss"])
+        assert logs["grad_ratio"] == pytest.approx(logs["grad_rl"] / logs["grad_nce"])
     for k_new, k_old, p in zip(agent.encoder_target.parameters(), key_old, agent.encoder.parameters()):
         torch.testing.assert_close(k_new, cfg.cl_momentum * k_old + (1 - cfg.cl_momentum) * p)
     assert losses[-1] < 0.7 * losses[0]
@@ -2986,24 +2994,46 @@ def test_dtw_breaks_ties_toward_the_diagonal():
     assert path == [(0, 0), (0, 1), (1, 2)]
 
 
-def test_negatives_come_from_the_batch_of_query_episodes():
-    cfg = CFG.replace(cl_batch=3, cl_negatives=4, cl_top_m=2)
-    buffer = m.EpisodeReplay(100, 2, 1, 4, "float32")
-    rng = np.random.default_rng(0)
-    for e in range(30):
-        T = 5
-        buffer.add_episode(proprio=rng.normal(size=(T + 1, 2)), actions=np.zeros((T, 1)),
-                           rewards=np.zeros(T), terminated=np.zeros(T, dtype=bool),
-                           points=rng.normal(size=(T + 1, 4, 3)) + e)
-    cache = m.EmbeddingCache(lambda pts: pts.reshape(len(pts), -1)[:, :8].astype(np.float64), 1000)
-    cache.sync(buffer, 0)
-    for _ in range(20):
-        keys = m.assign_keys(buffer, cache, rng, cfg)
-        batch = set(keys["query_episode"].tolist())
-        for b in range(cfg.cl_batch):
-            negatives = set(keys["negative_episode"][b].tolist())
-            if len(batch) > 1:
-                assert negatives <= batch - {keys["query_episode"][b]}
+def test_contrastive_and_no_contrastive_runs_see_the_same_rl_batches(tmp_path, monkeypatch):
+    """Item 5 of issue 16: key sampling has its own generator, so for one seed INR-DOM and -cl see
+    the same demonstrations and RL batches until their buffers differ (their first post-warm-up
+    episode ends at step 24: the 9 updates up to it sample the same two warm-up episodes)."""
+    seen = {}
+
+    def recording(ablation):
+        def sample(online, demos, batch, rng, fraction):
+            out = original(online, demos, batch, rng, fraction)
+            seen[ablation].append((len(online), out["actions"].copy(), out["points"].copy()))
+            return out
+        return sample
+
+    original = m.sample_mixed
+    for ablation in ("none", "no-contrastive"):
+        seen[ablation] = []
+        monkeypatch.setattr(m, "sample_mixed", recording(ablation))
+        cfg = smoke_cfg(tmp_path, max_episode_steps=8, ft_steps=24, ft_warmup=16, ft_demos=2)
+        m.fine_tune("installation", cfg, ablation, str(tmp_path / ablation), log=lambda s: None,
+                    encoder_state=m.PointNetVAE(cfg).state_dict())
+    lines = [json.loads(x) for x in (tmp_path / "none" / "metrics.jsonl").read_text().splitlines()]
+    assert "infonce_loss" in lines[-1]  # INR-DOM ran contrastive steps in between
+    assert len(seen["none"]) == len(seen["no-contrastive"]) == 9
+    for (n1, a1, p1), (n2, a2, p2) in zip(seen["none"], seen["no-contrastive"]):
+        assert n1 == n2 and np.array_equal(a1, a2) and np.array_equal(p1, p2)
+
+
+def test_fine_tuning_logs_key_drift_gradient_ratio_and_q_on_demos(tmp_path):
+    """Items 1, 4 and 6 of issue 16: the fields metrics.jsonl carries per episode; the Monte-Carlo
+    return of the demos is the discounted sum of their rewards."""
+    cfg = smoke_cfg(tmp_path, max_episode_steps=8, ft_steps=32, ft_warmup=8, ft_demos=2)
+    m.fine_tune("installation", cfg, "none", str(tmp_path / "run"), log=lambda s: None,
+                encoder_state=m.PointNetVAE(cfg).state_dict())
+    lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert np.isnan(lines[0]["key_drift"]) and all(0 <= x["key_drift"] <= 2 for x in lines[1:])
+    assert lines[1]["key_drift"] > 0  # the key encoder moved during an episode of updates
+    last = lines[-1]
+    assert last["grad_ratio"] == pytest.approx(last["grad_rl"] / last["grad_nce"])
+    assert np.isfinite(last["q_demo"]) and np.isfinite(last["mc_demo"]) and last["mc_demo"] <= 100
+    np.testing.assert_allclose(m.discounted_returns(np.array([1.0, 0.0, 2.0]), 0.5), [1.5, 1.0, 2.0])
 
 
 def test_fine_tuning_stores_time_outs_as_not_terminal(tmp_path):

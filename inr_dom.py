@@ -28,6 +28,7 @@ table is the plane z = 0, x right, y away from the camera, z up.
 from __future__ import annotations
 
 import argparse
+import ast
 import copy
 import hashlib
 import itertools
@@ -5367,7 +5368,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seal-arc", type=float, default=Config.seal_arc, help="sealing's start: the share "
                    "of the band across one corner of the block's top; >= 1: the whole band on the top")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override any Config field (repeatable), e.g. --set sac_critic_layer_norm=false")
     return p
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """`FIELD=VALUE` strings -> {field: value}, each value parsed as its Config field's type."""
+    defaults, out = asdict(Config()), {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep or name not in defaults:
+            raise ValueError(f"{item!r} is not FIELD=VALUE with a Config field; valid: {sorted(defaults)}")
+        kind = type(defaults[name])
+        try:
+            if kind is bool:
+                if text.lower() not in ("true", "false"):
+                    raise ValueError
+                value = text.lower() == "true"
+            elif kind is tuple:
+                value = tuple(ast.literal_eval(text))
+            else:
+                value = kind(text)
+        except (ValueError, TypeError, SyntaxError):
+            raise ValueError(f"{name} takes a {kind.__name__}, got {text!r}") from None
+        out[name] = value
+    return out
 
 
 def main(argv=None) -> int:
@@ -5392,6 +5418,11 @@ def main(argv=None) -> int:
         cfg = cfg.replace(sac_critic_layer_norm=False, sac_bc_weight=0.0)
     if args.smoke:
         cfg = cfg.replace(**SMOKE)
+    try:
+        cfg = cfg.replace(**parse_overrides(args.set))
+    except ValueError as error:
+        print(f"error: --set: {error}", file=sys.stderr)
+        return 2
     try:
         if args.bench == "sim":
             print_bench_sim(cfg)

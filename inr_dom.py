@@ -4177,9 +4177,10 @@ def assign_keys(online: EpisodeReplay, demos: EpisodeReplay, embed_fn: Callable[
     align). B' (cfg.cl_episodes) and a search pool (cfg.cl_pool, B' included) are drawn from B as
     the RL batch is drawn; cfg.cl_frames observations of each pool episode are embedded now by
     embed_fn (the current key encoder), so every embedding compared is of one encoder. A query is
-    an embedded observation of a B' episode; its positive is the DTW-matched observation of the
-    pool episode that match_episode picks; negatives are embedded observations of B' episodes
-    other than the query's and the positive's (of the pool if B' has none).
+    an observation of a B' episode at a uniform time t; its positive is the observation that DTW
+    matches to t's nearest embedded one, in the pool episode match_episode picks; negatives are
+    embedded observations of B' episodes other than the query's and the positive's (of the pool
+    if B' has none).
     Returns "query" clouds (B, N_p, 3), key embeddings "positive_z" (B, N_z) and "negative_z"
     (B, K, N_z), the episode ids and observation indices of all three, and the ids of B'
     ("batch_episodes"; demonstrations have ids -1 - their demo buffer id).
@@ -4204,7 +4205,8 @@ def assign_keys(online: EpisodeReplay, demos: EpisodeReplay, embed_fn: Callable[
 
     B, K = cfg.cl_batch, cfg.cl_negatives
     q_ep = rng.integers(len(batch), size=B)  # pool index of each query's episode
-    q_f = (rng.random(B) * np.array([len(frames[a]) for a in q_ep])).astype(np.int64)
+    q_t = (rng.random(B) * (lengths[pool[q_ep]] + 1)).astype(np.int64)  # uniform over o_0..o_T
+    q_f = np.array([np.abs(frames[a] - t).argmin() for a, t in zip(q_ep, q_t)])  # nearest embedded
     p_ep = np.array([matches[a][0] for a in q_ep])
     p_f = np.array([matches[a][1][f] for a, f in zip(q_ep, q_f)])
     owner = np.repeat(np.arange(len(pool)), np.diff(offsets))  # pool episode of each embedded row
@@ -4213,13 +4215,14 @@ def assign_keys(online: EpisodeReplay, demos: EpisodeReplay, embed_fn: Callable[
         allowed = (owner != q_ep[b]) & (owner != p_ep[b])
         in_batch = allowed & (owner < len(batch))
         n_row[b] = rng.choice(np.flatnonzero(in_batch if in_batch.any() else allowed), size=K)
-    q_row, p_row = offsets[q_ep] + q_f, offsets[p_ep] + p_f
+    p_row = offsets[p_ep] + p_f
     row_episode = ids[pool[owner]]
     row_t = np.concatenate(frames)
+    query = np.stack([episodes[pool[a]]["points"][t] for a, t in zip(q_ep, q_t)]).astype(np.float32)
     return {
-        "query": clouds[q_row], "positive_z": z[p_row].astype(np.float32),  # (B, N_p, 3), (B, N_z)
+        "query": query, "positive_z": z[p_row].astype(np.float32),  # (B, N_p, 3), (B, N_z)
         "negative_z": z[n_row].astype(np.float32),  # (B, K, N_z)
-        "query_episode": row_episode[q_row], "query_t": row_t[q_row],
+        "query_episode": ids[pool[q_ep]], "query_t": q_t,
         "positive_episode": row_episode[p_row], "positive_t": row_t[p_row],
         "negative_episode": row_episode[n_row], "negative_t": row_t[n_row], "batch_episodes": ids[batch],
     }
@@ -4473,7 +4476,7 @@ class SACAgent:
 #   no-contrastive  INR-DOM -cl: no InfoNCE term
 # Option (Sec. IV-B): `demos` scripted-expert episodes, mixed into half of each batch (RLPD).
 # Episodes are seeded by index, so a run is reproducible. A checkpoint is the whole state at an
-# episode boundary (agent, optimisers, replay, embedding cache, random generators); Ctrl-C saves
+# episode boundary (agent, optimisers, replay, random generators); Ctrl-C saves
 # the last boundary and exits, dropping the unfinished episode, and `--resume` continues from it
 # bit for bit: an interrupted and resumed run ends with the uninterrupted run's numbers.
 
@@ -4594,6 +4597,13 @@ def load_agent_state(agent: SACAgent, state: dict) -> None:
     agent.n_updates = state["n_updates"]
 
 
+def mean_logs(logs: list[dict]) -> dict:
+    """Each logged quantity averaged over an episode's updates (a key only some updates carry,
+    over those)."""
+    keys = dict.fromkeys(k for entry in logs for k in entry)
+    return {k: float(np.mean([entry[k] for entry in logs if k in entry])) for k in keys}
+
+
 class DemoWatch:
     """Per-episode diagnostics on 64 fixed demonstration transitions (never trained on more than
     the rest): Q of the online critic beside the Monte-Carlo return, and the key encoder's drift
@@ -4618,7 +4628,8 @@ class DemoWatch:
 
 
 def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
-    """G_t = sum_k gamma^k r_(t+k) to the episode's end. (T,)"""
+    """G_t = sum_k gamma^k r_(t+k) to the episode's end, no bootstrap (the experts' demonstrations
+    end in success; Q also holds SAC's entropy bonus, which this leaves out). (T,)"""
     g, out = 0.0, np.empty(len(rewards))
     for t in range(len(rewards) - 1, -1, -1):
         g = rewards[t] + gamma * g
@@ -4634,6 +4645,10 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
         raise ValueError(f"unknown ablation {ablation!r}; valid: {', '.join(ABLATIONS)}")
     if cfg.ft_steps < 1 or cfg.ft_eval_episodes < 1 or cfg.ft_demos < 0 or cfg.sac_utd_ratio < 1:
         raise ValueError("ft_steps, ft_eval_episodes and sac_utd_ratio must be >= 1, ft_demos >= 0")
+    if min(cfg.cl_batch, cfg.cl_negatives, cfg.cl_top_m, cfg.cl_episodes) < 1 or cfg.cl_frames < 2 \
+            or cfg.cl_pool < 3:
+        raise ValueError("cl_batch, cl_negatives, cl_top_m and cl_episodes must be >= 1, cl_frames >= 2 "
+                         "(o_0 and o_T), cl_pool >= 3 (query, positive and negative episodes)")
     if ablation != "no-pretrain" and encoder_state is None:
         raise ValueError("fine-tuning with pre-training needs the Stage I encoder state")
     torch.manual_seed(cfg.seed)
@@ -4668,7 +4683,7 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
         rng.bit_generator.state, key_rng.bit_generator.state = state["rng"], state["key_rng"]
         step, episode = state["step"], state["episode"]
         logs, recent = dict(state.get("logs", {})), list(state.get("recent", []))
-        if watch:
+        if watch and episode > 0:
             watch(agent)  # its reference: the key encoder at the checkpoint's boundary
         _truncate_metrics(Path(metrics_path), step)  # lines of episodes after the checkpoint go
         log(f"resumed from {ckpt_path} at step {step}, episode {episode}")
@@ -4695,7 +4710,7 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
     try:
         while step < cfg.ft_steps:
             obs, info = env.reset(seed=cfg.seed * 100_000 + episode)
-            rec, ret = EpisodeRecorder(obs), 0.0
+            rec, ret, update_logs = EpisodeRecorder(obs), 0.0, []
             while True:
                 if step < cfg.ft_warmup:
                     action = rng.uniform(-1, 1, action_dim).astype(np.float32)
@@ -4711,6 +4726,7 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
                         keys = (assign_keys(online, demos, agent.key_embeddings, key_rng, cfg)
                                 if use_cl and len(online) + len(demos) >= 3 else None)
                         logs = agent.update(batch, keys)
+                        update_logs.append(logs)
                 progress(step, **recent_metrics(), **logs)
                 if terminated or truncated or step >= cfg.ft_steps:
                     break
@@ -4720,7 +4736,8 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
             with open(metrics_path, "a") as f:
                 f.write(json.dumps({"step": step, "episode": episode, "return": ret,
                                     "success": bool(info["success"]), "cd_check": bool(info["cd_check"]),
-                                    "cd": info["cd"], **logs, **(watch(agent) if watch else {})}) + "\n")
+                                    "cd": info["cd"], **mean_logs(update_logs),
+                                    **(watch(agent) if watch else {})}) + "\n")
             boundary = boundary_state()
             if episode % cfg.checkpoint_every_episodes == 0:
                 save_checkpoint(ckpt_path, boundary)

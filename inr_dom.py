@@ -5078,8 +5078,11 @@ def ridge_predict(w: np.ndarray, x: np.ndarray) -> np.ndarray:
     return np.column_stack([x, np.ones(len(x))]) @ w
 
 
-def probe_scores(z: np.ndarray, states: dict, penalty: float) -> dict:
-    """Twist-sign accuracy, progress R^2 and cross-episode alignment error of embeddings z (S, D)."""
+def probe_scores(z: np.ndarray, states: dict, penalty: float, top_m: int = 5) -> dict:
+    """Twist-sign accuracy, progress R^2 and cross-episode alignment error of embeddings z (S, D),
+    and what key assignment (match_episode, whole sequences) makes of them: the progress gap
+    between query and positive, and how often the positive episode starts with the query's
+    twist sign (InfoNCE pulls a query towards its positive)."""
     fit = states["episode"] // 4 % 2 == 0  # blocks of four episodes: each split has every start T
     score = ~fit
     mean, std = z[fit].mean(0), z[fit].std(0) + 1e-8
@@ -5101,6 +5104,15 @@ def probe_scores(z: np.ndarray, states: dict, penalty: float) -> dict:
     out["alignment_error"] = float(np.abs(prog - prog[nearest]).mean())
     gaps = np.abs(prog[:, None] - prog[None, :])
     out["alignment_chance"] = float((gaps * other).sum() / other.sum())
+    episodes = np.unique(ep)  # states are in time order within an episode
+    seqs, progs = [zn[ep == e] for e in episodes], [prog[ep == e] for e in episodes]
+    start_sign = np.array([np.sign(states["twist"][score][ep == e][0]) for e in episodes])
+    key_gap, same_sign = [], []
+    for i in range(len(episodes)):
+        j, t_map = match_episode(seqs, i, top_m)
+        key_gap.append(np.abs(progs[i] - progs[j][t_map]).mean())
+        same_sign.append(start_sign[i] == start_sign[j])
+    out["key_gap"], out["key_same_sign"] = float(np.mean(key_gap)), float(np.mean(same_sign))
     return out
 
 
@@ -5141,14 +5153,16 @@ def experiment_probe(task: str, cfg: Config, root: str = "runs", log: Callable =
             continue
         with torch.no_grad():
             z = embed_mean(encoder.eval(), torch.as_tensor(states["points"], dtype=torch.float32)).numpy()
-        rows[name] = probe_scores(z, states, cfg.fig_probe_ridge)
-    lines = ["| encoder | twist-sign accuracy | progress R^2 | alignment error (chance) |", "|---|---|---|---|"]
+        rows[name] = probe_scores(z, states, cfg.fig_probe_ridge, cfg.cl_top_m)
+    lines = ["| encoder | twist-sign accuracy | progress R^2 | alignment error (chance) | DTW positive: "
+             "progress gap, same twist sign |", "|---|---|---|---|---|"]
     for name, r in rows.items():
         if "missing" in r:
-            lines.append(f"| {name} | {r['missing']} | | |")
+            lines.append(f"| {name} | {r['missing']} | | | |")
         else:
             lines.append(f"| {name} | {r['sign_accuracy']:.2f} | {r['progress_r2']:.2f} | "
-                         f"{r['alignment_error']:.3f} ({r['alignment_chance']:.3f}) |")
+                         f"{r['alignment_error']:.3f} ({r['alignment_chance']:.3f}) | "
+                         f"{r['key_gap']:.3f}, {r['key_same_sign']:.2f} |")
     table = "\n".join(lines)
     log(table)
     Path(root).mkdir(parents=True, exist_ok=True)

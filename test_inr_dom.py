@@ -3095,6 +3095,9 @@ def test_probe_scores_on_embeddings_that_hold_the_answer_or_nothing():
     told = np.column_stack([np.cos(angle), np.sin(angle), np.sign(states["twist"]), rng.normal(size=(len(angle), 2)) * 1e-3])
     good = m.probe_scores(told, states, penalty=1e-3)
     assert good["sign_accuracy"] == 1.0 and good["progress_r2"] > 0.9 and good["alignment_error"] < 0.05
+    assert good["key_gap"] < 0.05 and good["key_same_sign"] == 1.0  # DTW pairs same progress, same sign
+    pairs = np.column_stack([told[:, :2], np.eye(4)[states["episode"] // 2] * 5.0])  # 2k and 2k + 1 alike
+    assert m.probe_scores(pairs, states, penalty=1e-3)["key_same_sign"] == 0.0  # they differ in sign
     noise = m.probe_scores(rng.normal(size=(len(angle), 5)), states, penalty=1e-3)
     assert noise["alignment_error"] > 0.5 * noise["alignment_chance"] and noise["progress_r2"] < 0.5
     assert good["alignment_chance"] == pytest.approx(noise["alignment_chance"])

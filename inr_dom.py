@@ -5154,8 +5154,8 @@ def experiment_probe(task: str, cfg: Config, root: str = "runs", log: Callable =
         with torch.no_grad():
             z = embed_mean(encoder.eval(), torch.as_tensor(states["points"], dtype=torch.float32)).numpy()
         rows[name] = probe_scores(z, states, cfg.fig_probe_ridge, cfg.cl_top_m)
-    lines = ["| encoder | twist-sign accuracy | progress R^2 | alignment error (chance) | DTW positive: "
-             "progress gap, same twist sign |", "|---|---|---|---|---|"]
+    header = "| encoder | twist-sign accuracy | progress R^2 | alignment error (chance) | DTW positive: gap, same sign |"
+    lines = [header, "|---|---|---|---|---|"]
     for name, r in rows.items():
         if "missing" in r:
             lines.append(f"| {name} | {r['missing']} | | | |")

@@ -3820,7 +3820,7 @@ def leave_one_out(cfg: Config, band_types=BAND_TYPES, held_out=None, steps: int 
 #   (sample_mixed); the update-to-data ratio is the caller's loop.
 # - Two additions beyond the paper: LayerNorm after each hidden layer of the Q heads (RLPD), and
 #   a behaviour-cloning term on the demonstration rows of the actor loss, normalised as TD3+BC
-#   does (sac_bc_weight x mean|Q|). `--plain-sac` removes both; README, Results, measures them.
+#   does (sac_bc_weight x mean|Q|). `--plain-sac` removes both.
 # - DemoWatch logs Q on fixed demonstration transitions beside their Monte-Carlo returns.
 # - encoder_factory=None gives a state-only agent (x = s^p) for testing SAC.
 # - Point clouds are stored as float32 by default (200 steps x 256 points x 3 x

@@ -2181,11 +2181,12 @@ def test_resumed_and_interrupted_training_equal_uninterrupted(cache, data, tmp_p
         return real(*args, **kw)
 
     monkeypatch.setattr(m, "pretrain_step", step_with_sigint)
+    before = signal.getsignal(signal.SIGINT)  # default_int_handler, or SIG_IGN in a background job
     with pytest.raises(KeyboardInterrupt):
         m.pretrain(cfg, [BAND], tmp_path / "int", steps=6, seed=1, log=quiet)
     assert len(calls) == 3
     assert torch.load(tmp_path / "int" / m.CHECKPOINT_NAME, weights_only=True)["step"] == 3
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
+    assert signal.getsignal(signal.SIGINT) is before  # handler restored
     monkeypatch.setattr(m, "pretrain_step", real)
     resumed, rec = m.pretrain(cfg, [BAND], tmp_path / "int", steps=6, seed=1, log=quiet)
     assert_same_params(params(ref), params(resumed))

@@ -5141,6 +5141,23 @@ def probe_encoders(task: str, cfg: Config, root: str = "runs") -> dict:
     return found
 
 
+def stage2_diagnostics(metrics_path: Path, warmup: int) -> dict:
+    """From a run's metrics.jsonl, over the episodes that end after the warm-up: the key
+    encoder's drift per episode (median, max), the critic / InfoNCE gradient-norm ratio (median,
+    10 and 90 %), and the last Q on the fixed demo transitions beside their Monte-Carlo return."""
+    lines = [json.loads(x) for x in metrics_path.read_text().splitlines()]
+    after = [x for x in lines if x["step"] > warmup]
+    values = lambda k: np.array([x[k] for x in after if k in x and np.isfinite(x[k])])
+    drift, ratio = values("key_drift"), values("grad_ratio")
+    out = {"q_demo": lines[-1].get("q_demo", float("nan")), "mc_demo": lines[-1].get("mc_demo", float("nan"))}
+    if len(drift):
+        out.update(drift_median=float(np.median(drift)), drift_max=float(drift.max()))
+    if len(ratio):
+        out.update(ratio_median=float(np.median(ratio)), ratio_p10=float(np.percentile(ratio, 10)),
+                   ratio_p90=float(np.percentile(ratio, 90)))
+    return out
+
+
 def experiment_probe(task: str, cfg: Config, root: str = "runs", log: Callable = print) -> dict:
     """`--experiment probe`: probe_scores of each encoder on held-out expert episodes of `task`;
     prints one table, writes root/probe-<task>.json."""
@@ -5165,10 +5182,20 @@ def experiment_probe(task: str, cfg: Config, root: str = "runs", log: Callable =
                          f"{r['key_gap']:.3f}, {r['key_same_sign']:.2f} |")
     table = "\n".join(lines)
     log(table)
+    diagnostics = {}
+    for ablation, name in VARIANTS.items():
+        path = Path(root) / f"{task}-{ablation}-s{cfg.seed}" / "metrics.jsonl"
+        if path.exists():
+            d = diagnostics[name] = stage2_diagnostics(path, cfg.ft_warmup)
+            ratio = (f"grad ratio {d['ratio_median']:.1f} ({d['ratio_p10']:.1f}-{d['ratio_p90']:.1f})"
+                     if "ratio_median" in d else "no InfoNCE")
+            log(f"[probe] {name} run: key drift per episode {d.get('drift_median', float('nan')):.3f} "
+                f"(max {d.get('drift_max', float('nan')):.2f}), {ratio}, Q on demos {d['q_demo']:.1f} "
+                f"vs MC return {d['mc_demo']:.1f}")
     Path(root).mkdir(parents=True, exist_ok=True)
     (Path(root) / f"probe-{task}.json").write_text(json.dumps({"task": task, "states": len(states["t"]),
-                                                                "rows": rows}, indent=1))
-    return {"table": table, "rows": rows}
+                                                                "rows": rows, "runs": diagnostics}, indent=1))
+    return {"table": table, "rows": rows, "runs": diagnostics}
 
 
 def plot_figures(result: dict, out: Path, log: Callable = print) -> list[str]:

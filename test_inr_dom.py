@@ -3161,3 +3161,18 @@ def test_set_overrides_are_parsed_by_field_type_and_checked():
         with pytest.raises(ValueError, match=match):
             m.parse_overrides([bad])
     assert m.main(["--set", "cl_pool=x", "--task", "sealing"]) == 2
+
+
+def test_stage2_diagnostics_summarise_the_episodes_after_warm_up(tmp_path):
+    rows = [{"step": 100, "key_drift": float("nan"), "q_demo": 0.0, "mc_demo": -1.0},
+            {"step": 300, "key_drift": 0.5, "grad_ratio": 100.0, "q_demo": 1.0, "mc_demo": -1.0}]
+    rows += [{"step": 300 + 10 * i, "key_drift": 0.01 * i, "grad_ratio": float(i), "q_demo": 2.0 + i,
+              "mc_demo": -1.0} for i in range(1, 6)]
+    path = tmp_path / "metrics.jsonl"
+    path.write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    d = m.stage2_diagnostics(path, warmup=200)
+    assert d["drift_median"] == pytest.approx(0.035) and d["drift_max"] == 0.5  # the NaN and step 100 left out
+    assert d["ratio_median"] == pytest.approx(3.5) and d["q_demo"] == 7.0 and d["mc_demo"] == -1.0
+    rows = [{k: v for k, v in r.items() if k != "grad_ratio"} for r in rows]
+    path.write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    assert "ratio_median" not in m.stage2_diagnostics(path, warmup=200)

@@ -3808,8 +3808,9 @@ def leave_one_out(cfg: Config, band_types=BAND_TYPES, held_out=None, steps: int 
 #   demonstrations); a few observations of each pool episode (always o_0 and o_T) are embedded
 #   by the current key encoder, so d_sg and DTW never compare embeddings of different encoders.
 #   Query (i, t) from B'; the positive episode is the top-M by d_sg with the smallest DTW
-#   distance, t' the lower median of the steps DTW matches to t; K negatives from B' without
-#   the query's and the positive's episodes. Embeddings are L2-normalised, so d_sg's dot product
+#   distance, t' the lower median of the observations DTW matches to t's nearest embedded one;
+#   K negatives from B' without the query's and the positive's episodes. The search covers a
+#   sample of B, not all of it (README, deviations: embedding all of B per update is too slow). Embeddings are L2-normalised, so d_sg's dot product
 #   is a cosine and "largest d_sg" is the paper's "minimal start-and-goal distance".
 # - InfoNCE updates the encoder in its own Adam step after the SAC step (CURL's order); the
 #   gradient norms of both losses on the encoder are logged (grad_rl, grad_nce, grad_ratio).
@@ -4605,8 +4606,8 @@ def mean_logs(logs: list[dict]) -> dict:
 
 
 class DemoWatch:
-    """Per-episode diagnostics on 64 fixed demonstration transitions (never trained on more than
-    the rest): Q of the online critic beside the Monte-Carlo return, and the key encoder's drift
+    """Per-episode diagnostics on 64 demonstration transitions drawn once (their own generator):
+    Q of the online critic beside the Monte-Carlo return, and the key encoder's drift
     since the last call, 1 - cos of its embeddings (what a key cache refreshed once per episode
     would be off by; assign_keys embeds fresh, so its own keys have none)."""
 

@@ -239,6 +239,10 @@ class Config:
     fig_episodes: int = 16  # scripted held-out episodes of the latent map and the probe (T = -2, -1, 1, 2 in turn)
     fig_probe_ridge: float = 100.0  # ridge penalty of the probe's read-outs (standardised z)
     fig_band: tuple = (0.08, 0.015)  # (d_ID, d_CSD) [m] of the reconstruction panel: no training type
+    # --- runtime: where and how wide the work runs; no number depends on it (README, Speed) -------
+    threads: int = 0  # torch CPU threads; 0 = the cores this process may use
+    workers: int = 0  # processes for independent work (test episodes, data set, table1 cells); 0 = cores
+    device: str = "auto"  # the networks' device: "auto" = cuda if available, else cpu (the simulator: CPU)
     # ----------------------------------------------------------------------------------------------
     seed: int = 0  # master seed
 
@@ -260,6 +264,36 @@ class Config:
         if unknown:
             raise ValueError(f"unknown config field(s) {unknown}; valid: {sorted(names)}")
         return Config(**{**{n: getattr(self, n) for n in names}, **changes})
+
+
+def available_cores() -> int:
+    """The CPU cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def resolve_workers(cfg: Config) -> int:
+    """Processes for independent work: cfg.workers, 0 = one per core; 1 inside a worker (no nesting)."""
+    return 1 if _POOL_STOP is not None else cfg.workers or available_cores()
+
+
+def resolve_device(cfg: Config) -> torch.device:
+    """cfg.device as a torch.device; "auto" is cuda when torch sees a GPU, else cpu."""
+    if cfg.device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if cfg.device not in ("cpu", "cuda") and not cfg.device.startswith("cuda:"):
+        raise ValueError(f"device must be auto, cpu, cuda or cuda:N, got {cfg.device!r}")
+    if cfg.device != "cpu" and not torch.cuda.is_available():
+        raise ValueError(f"device {cfg.device!r} asked for, but torch sees no CUDA device")
+    return torch.device(cfg.device)
+
+
+def configure_runtime(cfg: Config) -> None:
+    """Torch threads (cfg.threads, 0 = all cores) with numbers that do not depend on them: MKL's
+    strict reproducibility mode (read at MKL's first call, so call this before any torch math)."""
+    if cfg.threads < 0 or cfg.workers < 0:
+        raise ValueError(f"threads and workers must be >= 0 (0 = the cores), got {cfg.threads}, {cfg.workers}")
+    os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
+    torch.set_num_threads(cfg.threads or available_cores())
 
 
 # ==================================================================================================
@@ -612,11 +646,7 @@ class Obstacle:
 
     def footprint_distance(self, xy: np.ndarray) -> np.ndarray:
         """Signed x-y distance (n,) from points xy (n, 2) to the footprint (negative inside)."""
-        d = xy - np.asarray(self.center)
-        if self.kind == "cylinder":
-            return np.linalg.norm(d, axis=1) - self.radius
-        q = np.abs(d) - np.asarray(self.half_size)
-        return np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(axis=1), 0)
+        return footprint_distances(xy, Footprints.of([self]))[:, 0]
 
     def push_out(self, xy: np.ndarray, clearance: float) -> np.ndarray:
         """The point xy (2,) moved to the nearest place at least `clearance` outside the footprint."""
@@ -629,6 +659,32 @@ class Obstacle:
         norm = np.linalg.norm(grad)
         grad = grad / norm if norm > 0 else np.array([1.0, 0.0])
         return xy + (clearance - d) * grad
+
+
+@dataclass(frozen=True)
+class Footprints:
+    """The x-y footprints of k obstacles as arrays, for one vectorised distance per physics step."""
+
+    center: np.ndarray  # (k, 2)
+    radius: np.ndarray  # (k,) cylinders
+    half_size: np.ndarray  # (k, 2) boxes
+    is_cylinder: np.ndarray  # (k,) bool
+
+    @classmethod
+    def of(cls, obstacles) -> Footprints:
+        return cls(np.array([o.center for o in obstacles], dtype=float).reshape(-1, 2),
+                   np.array([o.radius for o in obstacles], dtype=float),
+                   np.array([o.half_size for o in obstacles], dtype=float).reshape(-1, 2),
+                   np.array([o.kind == "cylinder" for o in obstacles], dtype=bool))
+
+
+def footprint_distances(xy: np.ndarray, f: Footprints) -> np.ndarray:
+    """Signed x-y distance (n, k) from points xy (n, 2) to each footprint (negative inside)."""
+    d = xy[:, None, :] - f.center[None]  # (n, k, 2)
+    circle = np.sqrt((d * d).sum(axis=2)) - f.radius
+    q = np.abs(d) - f.half_size
+    box = np.sqrt((np.maximum(q, 0.0) ** 2).sum(axis=2)) + np.minimum(q.max(axis=2), 0.0)
+    return np.where(f.is_cylinder, circle, box)
 
 
 def particle_count(band: BandType, cfg: Config, r_min_obstacle: float = 0.01) -> int:
@@ -704,6 +760,8 @@ class BandSim:
         self.class_top = np.array(heights)
         self._class_onehot = (self.obstacle_class[:, None] == np.arange(len(heights))).astype(float)
         self._rounded = np.array([o.rounded_rim for o in self.obstacles], dtype=bool)
+        self.footprints = Footprints.of(self.obstacles)
+        self._tops = np.array([o.z_top for o in self.obstacles])
         all_obstacle_bits = 0
         for o, c in zip(self.obstacles, self.obstacle_class):
             body = space.static_body
@@ -877,24 +935,22 @@ class BandSim:
 
     def _obstacle_overlap(self, xy: np.ndarray) -> np.ndarray:
         """(n, n_obstacles): particle overlaps the obstacle's footprint in x-y."""
-        if not self.obstacles:
-            return np.zeros((len(xy), 0), dtype=bool)
-        return np.stack([o.footprint_distance(xy) < self.r for o in self.obstacles], axis=1)
+        return footprint_distances(xy, self.footprints) < self.r
 
     def _update_heights(self, xy: np.ndarray, seg: np.ndarray):
         """Derive z for every particle: support, held, tent (DESIGN Sec. 1, 'Heights')."""
-        overlap = self._obstacle_overlap(xy)
+        distance = footprint_distances(xy, self.footprints)  # (n, n_obstacles)
+        overlap = distance < self.r
         if self._rounded.any():
             # A rounded top rim (the O-ring cylinder's lead-in) holds nothing whose centre has
             # passed its edge: the particle's weight on the rounded edge tips it off, outward. It
             # loses the top's support and turns LOW with its centre outside the footprint, so the
             # re-enabled contact pushes it outward (radially, for a cylinder), never through.
-            past_edge = np.stack([o.footprint_distance(xy) > 0.0 for o in self.obstacles], 1)
-            overlap &= ~(self._rounded[None, :] & past_edge)
+            overlap &= ~(self._rounded[None, :] & (distance > 0.0))
         floor = np.full(self.n, self.r)  # resting on the table
         if self.obstacles:
             high_over = overlap & self.high[:, self.obstacle_class]  # HIGH over an obstacle
-            tops = np.where(high_over, np.array([o.z_top for o in self.obstacles]), 0.0)
+            tops = np.where(high_over, self._tops, 0.0)
             floor = np.maximum(floor, tops.max(axis=1) + self.r)
         self._floor = floor
         held, held_z = self.held, self.gripper.held_heights()
@@ -1267,9 +1323,10 @@ class SimGripper(VelocityInterface):
         lo, hi = np.array(self.cfg.workspace_lo), np.array(self.cfg.workspace_hi)
         target = np.clip(self.position + self.v * dt, lo, hi)
         clearance = self.cfg.gripper_radius + (self.sim.r if self.closed else 0.0)
-        for o in self.sim.obstacles:  # the jaws never enter an obstacle below its top
-            if target[2] - (self.sim.r if self.closed else 0.0) < o.z_top:
-                target[:2] = o.push_out(target[:2], clearance)
+        if (footprint_distances(target[None, :2], self.sim.footprints) < clearance).any():
+            for o in self.sim.obstacles:  # the jaws never enter an obstacle below its top
+                if target[2] - (self.sim.r if self.closed else 0.0) < o.z_top:
+                    target[:2] = o.push_out(target[:2], clearance)
         self.body.velocity = tuple((target[:2] - self.position[:2]) / dt)
         self.position = target
         if self.w.any():
@@ -2235,32 +2292,46 @@ def do_nothing_policy(env) -> Callable:
     return lambda obs: idle
 
 
+def run_episode(env, policy_factory: Callable, cfg: Config, seed: int, frames: bool = False):
+    """One seeded episode; returns its result and, if asked, a picture every 10th step. After a
+    success the band is left alone for `task_hold_steps` idle steps: `held` says whether the
+    success predicate held at every one of them (a success that falls apart is worth little)."""
+    obs, info = env.reset(seed=seed)
+    policy = policy_factory(env)
+    ret, steps, pictures = 0.0, 0, []
+    while True:
+        obs, r, terminated, truncated, info = env.step(policy(obs))
+        ret, steps = ret + r, steps + 1
+        if frames and steps % 10 == 1:
+            pictures.append(env.render())
+        if terminated or truncated:
+            break
+    held = info["success"]
+    idle = do_nothing_policy(env)
+    for _ in range(cfg.task_hold_steps if held else 0):
+        held = held and env.step(idle(obs))[4]["success"]
+    return {"steps": steps, "return": ret, **info, "held": bool(held)}, pictures
+
+
+def _episode_job(job):
+    task, policy_factory, cfg, seed, frames = job
+    return run_episode(make_env(task, cfg, render_mode="rgb_array" if frames else None),
+                       policy_factory, cfg, seed, frames)
+
+
 def run_episodes(task: str, policy_factory: Callable, episodes: int, cfg: Config, seed: int = 0,
                  frames_of_first: bool = False, log: Callable | None = None):
-    """Roll out `episodes` seeded episodes; returns per-episode results (and frames of the first).
-    After a success the band is left alone for `task_hold_steps` idle steps: `held` says whether
-    the success predicate held at every one of them (a success that falls apart is worth little)."""
-    env = make_env(task, cfg, render_mode="rgb_array" if frames_of_first else None)
+    """Roll out episodes seed, seed + 1, ... (each in a fresh env) across `resolve_workers(cfg)`
+    processes (a picklable policy_factory then); returns per-episode results (and frames of the
+    first). Each episode depends on its seed only, so the results do not depend on the workers."""
+    jobs = [(task, policy_factory, cfg, seed + e, frames_of_first and e == 0) for e in range(episodes)]
     results, frames = [], []
     progress = Progress(episodes, cfg.log_every_s, log, unit="episode") if log else None
-    for e in range(episodes):
-        obs, info = env.reset(seed=seed + e)
-        policy = policy_factory(env)
-        ret, steps = 0.0, 0
-        while True:
-            obs, r, terminated, truncated, info = env.step(policy(obs))
-            ret, steps = ret + r, steps + 1
-            if frames_of_first and e == 0 and steps % 10 == 1:
-                frames.append(env.render())
-            if terminated or truncated:
-                break
-        held = info["success"]
-        idle = do_nothing_policy(env)
-        for _ in range(cfg.task_hold_steps if held else 0):
-            held = held and env.step(idle(obs))[4]["success"]
-        results.append({"steps": steps, "return": ret, **info, "held": bool(held)})
+    for result, pictures in parallel_map(_episode_job, jobs, min(resolve_workers(cfg), episodes)):
+        results.append(result)
+        frames += pictures
         if progress:
-            progress(e + 1, success=float(np.mean([r["success"] for r in results])))
+            progress(len(results), success=float(np.mean([r["success"] for r in results])))
     return results, frames
 
 
@@ -2450,7 +2521,7 @@ def _frame_center(points, center, scale: float):
     if scale <= 0:
         raise ValueError(f"frame scale must be positive, got {scale}")
     if isinstance(points, torch.Tensor):
-        return torch.as_tensor(center, dtype=points.dtype)
+        return torch.as_tensor(center, dtype=points.dtype, device=points.device)
     return np.asarray(center, dtype=float)
 
 
@@ -2492,8 +2563,8 @@ class PointNetVAE(nn.Module):
         check_points(points, "point cloud")
         h = points
         for layer in self.shared:  # shared per-point MLP, (B, N, C)
-            h = torch.relu(layer(h))
-        g = h.max(dim=1).values  # symmetric max-pool, (B, C)
+            h = torch.relu_(layer(h))
+        g = h.amax(dim=1)  # symmetric max-pool, (B, C); amax skips max's argmax
         mu = self.mu_head(g)  # (B, N_z)
         logvar = self.logvar_head(g).clamp(-self.logvar_bound, self.logvar_bound)  # (B, N_z)
         return mu, logvar
@@ -2502,7 +2573,7 @@ class PointNetVAE(nn.Module):
         """(z, mu, logvar); z = mu + sigma * eps in training mode, z = mu in eval mode."""
         mu, logvar = self.moments(points)
         if self.training:  # reparameterisation trick
-            eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype)
+            eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype, device=mu.device)
             z = mu + torch.exp(0.5 * logvar) * eps
         else:
             z = mu
@@ -2946,8 +3017,8 @@ TASK_AND_STAGE2_PREFIXES = ("max_episode_steps", "task_", "delta_", "reward_", "
                             "table1_")
 _NOT_DATA_FIELD_PREFIXES = ("n_z", "encoder_", "hyper_", "siren_", "sdf_", "skel_",
                             "lambda_", "stage1_", "extract_", "pretrain_", "eval_", "loo_",
-                            "data_cache_dir", "seed", "control_hz", "watchdog_s",
-                            *TASK_AND_STAGE2_PREFIXES)
+                            "data_cache_dir", "seed", "control_hz", "watchdog_s", "threads", "workers",
+                            "device", *TASK_AND_STAGE2_PREFIXES)
 
 
 # ------------------------------------------------------------------------------ one random state
@@ -3201,14 +3272,23 @@ def dataset_cache_key(band: BandType, cfg: Config, n_pairs: int, seed: int) -> t
     return key, hashlib.sha256(key.encode()).hexdigest()[:16]
 
 
+def dataset_path(band: BandType, cfg: Config, n_pairs: int | None = None, seed: int | None = None,
+                 cache_dir=None) -> Path:
+    """Where the data set of one band type is cached."""
+    n_pairs = cfg.data_pairs_per_type if n_pairs is None else int(n_pairs)
+    seed = cfg.data_seed if seed is None else int(seed)
+    digest = dataset_cache_key(band, cfg, n_pairs, seed)[1]
+    return Path(cfg.data_cache_dir if cache_dir is None else cache_dir) / f"{band}-{digest}.npz"
+
+
 def load_or_generate_dataset(band: BandType, cfg: Config, n_pairs: int | None = None,
                              seed: int | None = None, cache_dir=None, log=print) -> dict:
     """The data set of one band type: loaded from `cache_dir/<band>-<key>.npz` when present and
     matching, else generated (`generate_pairs`) and written there atomically."""
     n_pairs = cfg.data_pairs_per_type if n_pairs is None else int(n_pairs)
     seed = cfg.data_seed if seed is None else int(seed)
-    key, digest = dataset_cache_key(band, cfg, n_pairs, seed)
-    path = Path(cfg.data_cache_dir if cache_dir is None else cache_dir) / f"{band}-{digest}.npz"
+    key = dataset_cache_key(band, cfg, n_pairs, seed)[0]
+    path = dataset_path(band, cfg, n_pairs, seed, cache_dir)
     if path.exists():
         try:
             with np.load(path, allow_pickle=False) as f:
@@ -3260,6 +3340,7 @@ def load_or_generate_dataset(band: BandType, cfg: Config, n_pairs: int | None = 
 CHECKPOINT_FORMAT = "inr-dom-stage1-checkpoint-v1"
 CHECKPOINT_NAME, METRICS_NAME = "stage1.pt", "stage1_metrics.jsonl"
 _RESUME_FREE_FIELDS = frozenset({"pretrain_steps", "pretrain_log_every", "pretrain_ckpt_every",
+                                 "threads", "workers", "device",
                                  "data_cache_dir", "eval_points", "eval_samples", "eval_dense_factor",
                                  "eval_extract_attempts", "loo_dir",
                                  "extract_candidates", "extract_iters", "extract_tol",
@@ -3279,11 +3360,21 @@ def stage1_dir(cfg: Config, root: str = "runs") -> str:
     return os.path.join(root, f"stage1-{digest}")
 
 
+def _dataset_job(job) -> None:
+    band, cfg = job
+    load_or_generate_dataset(band, cfg)  # writes the cache file the parent then reads
+
+
 def stage1_training_data(cfg: Config, band_types, log=print) -> dict:
     """The training arrays of all `band_types`, concatenated along the pair axis (metres)."""
     band_types = list(band_types)
     if not band_types:
         raise ValueError("pretrain needs at least one band type")
+    missing = [b for b in band_types if not dataset_path(b, cfg).exists()]
+    workers = min(resolve_workers(cfg), len(missing))
+    if workers > 1:  # each band type has its own generator (`_band_rng`): the sets do not depend on this
+        log(f"[data] generating {len(missing)} band types' data sets, {workers} at a time")
+        list(parallel_map(_dataset_job, [(b, cfg) for b in missing], workers))
     sets = [load_or_generate_dataset(b, cfg, log=log) for b in band_types]
     return {k: np.concatenate([s[k] for s in sets]) for k in _TRAIN_KEYS}
 
@@ -3431,10 +3522,11 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
     n_data = len(data["partial"])
     if cfg.pretrain_batch > n_data:
         raise ValueError(f"pretrain_batch ({cfg.pretrain_batch}) exceeds the data set ({n_data} pairs)")
-    model = INR(cfg, seed)
+    device = resolve_device(cfg)
+    model = INR(cfg, seed).to(device)
     optimiser = make_stage1_optimiser(model, cfg)
     rng = np.random.default_rng(seed)
-    generator = torch.Generator().manual_seed(seed)
+    generator = torch.Generator(device).manual_seed(seed)
     step, window, horizon = 0, {}, steps  # horizon: the steps the learning-rate schedule spans
     if resume and ckpt_path.exists():
         ckpt = read_stage1_checkpoint(ckpt_path)
@@ -3465,6 +3557,7 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
                 in_step = True
                 idx = rng.choice(n_data, size=cfg.pretrain_batch, replace=False)
                 batch = make_batch(data, idx, cfg, rng, resample=cfg.pretrain_resample_queries)
+                batch = {k: v.to(device) for k, v in batch.items()}
                 for group in optimiser.param_groups:
                     group["lr"] = stage1_learning_rate(cfg, step, horizon)
                 losses = pretrain_step(model, optimiser, batch, cfg, generator)
@@ -3497,7 +3590,7 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
             save()
             log(f"[stage1] interrupted: checkpoint at step {step} in {ckpt_path}; rerun to resume")
         raise
-    model.eval()
+    model.cpu().eval()  # surface extraction and Stage II's loading run from CPU tensors
     records = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
     return model, records
 
@@ -3652,6 +3745,7 @@ _POOL_STOP = None  # in a worker process: the pool's shared stop event
 def _pool_init(stop) -> None:
     global _POOL_STOP
     _POOL_STOP = stop
+    torch.set_num_threads(1)  # a worker's share of the cores
 
 
 def _pool_call(fn_and_job):
@@ -4232,11 +4326,19 @@ def assign_keys(online: EpisodeReplay, demos: EpisodeReplay, embed_fn: Callable[
 # ----------------------------------------------------------------------------
 # Soft actor-critic with an encoder (Sec. III-C)
 # ----------------------------------------------------------------------------
+class LayerNorm(nn.LayerNorm):
+    """nn.LayerNorm with its affine part as plain ops: the fused kernel sums the affine gradients
+    over the batch in per-thread chunks, which would tie the numbers to the thread count."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.layer_norm(x, self.normalized_shape, eps=self.eps) * self.weight + self.bias
+
+
 def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int, layer_norm: bool = False) -> nn.Sequential:
     """Linear-ReLU stack; with layer_norm, Linear-LayerNorm-ReLU (RLPD's critic)."""
     layers: list[nn.Module] = []
     for h in hidden:
-        layers += [nn.Linear(in_dim, h), *([nn.LayerNorm(h)] if layer_norm else []), nn.ReLU()]
+        layers += [nn.Linear(in_dim, h), *([LayerNorm(h)] if layer_norm else []), nn.ReLU()]
         in_dim = h
     layers.append(nn.Linear(in_dim, out_dim))
     return nn.Sequential(*layers)
@@ -4268,7 +4370,7 @@ class Actor(nn.Module):
     def sample(self, x: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         """Reparameterised action a = tanh(u) and log pi(a | x) with the tanh correction. (B, A), (B,)"""
         mean, log_std = self(x)
-        eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+        eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
         u = mean + log_std.exp() * eps
         log_gauss = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
         log_det = (2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))).sum(-1)  # log(1 - tanh(u)^2)
@@ -4308,17 +4410,25 @@ class SACAgent:
             self.encoder = encoder_factory() if self.has_encoder else None
             self.actor = Actor(in_dim, action_dim, cfg)
             self.critic = TwinQ(in_dim, action_dim, cfg)
+        self.device = device = resolve_device(cfg)
+        for net in (self.encoder, self.actor, self.critic):
+            if net is not None:
+                net.to(device)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.encoder_target = copy.deepcopy(self.encoder).requires_grad_(False) if self.has_encoder else None
         critic_params = list(self.critic.parameters()) + (list(self.encoder.parameters()) if self.has_encoder else [])
         self.critic_opt = torch.optim.Adam(critic_params, lr=cfg.sac_lr_critic)
         self.cl_opt = torch.optim.Adam(self.encoder.parameters(), lr=cfg.cl_lr) if self.has_encoder else None
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.sac_lr_actor)
-        self.log_alpha = torch.tensor(math.log(cfg.sac_init_alpha), requires_grad=True)
+        self.log_alpha = torch.tensor(math.log(cfg.sac_init_alpha), requires_grad=True, device=device)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.sac_lr_alpha)
         self.target_entropy = -float(action_dim)  # -|A|
-        self.generator = torch.Generator().manual_seed(seed)
+        self.generator = torch.Generator(device).manual_seed(seed)
         self.n_updates = 0
+
+    def tensor(self, a) -> torch.Tensor:
+        """An array as a float32 tensor on the agent's device."""
+        return torch.as_tensor(np.asarray(a, dtype=np.float32), device=self.device)
 
     @property
     def alpha(self) -> float:
@@ -4338,13 +4448,13 @@ class SACAgent:
     @torch.no_grad()
     def act(self, obs: dict, deterministic: bool) -> np.ndarray:
         """Action (A,) in [-1, 1] for one observation; tanh(mean) if deterministic."""
-        proprio = torch.as_tensor(np.asarray(obs["proprio"], dtype=np.float32)).reshape(1, self.proprio_dim)
+        proprio = self.tensor(obs["proprio"]).reshape(1, self.proprio_dim)
         points = None
         if self.has_encoder:
             pts = np.asarray(obs["points"], dtype=np.float32)
             if pts.ndim != 2 or pts.shape[1] != 3:
                 raise ValueError(f"obs['points'] must be (N_p, 3), got {pts.shape}")
-            points = torch.as_tensor(pts)[None]  # (1, N_p, 3)
+            points = self.tensor(pts)[None]  # (1, N_p, 3)
         if not torch.isfinite(proprio).all() or (points is not None and not torch.isfinite(points).all()):
             raise ValueError("observation contains NaN or inf")
         x = self._features(proprio, points, self.encoder)
@@ -4352,15 +4462,16 @@ class SACAgent:
             a = torch.tanh(self.actor(x)[0])
         else:
             a = self.actor.sample(x, self.generator)[0]
-        return a[0].numpy().astype(np.float32)
+        return a[0].cpu().numpy().astype(np.float32)
 
     @torch.no_grad()
     def key_embeddings(self, points: np.ndarray, chunk: int = 256) -> np.ndarray:
         """Key-encoder embeddings of clouds (T, N_p, 3) -> (T, N_z), for assign_keys."""
         if not self.has_encoder:
             raise ValueError("a state-only agent has no encoder")
-        pts = torch.as_tensor(np.asarray(points, dtype=np.float32))
-        return torch.cat([self._z(self.encoder_target, pts[s:s + chunk]) for s in range(0, len(pts), chunk)]).numpy()
+        pts = self.tensor(points)
+        return torch.cat([self._z(self.encoder_target, pts[s:s + chunk])
+                          for s in range(0, len(pts), chunk)]).cpu().numpy()
 
     def _tensors(self, batch: dict) -> dict:
         keys = ["proprio", "actions", "rewards", "terminated", "next_proprio"]
@@ -4369,7 +4480,7 @@ class SACAgent:
         missing = [k for k in keys if k not in batch]
         if missing:
             raise ValueError(f"batch lacks {missing}")
-        t = {k: torch.as_tensor(np.asarray(batch[k], dtype=np.float32)) for k in keys}
+        t = {k: self.tensor(batch[k]) for k in keys}
         B = t["rewards"].shape[0]
         shapes = {"proprio": (B, self.proprio_dim), "next_proprio": (B, self.proprio_dim),
                   "actions": (B, self.action_dim), "rewards": (B,), "terminated": (B,), "demo": (B,)}
@@ -4414,9 +4525,7 @@ class SACAgent:
 
     def contrastive_loss(self, cb: dict) -> torch.Tensor:
         """InfoNCE (Eq. 6): queries by the online encoder; the keys came from the key encoder."""
-        query = torch.as_tensor(np.asarray(cb["query"], dtype=np.float32))
-        z_pos = torch.as_tensor(np.asarray(cb["positive_z"], dtype=np.float32))
-        z_neg = torch.as_tensor(np.asarray(cb["negative_z"], dtype=np.float32))
+        query, z_pos, z_neg = self.tensor(cb["query"]), self.tensor(cb["positive_z"]), self.tensor(cb["negative_z"])
         if query.ndim != 3 or query.shape[2] != 3:
             raise ValueError(f"contrastive batch: query must be (B, N_p, 3), got {tuple(query.shape)}")
         return info_nce(self._z(self.encoder, query), z_pos, z_neg, self.cfg.cl_tau)
@@ -4507,6 +4616,31 @@ def record_episode(env, policy: Callable, seed: int):
         ret += reward
         if terminated or truncated:
             return rec, info, ret
+
+
+class GreedyPolicy:
+    """A policy factory of a trained agent's deterministic policy tanh(mean) (Sec. IV-A's tests):
+    it carries the actor's and encoder's weights, so it pickles into evaluation workers, and
+    rebuilds the agent (on the CPU) wherever it first runs."""
+
+    def __init__(self, agent: SACAgent):
+        self.cfg, self.action_dim = agent.cfg.replace(device="cpu"), agent.action_dim
+        self.actor = {k: v.detach().cpu().clone() for k, v in agent.actor.state_dict().items()}
+        self.encoder = ({k: v.detach().cpu().clone() for k, v in agent.encoder.state_dict().items()}
+                        if agent.has_encoder else None)
+        self._agent = None
+
+    def __getstate__(self):
+        return {**self.__dict__, "_agent": None}
+
+    def __call__(self, env) -> Callable:
+        if self._agent is None:
+            factory = None if self.encoder is None else (lambda: FramedEncoder(self.cfg).eval())
+            self._agent = SACAgent(PROPRIO_DIM, self.action_dim, self.cfg, factory, seed=0)
+            self._agent.actor.load_state_dict(self.actor)
+            if self.encoder is not None:
+                self._agent.encoder.load_state_dict(self.encoder)
+        return lambda obs: self._agent.act(obs, deterministic=True)
 
 
 def evaluate_policy(task: str, policy_factory: Callable, cfg: Config, episodes: int, seed: int,
@@ -4621,7 +4755,7 @@ class DemoWatch:
     def __call__(self, agent: SACAgent) -> dict:
         t = agent._tensors(self.batch)
         x = agent._features(t["proprio"], t["points"], agent.encoder)
-        q = torch.min(*agent.critic(x, t["actions"])).numpy()
+        q = torch.min(*agent.critic(x, t["actions"])).cpu().numpy()
         z = F.normalize(torch.as_tensor(agent.key_embeddings(self.batch["points"])), dim=-1).numpy()
         drift = float("nan") if self.previous is None else float(1.0 - (z * self.previous).sum(1).mean())
         self.previous = z
@@ -4750,8 +4884,7 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
     save_checkpoint(ckpt_path, boundary)
     progress(step, force=True, **recent_metrics(), **logs)
     log(f"[evaluation] the deterministic policy on {cfg.ft_eval_episodes} fresh seeded episodes")
-    result = evaluate_policy(task, lambda e: (lambda o: agent.act(o, deterministic=True)), cfg,
-                             cfg.ft_eval_episodes, seed=cfg.eval_seed, log=log)
+    result = evaluate_policy(task, GreedyPolicy(agent), cfg, cfg.ft_eval_episodes, seed=cfg.eval_seed, log=log)
     result.update(task=task, ablation=ablation, steps=step, updates=agent.n_updates)
     with open(os.path.join(out_dir, "result.json"), "w") as f:
         json.dump(result, f, indent=1)
@@ -5269,7 +5402,8 @@ SMOKE = {  # `--smoke`: every stage at a tiny size, end to end in well under a m
     "pretrain_batch": 2, "pretrain_log_every": 2, "pretrain_ckpt_every": 2, "eval_points": 32,
     "eval_samples": 2, "ft_steps": 60, "ft_warmup": 20, "ft_demos": 1, "ft_eval_episodes": 2,
     "max_episode_steps": 20, "sac_batch_size": 16, "cl_batch": 4, "cl_negatives": 2, "cl_top_m": 2,
-    "cl_pool": 4, "cl_frames": 4, "replay_capacity_episodes": 10, "log_every_s": 1.0, "data_cache_dir": "runs/smoke/data"}
+    "cl_pool": 4, "cl_frames": 4, "replay_capacity_episodes": 10, "log_every_s": 1.0, "data_cache_dir": "runs/smoke/data",
+    "workers": 1}  # two episodes do not pay for starting worker processes
 
 
 def run_pipeline(task: str, cfg: Config, ablation: str, out_dir: str, resume: bool,
@@ -5394,7 +5528,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "runs/figures/; probe: linear read-outs of twist sign and progress from z, and "
                    "cross-episode alignment, for each encoder found (--task, default disentanglement)")
     p.add_argument("--seeds", type=int, default=3, help="training seeds of --experiment table1")
-    p.add_argument("--workers", type=int, default=2, help="parallel trainings (processes) of table1 and recon")
+    p.add_argument("--workers", type=int, default=Config.workers, help="processes for test episodes, the "
+                   "Stage I data set and the cells of table1 and recon (0 = one per core)")
     p.add_argument("--steps", type=int, default=None, help=f"Stage II environment steps (default "
                    f"{Config.ft_steps}; {Config.table1_steps} per cell for --experiment table1)")
     p.add_argument("--pretrain-steps", type=int, default=Config.pretrain_steps,
@@ -5426,7 +5561,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-points", type=int, default=Config.n_points, help="N_p, points per cloud")
     p.add_argument("--seal-arc", type=float, default=Config.seal_arc, help="sealing's start: the share "
                    "of the band across one corner of the block's top; >= 1: the whole band on the top")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument("--threads", type=int, default=Config.threads, help="torch CPU threads (0 = one per core)")
+    p.add_argument("--device", default=Config.device, help="the networks' device: auto, cpu, cuda or cuda:N")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override any Config field (repeatable), e.g. --set sac_critic_layer_norm=false")
     return p
@@ -5459,17 +5595,17 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if args.steps is None:
         args.steps = Config.table1_steps if args.experiment == "table1" else Config.ft_steps
-    for name in ("steps", "pretrain_steps", "data_pairs", "eval_episodes", "utd", "n_points", "threads",
-                 "seeds", "workers"):
-        if getattr(args, name) < 1:
-            print(f"error: --{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}",
+    for name, least in (("steps", 1), ("pretrain_steps", 1), ("data_pairs", 1), ("eval_episodes", 1),
+                        ("utd", 1), ("n_points", 1), ("seeds", 1), ("threads", 0), ("workers", 0)):
+        if getattr(args, name) < least:
+            print(f"error: --{name.replace('_', '-')} must be >= {least}, got {getattr(args, name)}",
                   file=sys.stderr)
             return 2
     if args.demos < 0:
         print(f"error: --demos must be >= 0, got {args.demos}", file=sys.stderr)
         return 2
-    torch.set_num_threads(args.threads)
-    cfg = Config(seed=args.seed, n_points=args.n_points, ft_steps=args.steps,
+    cfg = Config(seed=args.seed, n_points=args.n_points, ft_steps=args.steps, threads=args.threads,
+                 workers=args.workers, device=args.device,
                  pretrain_steps=args.pretrain_steps, ft_demos=args.demos,
                  sac_utd_ratio=args.utd, ft_eval_episodes=args.eval_episodes, seal_arc=args.seal_arc,
                  stage1_lr_schedule=args.stage1_lr_schedule, data_pairs_per_type=args.data_pairs)
@@ -5479,8 +5615,10 @@ def main(argv=None) -> int:
         cfg = cfg.replace(**SMOKE)
     try:
         cfg = cfg.replace(**parse_overrides(args.set))
+        configure_runtime(cfg)
+        resolve_device(cfg)
     except ValueError as error:
-        print(f"error: --set: {error}", file=sys.stderr)
+        print(f"error: {error}", file=sys.stderr)
         return 2
     try:
         if args.bench == "sim":
@@ -5498,7 +5636,7 @@ def main(argv=None) -> int:
             pretrain(cfg, BAND_TYPES, stage1_dir(cfg), resume=True)
             return 0
         if args.experiment == "recon":
-            result = leave_one_out(cfg, BAND_TYPES, workers=args.workers)
+            result = leave_one_out(cfg, BAND_TYPES, workers=resolve_workers(cfg))
             os.makedirs("runs", exist_ok=True)
             with open("runs/recon.md", "w") as f:
                 f.write(result["table"] + "\n")
@@ -5515,7 +5653,8 @@ def main(argv=None) -> int:
         if args.experiment == "table1":
             root = "runs/smoke-table1" if args.smoke else "runs/table1"
             experiment_table1(cfg, tuple(range(args.seed, args.seed + args.seeds)),
-                              tasks=TASKS if args.task is None else (args.task,), workers=args.workers, root=root)
+                              tasks=TASKS if args.task is None else (args.task,), workers=resolve_workers(cfg),
+                              root=root)
             return 0
         if args.task is not None:
             out = args.out or os.path.join("runs", ("smoke-" if args.smoke else "")

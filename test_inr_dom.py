@@ -35,8 +35,8 @@ from inr_dom import (
     voxel_thin,
 )
 
-torch.set_num_threads(1)
-CFG = m.Config()
+m.configure_runtime(m.Config(threads=1))  # before any torch math: MKL reads its mode at its first call
+CFG = m.Config(workers=1)  # serial unless a test asks for workers
 
 
 # --------------------------------------------------------------------------------------------------
@@ -1049,7 +1049,7 @@ TORUS_R, TORUS_r = 0.5, 0.1  # ring and tube radius in the normalised frame
 
 def tiny_cfg(**kw) -> m.Config:
     """A small model for fast structural tests."""
-    return m.Config(encoder_widths=(16, 32), hyper_hidden=32, siren_width=16, **kw)
+    return m.Config(encoder_widths=(16, 32), hyper_hidden=32, siren_width=16, workers=1, **kw)
 
 
 # ------------------------------------------------------------------------------ analytic torus
@@ -1976,7 +1976,7 @@ def tiny_data_cfg(cache_dir, **kw) -> m.Config:
               "data_n_uniform": 32, "encoder_widths": (16, 32), "hyper_hidden": 32,
               "siren_width": 16, "n_z": 16, "pretrain_batch": 2, "pretrain_log_every": 1,
               "pretrain_ckpt_every": 2, "eval_points": 32, "eval_samples": 2,
-              "data_cache_dir": str(cache_dir)}
+              "data_cache_dir": str(cache_dir), "workers": 1}
     values.update(kw)
     return m.Config(**values)
 
@@ -2459,7 +2459,7 @@ def test_ablations_and_bad_budgets_give_clear_errors(tmp_path, capsys):
     assert "--steps must be >= 1" in capsys.readouterr().err
     assert m.main(["--stage", "pretrain", "--data-pairs", "0"]) == 2
     assert "--data-pairs must be >= 1" in capsys.readouterr().err
-    assert m.main(["--experiment", "recon", "--workers", "0"]) == 2
+    assert m.main(["--experiment", "recon", "--workers", "-1"]) == 2
     assert m.main(["--task", "sealing", "--expert", "1", "--seal-arc", "0.5"]) == 2  # impossible start
     assert "--workers must be >= 1" in capsys.readouterr().err
     with pytest.raises(SystemExit):
@@ -3176,3 +3176,71 @@ def test_stage2_diagnostics_summarise_the_episodes_after_warm_up(tmp_path):
     rows = [{k: v for k, v in r.items() if k != "grad_ratio"} for r in rows]
     path.write_text("\n".join(json.dumps(r) for r in rows) + "\n")
     assert "ratio_median" not in m.stage2_diagnostics(path, warmup=200)
+
+
+# --------------------------------------------------------------------------------------------------
+# Runtime: threads, workers and the device change no number (issue [3 of 4]).
+# --------------------------------------------------------------------------------------------------
+
+def test_sac_and_stage1_steps_give_the_same_bits_on_one_and_two_torch_threads():
+    """configure_runtime's strict MKL mode and the critic's LayerNorm keep every parameter bit
+    equal across thread counts, at the default sizes (where MKL would split the sums)."""
+    cfg = CFG
+
+    def after_updates(threads):
+        torch.set_num_threads(threads)
+        rng = np.random.default_rng(0)
+        agent = m.SACAgent(m.PROPRIO_DIM, 4, cfg, lambda: m.FramedEncoder(cfg).eval(), seed=0)
+        buf = m.EpisodeReplay.from_config(cfg, m.PROPRIO_DIM, 4, cfg.n_points)
+        for _ in range(4):
+            buf.add_episode(proprio=rng.normal(size=(21, m.PROPRIO_DIM)).astype(np.float32),
+                            points=rng.uniform(-0.1, 0.1, size=(21, cfg.n_points, 3)).astype(np.float32),
+                            actions=rng.uniform(-1, 1, size=(20, 4)).astype(np.float32),
+                            rewards=rng.normal(size=20).astype(np.float32), terminated=np.zeros(20, dtype=bool))
+        empty = m.EpisodeReplay.from_config(cfg, m.PROPRIO_DIM, 4, cfg.n_points)
+        for _ in range(2):
+            agent.update(buf.sample_transitions(cfg.sac_batch_size, rng),
+                         m.assign_keys(buf, empty, agent.key_embeddings, rng, cfg.replace(cl_pool=4)))
+        g = torch.Generator().manual_seed(0)
+        shapes = {"partial": cfg.n_points, "complete": cfg.n_points, "surface": cfg.data_n_surface,
+                  "normals": cfg.data_n_surface, "offsurface": 2 * cfg.data_n_near, "medial": cfg.n_medial}
+        batch = {k: torch.rand(cfg.pretrain_batch, n, 3, generator=g) - 0.5 for k, n in shapes.items()}
+        batch["normals"] = F.normalize(batch["normals"], dim=-1)
+        model = m.INR(cfg, seed=0)
+        opt = m.make_stage1_optimiser(model, cfg)
+        m.pretrain_step(model, opt, batch, cfg, g)
+        nets = [agent.encoder, agent.critic, agent.actor, model]
+        return [p.detach().clone() for net in nets for p in net.parameters()]
+
+    try:
+        one, two = after_updates(1), after_updates(2)
+    finally:
+        torch.set_num_threads(1)
+    assert len(one) == len(two)
+    assert all(torch.equal(a, b) for a, b in zip(one, two))
+
+
+def test_evaluation_gives_the_same_results_with_one_and_two_workers():
+    """The trained agent's greedy policy pickles into worker processes; each episode depends on
+    its seed only, so 1 and 2 workers return the same results, in order."""
+    cfg = CFG.replace(n_points=32, encoder_widths=(16, 32), sac_hidden=(16,), max_episode_steps=6)
+    agent = m.SACAgent(m.PROPRIO_DIM, 4, cfg, lambda: m.FramedEncoder(cfg).eval(), seed=3)
+    policy = m.GreedyPolicy(agent)
+    env = m.make_env("sealing", cfg)
+    obs, _ = env.reset(seed=0)
+    assert np.array_equal(policy(env)(obs), agent.act(obs, deterministic=True))
+    one, _ = m.run_episodes("sealing", policy, 3, cfg.replace(workers=1), seed=7)
+    two, _ = m.run_episodes("sealing", policy, 3, cfg.replace(workers=2), seed=7)
+    assert json.dumps(one, default=str) == json.dumps(two, default=str)
+    assert len({r["return"] for r in one}) == 3  # three different episodes, not one repeated
+
+
+def test_device_setting_resolves_or_says_why_not():
+    assert m.resolve_device(CFG.replace(device="cpu")) == torch.device("cpu")
+    assert m.resolve_device(CFG.replace(device="auto")).type == ("cuda" if torch.cuda.is_available() else "cpu")
+    with pytest.raises(ValueError, match="device must be"):
+        m.resolve_device(CFG.replace(device="tpu"))
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA device"):
+            m.resolve_device(CFG.replace(device="cuda"))
+    assert m.main(["--task", "sealing", "--expert", "1", "--device", "tpu"]) == 2

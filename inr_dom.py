@@ -51,7 +51,6 @@ import pymunk
 import pymunk.batch
 import torch
 import torch.nn.functional as F
-from scipy.optimize import linear_sum_assignment
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
@@ -404,6 +403,9 @@ def earth_movers_distance(a, b):
     a, b = _as_points("a", a), _as_points("b", b)
     if len(a) != len(b):
         raise ValueError(f"EMD needs equal-size sets, got {len(a)} and {len(b)} points")
+    # imported on use: scipy.optimize is slow to import and only EMD needs it
+    from scipy.optimize import linear_sum_assignment
+
     cost = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)  # (N, N)
     rows, cols = linear_sum_assignment(cost)
     return cost[rows, cols].mean()
@@ -2633,6 +2635,27 @@ class ConditionedSiren(nn.Module):
         W, b = params[-1]
         return torch.baddbmm(b.unsqueeze(1), h, W.transpose(1, 2))  # linear output, (B, Q, 1)
 
+    def laplacian(self, x: torch.Tensor, z: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+        """Delta_x Omega (B, Q, 1) in one forward pass that carries each unit's x-gradient J and
+        Laplacian L (forward mode): a = W h + b gives J_a = W J_h, L_a = W L_h; h = sin(omega a)
+        gives J_h = omega cos(omega a) J_a, L_h = omega cos(omega a) L_a - omega^2 sin(omega a) |J_a|^2.
+        Equals `laplacian(self(x, z, theta), x)` at a third of the cost of nested autograd."""
+        B, Q, _ = x.shape
+        params = split_theta(theta, self.shapes)
+        W1, b1 = params[0]
+        shape_term = torch.bmm(W1[:, :, 3:], z.unsqueeze(-1)).squeeze(-1) + b1  # (B, width)
+        a = torch.baddbmm(shape_term.unsqueeze(1), x, W1[:, :, :3].transpose(1, 2))  # (B, Q, width)
+        J = W1[:, :, :3].transpose(1, 2).unsqueeze(1)  # da/dx, the same at every query, (B, 1, 3, width)
+        L = torch.zeros_like(a)  # the first layer is affine in x
+        for W, b in params[1:]:
+            c, s = self.omega * torch.cos(self.omega * a), torch.sin(self.omega * a)
+            L = c * L - self.omega ** 2 * s * J.pow(2).sum(2)  # (B, Q, width)
+            J = c.unsqueeze(2) * J  # (B, Q, 3, width)
+            a = torch.baddbmm(b.unsqueeze(1), s, W.transpose(1, 2))  # (B, Q, width')
+            J = torch.bmm(J.reshape(B, Q * 3, -1), W.transpose(1, 2)).reshape(B, Q, 3, -1)  # (B, Q, 3, width')
+            L = torch.bmm(L, W.transpose(1, 2))  # (B, Q, width')
+        return L  # the output layer is linear: its L is Delta Omega, (B, Q, 1)
+
 
 # ------------------------------------------------------------------------------ hypernetwork Psi
 class HyperNetwork(nn.Module):
@@ -2811,12 +2834,11 @@ def stage1_losses(model: INR, batch: dict, cfg: Config, generator: torch.Generat
     theta = model.hyper(z)  # (B, N_theta)
     surface = batch["surface"].detach().requires_grad_(True)
     off = batch["offsurface"].detach().requires_grad_(True)
-    medial = batch["medial"].detach().requires_grad_(True)
     Qs = surface.shape[1]
     f = model.siren(torch.cat([surface, off], dim=1), z, theta)  # (B, Q_s + Q_o, 1)
     f_surface, f_off = f[:, :Qs], f[:, Qs:]
     grads = torch.autograd.grad(f, (surface, off), torch.ones_like(f), create_graph=True)
-    lap_medial = laplacian(model.siren(medial, z, theta), medial)  # (B, N_m, 1)
+    lap_medial = model.siren.laplacian(batch["medial"], z, theta)  # (B, N_m, 1)
     terms = sdf_loss_terms(f_surface, grads[0], batch["normals"], f_off, grads[1], cfg)
     out = dict(terms)
     out["sdf"] = sum(terms.values())  # Eq. (3)

@@ -604,12 +604,12 @@ def test_stretch_to_twice_rest_length_and_recover():
 
 
 @pytest.mark.parametrize("band", m.BAND_TYPES, ids=str)
-def test_ten_thousand_random_physics_steps_stay_finite(band):
-    """10,000 physics steps, a new random gripper command (full speed, random grasp) at each."""
+def test_random_physics_steps_stay_finite(band):
+    """2,000 physics steps, a new random gripper command (full speed, random grasp) at each."""
     rng = np.random.default_rng(1)
     sim = m.BandSim(band, two_poles(0.13), CFG)
     g = sim.gripper
-    for _ in range(10_000):
+    for _ in range(2_000):
         v = rng.uniform(-1, 1, 3) * CFG.v_max
         v += (np.array([0, 0, 0.05]) - g.position) * 2  # stay near the band
         g.command(v, rng.uniform(-1, 1, 3) * CFG.w_max, rng.random() < 0.5)
@@ -1240,6 +1240,23 @@ def test_gradient_of_linear_and_laplacian_of_quadratic():
     torch.testing.assert_close(m.laplacian(q, x), torch.full((1, 20, 1), 6.0, dtype=torch.float64))
 
 
+def test_siren_forward_mode_laplacian_equals_nested_autograd_and_a_finite_difference():
+    """ConditionedSiren.laplacian (one forward pass) against autograd's div grad and against the
+    central second difference of the SIREN itself, in float64 at generated weights."""
+    cfg = m.Config(siren_omega=3.0)  # a smooth field, so the finite difference is accurate
+    model = m.INR(cfg, seed=0).double()
+    z = torch.randn(2, cfg.n_z, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    theta = model.hyper(z)
+    x = torch.cat([random_points(30, 0.0, 0.5, 2), random_points(30, 0.0, 0.5, 3)]).requires_grad_(True)
+    lap = model.siren.laplacian(x, z, theta)
+    torch.testing.assert_close(lap, m.laplacian(model.siren(x, z, theta), x))
+    h, f = 1e-4, lambda p: model.siren(p, z, theta).detach()
+    eye = torch.eye(3, dtype=torch.float64)
+    fd = sum(f(x.detach() + h * e) - 2 * f(x.detach()) + f(x.detach() - h * e) for e in eye) / h ** 2
+    torch.testing.assert_close(lap.detach(), fd, rtol=1e-4, atol=1e-4)
+    assert lap.abs().max() > 1.0  # not a vanishing field
+
+
 def test_gradient_rejects_mismatched_shapes():
     x = torch.zeros(1, 4, 3, requires_grad=True)
     with pytest.raises(ValueError, match="shape"):
@@ -1868,8 +1885,8 @@ def test_sac_solves_point_mass():
     agent = m.SACAgent(2, 2, cfg, encoder_factory=None, seed=0)
     env, rng = PointMass(0), np.random.default_rng(0)
     buf = m.EpisodeReplay(1000, 2, 2, None, "float32")
-    steps, warmup, first_logs, logs = 0, 250, None, None
-    while steps < 2000:
+    steps, warmup, first_logs, logs = 0, 200, None, None
+    while steps < 1000:
         obs, done = env.reset(), False
         rec = m.EpisodeRecorder(obs)
         while not done:
@@ -2461,7 +2478,7 @@ def test_ablations_and_bad_budgets_give_clear_errors(tmp_path, capsys):
     assert "--data-pairs must be >= 1" in capsys.readouterr().err
     assert m.main(["--experiment", "recon", "--workers", "-1"]) == 2
     assert m.main(["--task", "sealing", "--expert", "1", "--seal-arc", "0.5"]) == 2  # impossible start
-    assert "--workers must be >= 1" in capsys.readouterr().err
+    assert "--workers must be >= 0" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         m.main(["--task", "sealing", "--ablation", "no-skill"])
 

@@ -4419,11 +4419,13 @@ class SACAgent:
     embed(module, points (B, N_p, 3)) -> z (B, N_z). encoder_factory=None: state-only agent.
     `seed` fixes the network initialisation and the policy noise (a private torch.Generator).
     The encoders are used in whatever train/eval mode they are in (the agent never toggles it).
+    optimisers=False builds an agent that only acts (GreedyPolicy's, in evaluation workers).
     """
 
     def __init__(self, proprio_dim: int, action_dim: int, cfg: Config,
                  encoder_factory: Callable[[], nn.Module] | None = None,
-                 embed: Callable[[nn.Module, torch.Tensor], torch.Tensor] = embed_mean, *, seed: int):
+                 embed: Callable[[nn.Module, torch.Tensor], torch.Tensor] = embed_mean, *, seed: int,
+                 optimisers: bool = True):
         self.cfg, self.proprio_dim, self.action_dim, self.embed = cfg, proprio_dim, action_dim, embed
         self.has_encoder = encoder_factory is not None
         in_dim = proprio_dim + (cfg.n_z if self.has_encoder else 0)
@@ -4438,12 +4440,13 @@ class SACAgent:
                 net.to(device)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.encoder_target = copy.deepcopy(self.encoder).requires_grad_(False) if self.has_encoder else None
-        critic_params = list(self.critic.parameters()) + (list(self.encoder.parameters()) if self.has_encoder else [])
-        self.critic_opt = torch.optim.Adam(critic_params, lr=cfg.sac_lr_critic)
-        self.cl_opt = torch.optim.Adam(self.encoder.parameters(), lr=cfg.cl_lr) if self.has_encoder else None
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.sac_lr_actor)
         self.log_alpha = torch.tensor(math.log(cfg.sac_init_alpha), requires_grad=True, device=device)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.sac_lr_alpha)
+        if optimisers:  # an agent that only acts skips them (torch's first Adam imports its compiler, ~3 s)
+            critic_params = list(self.critic.parameters()) + (list(self.encoder.parameters()) if self.has_encoder else [])
+            self.critic_opt = torch.optim.Adam(critic_params, lr=cfg.sac_lr_critic)
+            self.cl_opt = torch.optim.Adam(self.encoder.parameters(), lr=cfg.cl_lr) if self.has_encoder else None
+            self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.sac_lr_actor)
+            self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.sac_lr_alpha)
         self.target_entropy = -float(action_dim)  # -|A|
         self.generator = torch.Generator(device).manual_seed(seed)
         self.n_updates = 0
@@ -4658,7 +4661,7 @@ class GreedyPolicy:
     def __call__(self, env) -> Callable:
         if self._agent is None:
             factory = None if self.encoder is None else (lambda: FramedEncoder(self.cfg).eval())
-            self._agent = SACAgent(PROPRIO_DIM, self.action_dim, self.cfg, factory, seed=0)
+            self._agent = SACAgent(PROPRIO_DIM, self.action_dim, self.cfg, factory, seed=0, optimisers=False)
             self._agent.actor.load_state_dict(self.actor)
             if self.encoder is not None:
                 self._agent.encoder.load_state_dict(self.encoder)
@@ -4977,19 +4980,24 @@ def bench_tasks(cfg: Config, steps: int = 60) -> dict:
     return rates
 
 
-def bench_sac(cfg: Config, updates: int = 30, action_dim: int = 4) -> dict:
-    """SAC + InfoNCE updates per second at cfg's sizes (batch, N_p, encoder, contrastive batch),
-    on a buffer of random 200-step episodes: the Stage II cost without the simulator."""
-    rng = np.random.default_rng(cfg.seed)
-    agent = SACAgent(PROPRIO_DIM, action_dim, cfg, lambda: FramedEncoder(cfg).eval(), seed=cfg.seed)
+def sac_bench_buffers(cfg: Config, rng: np.random.Generator, action_dim: int = 4):
+    """A replay of cl_pool random 200-step episodes and an empty demonstration replay."""
     buffer = EpisodeReplay.from_config(cfg, PROPRIO_DIM, action_dim, cfg.n_points)
     T = cfg.max_episode_steps
-    no_demos = EpisodeReplay.from_config(cfg, PROPRIO_DIM, action_dim, cfg.n_points)
     for _ in range(max(cfg.cl_pool, 3)):
         buffer.add_episode(proprio=rng.normal(size=(T + 1, PROPRIO_DIM)).astype(np.float32),
                            points=rng.uniform(-0.1, 0.1, size=(T + 1, cfg.n_points, 3)).astype(np.float32),
                            actions=rng.uniform(-1, 1, size=(T, action_dim)).astype(np.float32),
                            rewards=rng.normal(size=T).astype(np.float32), terminated=np.zeros(T, dtype=bool))
+    return buffer, EpisodeReplay.from_config(cfg, PROPRIO_DIM, action_dim, cfg.n_points)
+
+
+def bench_sac(cfg: Config, updates: int = 30, action_dim: int = 4) -> dict:
+    """SAC + InfoNCE updates per second at cfg's sizes (batch, N_p, encoder, contrastive batch),
+    on a buffer of random 200-step episodes: the Stage II cost without the simulator."""
+    rng = np.random.default_rng(cfg.seed)
+    agent = SACAgent(PROPRIO_DIM, action_dim, cfg, lambda: FramedEncoder(cfg).eval(), seed=cfg.seed)
+    buffer, no_demos = sac_bench_buffers(cfg, rng, action_dim)
     split = {"sampling and key assignment": 0.0, "gradient steps": 0.0}
     for _ in range(updates):
         t0 = time.perf_counter()
@@ -5000,6 +5008,68 @@ def bench_sac(cfg: Config, updates: int = 30, action_dim: int = 4) -> dict:
         split["gradient steps"] += time.perf_counter() - t1
     return {"updates_per_s": updates / sum(split.values()),
             "ms_per_update": {k: 1e3 * v / updates for k, v in split.items()}}
+
+
+def random_stage1_batch(cfg: Config, generator: torch.Generator) -> dict:
+    """A Stage I batch of cfg's sizes with random points in the frame cube (for timing)."""
+    sizes = {"partial": cfg.n_points, "complete": cfg.n_points, "surface": cfg.data_n_surface,
+             "normals": cfg.data_n_surface, "offsurface": cfg.data_n_near + cfg.data_n_uniform,
+             "medial": cfg.n_medial}
+    batch = {k: torch.rand(cfg.pretrain_batch, n, 3, generator=generator) - 0.5 for k, n in sizes.items()}
+    batch["normals"] = F.normalize(batch["normals"], dim=-1)
+    return batch
+
+
+def bench_stage1(cfg: Config, steps: int = 20) -> float:
+    """Stage I optimiser steps per second at cfg's sizes (the data set's loading excluded)."""
+    generator = torch.Generator().manual_seed(cfg.seed)
+    model, batch = INR(cfg, cfg.seed), random_stage1_batch(cfg, generator)
+    optimiser = make_stage1_optimiser(model, cfg)
+    pretrain_step(model, optimiser, batch, cfg, generator)  # warm-up
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        pretrain_step(model, optimiser, batch, cfg, generator)
+    return steps / (time.perf_counter() - t0)
+
+
+def print_profile(cfg: Config, top: int = 6) -> None:
+    """`--bench profile`: the top costs of an env step (cProfile, own time), of a Stage I step and
+    of a Stage II update (torch's profiler, self CPU time), each as a share of its total."""
+    import cProfile
+    import pstats
+
+    from torch.profiler import profile
+
+    env = make_env("sealing", cfg)
+    env.reset(seed=cfg.seed)
+    env.action_space.seed(cfg.seed)
+    profiler = cProfile.Profile()
+    profiler.runcall(lambda: [env.step(env.action_space.sample()) for _ in range(40)])
+    stats = pstats.Stats(profiler).stats  # {(file, line, name): (calls, _, own s, cumulative s, _)}
+    total = sum(v[2] for v in stats.values())
+    print(f"env step (sealing, random actions): {1e3 * total / 40:.1f} ms of Python-visible time per step")
+    for (_, _, name), v in sorted(stats.items(), key=lambda kv: -kv[1][2])[:top]:
+        print(f"  {100 * v[2] / total:5.1f} %  {name}")
+    generator = torch.Generator().manual_seed(cfg.seed)
+    model, batch = INR(cfg, cfg.seed), random_stage1_batch(cfg, generator)
+    optimiser = make_stage1_optimiser(model, cfg)
+    agent = SACAgent(PROPRIO_DIM, 4, cfg, lambda: FramedEncoder(cfg).eval(), seed=cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    buffer, none = sac_bench_buffers(cfg, rng)
+    jobs = {"Stage I step": lambda: pretrain_step(model, optimiser, batch, cfg, generator),
+            "SAC + InfoNCE update": lambda: agent.update(
+                buffer.sample_transitions(cfg.sac_batch_size, rng),
+                assign_keys(buffer, none, agent.key_embeddings, rng, cfg))}
+    for label, job in jobs.items():
+        job()
+        with profile() as prof:
+            for _ in range(5):
+                job()
+        ops = [e for e in prof.key_averages() if not e.key.startswith(("Optimizer", "autograd::"))]
+        total = sum(e.self_cpu_time_total for e in ops)
+        print(f"{label}: {total / 5e3:.0f} ms of torch ops (torch threads {torch.get_num_threads()})")
+        for e in sorted(ops, key=lambda e: -e.self_cpu_time_total)[:top]:
+            print(f"  {100 * e.self_cpu_time_total / total:5.1f} %  {e.key} ({e.count // 5} calls)")
 
 
 def print_bench_sim(cfg: Config):
@@ -5015,7 +5085,10 @@ def print_bench_sim(cfg: Config):
     sac = bench_sac(cfg)
     split = ", ".join(f"{k} {v:.1f} ms" for k, v in sac["ms_per_update"].items())
     print(f"  SAC + InfoNCE update (batch {cfg.sac_batch_size}, {cfg.cl_batch} queries x {cfg.cl_negatives} "
-          f"negatives) {sac['updates_per_s']:.1f} updates/s ({split}; torch threads {torch.get_num_threads()})")
+          f"negatives) {sac['updates_per_s']:.1f} updates/s ({split})")
+    print(f"  Stage I step (batch {cfg.pretrain_batch}, {cfg.data_n_surface + cfg.data_n_near + cfg.data_n_uniform} "
+          f"+ {cfg.n_medial} queries per shape) {bench_stage1(cfg):.1f} steps/s")
+    print(f"  (torch threads {torch.get_num_threads()}, device cpu)")
     return r
 
 
@@ -5578,7 +5651,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "the jaws open and does not move")
     p.add_argument("--render", action="store_true", help="with --expert/--random: print the first "
                    "episode's start as text and write a picture strip of it under runs/")
-    p.add_argument("--bench", choices=["sim"], help="print a benchmark and exit")
+    p.add_argument("--bench", choices=["sim", "profile"], help="sim: simulator, observation, SAC-update and "
+                   "Stage I rates; profile: the top costs of an env step, a Stage I step and a SAC update")
     p.add_argument("--seed", type=int, default=Config.seed, help="master seed")
     p.add_argument("--n-points", type=int, default=Config.n_points, help="N_p, points per cloud")
     p.add_argument("--seal-arc", type=float, default=Config.seal_arc, help="sealing's start: the share "
@@ -5643,8 +5717,8 @@ def main(argv=None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     try:
-        if args.bench == "sim":
-            print_bench_sim(cfg)
+        if args.bench:
+            print_bench_sim(cfg) if args.bench == "sim" else print_profile(cfg)
             return 0
         for flag in BASELINES:
             n = getattr(args, flag.replace("-", "_"))

@@ -2422,14 +2422,22 @@ def test_installation_expert_seats_the_ring_and_random_actions_do_not():
 # 13. The end-to-end pipeline
 # --------------------------------------------------------------------------------------------------
 
-def smoke_cfg(tmp_path, **kw):
-    return m.Config().replace(**{**m.SMOKE, "data_cache_dir": str(tmp_path / "data"), **kw})
+_SMOKE_DATA: dict = {}  # one data cache for every smoke run of the session (keyed by its config)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _smoke_data_dir(tmp_path_factory):
+    _SMOKE_DATA["dir"] = tmp_path_factory.mktemp("smoke-data")
+
+
+def smoke_cfg(**kw):
+    return m.Config().replace(**{**m.SMOKE, "data_cache_dir": str(_SMOKE_DATA["dir"]), **kw})
 
 
 @pytest.mark.parametrize("task", m.TASKS)
 def test_smoke_pipeline_end_to_end(task, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # runs/ of the pipeline lands in the temporary directory
-    cfg = smoke_cfg(tmp_path)
+    cfg = smoke_cfg()
     result = m.run_pipeline(task, cfg, "none", str(tmp_path / "run"), resume=False, log=lambda s: None)
     assert set(result) >= {"success", "return", "length"} and 0.0 <= result["success"] <= 1.0
     lines = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
@@ -2457,7 +2465,7 @@ def test_progress_lines_rate_eta_and_final_average(monkeypatch):
 
 def test_fixed_seed_gives_identical_metrics_twice(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    cfg = smoke_cfg(tmp_path)
+    cfg = smoke_cfg()
     runs = []
     for name in ("a", "b"):
         m.run_pipeline("disentanglement", cfg, "none", str(tmp_path / name), resume=False,
@@ -2467,7 +2475,7 @@ def test_fixed_seed_gives_identical_metrics_twice(tmp_path, monkeypatch):
 
 
 def test_ablations_and_bad_budgets_give_clear_errors(tmp_path, capsys):
-    cfg = smoke_cfg(tmp_path)
+    cfg = smoke_cfg()
     with pytest.raises(ValueError, match="unknown ablation"):
         m.fine_tune("sealing", cfg, "no-skill", str(tmp_path / "x"))
     with pytest.raises(ValueError, match="ft_steps"):
@@ -2484,7 +2492,7 @@ def test_ablations_and_bad_budgets_give_clear_errors(tmp_path, capsys):
 
 
 def test_checkpoint_from_another_config_or_corrupt_is_a_clear_error(tmp_path):
-    cfg = smoke_cfg(tmp_path)
+    cfg = smoke_cfg()
     m.fine_tune("sealing", cfg, "no-pretrain", str(tmp_path / "run"), log=lambda s: None)
     path = str(tmp_path / "run" / "checkpoint.pt")
     with pytest.raises(ValueError, match="another config"):
@@ -2513,7 +2521,7 @@ def test_checkpoint_from_another_config_or_corrupt_is_a_clear_error(tmp_path):
 
 
 def test_resume_continues_from_the_checkpoint(tmp_path):
-    cfg = smoke_cfg(tmp_path, checkpoint_every_episodes=1)
+    cfg = smoke_cfg(checkpoint_every_episodes=1)
     logs = []
     m.fine_tune("sealing", cfg.replace(ft_steps=40), "no-pretrain", str(tmp_path / "run"),
                 log=logs.append)
@@ -2550,7 +2558,7 @@ def test_parallel_map_ctrl_c_lets_running_jobs_finish_and_starts_no_other(tmp_pa
 
 def test_table1_experiment_runs_and_resumes(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    cfg = smoke_cfg(tmp_path)
+    cfg = smoke_cfg(ft_steps=40, ft_eval_episodes=1)
     root = str(tmp_path / "table1")
     logs = []
     first = m.experiment_table1(cfg, seeds=(0, 1), tasks=("disentanglement",), workers=2, root=root,
@@ -2576,7 +2584,7 @@ def test_table1_experiment_runs_and_resumes(tmp_path, monkeypatch):
     assert again == first  # finished cells are kept: a rerun resumes, same numbers
     assert logs[0].startswith("[table1] Stage I of seed 0 (")  # no other seed's Stage I is needed
     counts = [line for line in logs if line.startswith("[table1] 6 cells")]
-    assert counts and "6 cells of 60 steps, 0 to train" in counts[0]  # says so, no made-up ETA
+    assert counts and "6 cells of 40 steps, 0 to train" in counts[0]  # says so, no made-up ETA
     done = [line for line in logs if line.startswith("[table1]") and "/6 " in line]
     assert len(done) == 6 and all("(finished before) | 0 cells to train, ETA 0 min" in line for line in done)
     assert (tmp_path / "table1" / "table1-disentanglement.md").exists()  # one column: its own file
@@ -2608,7 +2616,7 @@ def test_yaw_the_wrong_way_adds_a_half_twist(k):
 
 
 def test_stage1_checkpoint_is_reused_when_only_stage2_fields_differ(tmp_path):
-    cfg = smoke_cfg(tmp_path)
+    cfg = smoke_cfg()
     out = str(tmp_path / "s1")
     m.pretrain(cfg, [m.BAND_TYPES[0]], out, steps=2, log=lambda s: None)
     logs = []
@@ -2692,7 +2700,7 @@ def test_figures_experiment_writes_data_and_survives_without_matplotlib(tmp_path
         return real_import(name, *args, **kwargs)
 
     monkeypatch.setattr(builtins, "__import__", no_matplotlib)
-    cfg = smoke_cfg(tmp_path, fig_episodes=8, fig_dir=str(tmp_path / "fig"))
+    cfg = smoke_cfg(fig_episodes=8, fig_dir=str(tmp_path / "fig"))
     logs = []
     tuned = tmp_path / "table1" / "disentanglement-none-s0"  # a run from another Stage I budget
     tuned.mkdir(parents=True)
@@ -2726,7 +2734,7 @@ def test_plot_figures_draws_three_pngs_when_matplotlib_is_installed(tmp_path):
 
 def test_sac_benchmark_runs_real_updates(tmp_path):
     """The benchmark times genuine updates: the agent's update counter advances (no timing asserted)."""
-    cfg = smoke_cfg(tmp_path)
+    cfg = smoke_cfg()
     seen = []
     real_update = m.SACAgent.update
 
@@ -2743,7 +2751,7 @@ def test_sac_benchmark_runs_real_updates(tmp_path):
 def test_interrupted_and_resumed_fine_tuning_equals_uninterrupted(tmp_path, monkeypatch):
     """Ctrl-C in the middle of an episode, then --resume: the same policy and numbers as a run
     that was never interrupted (the checkpoint holds the replay and all generators)."""
-    cfg = smoke_cfg(tmp_path, checkpoint_every_episodes=100, ft_steps=100)  # only Ctrl-C saves mid-run
+    cfg = smoke_cfg(checkpoint_every_episodes=100, ft_steps=100)  # only Ctrl-C saves mid-run
     quiet = lambda s: None
     ref = m.fine_tune("sealing", cfg, "no-pretrain", str(tmp_path / "ref"), log=quiet)
     update, calls = m.SACAgent.update, []
@@ -3029,7 +3037,7 @@ def test_contrastive_and_no_contrastive_runs_see_the_same_rl_batches(tmp_path, m
     for ablation in ("none", "no-contrastive"):
         seen[ablation] = []
         monkeypatch.setattr(m, "sample_mixed", recording(ablation))
-        cfg = smoke_cfg(tmp_path, max_episode_steps=8, ft_steps=24, ft_warmup=16, ft_demos=2)
+        cfg = smoke_cfg(max_episode_steps=8, ft_steps=24, ft_warmup=16, ft_demos=2)
         m.fine_tune("installation", cfg, ablation, str(tmp_path / ablation), log=lambda s: None,
                     encoder_state=m.PointNetVAE(cfg).state_dict())
     lines = [json.loads(x) for x in (tmp_path / "none" / "metrics.jsonl").read_text().splitlines()]
@@ -3042,7 +3050,7 @@ def test_contrastive_and_no_contrastive_runs_see_the_same_rl_batches(tmp_path, m
 def test_fine_tuning_logs_key_drift_gradient_ratio_and_q_on_demos(tmp_path):
     """Items 1, 4 and 6 of issue 16: the fields metrics.jsonl carries per episode; the Monte-Carlo
     return of the demos is the discounted sum of their rewards."""
-    cfg = smoke_cfg(tmp_path, max_episode_steps=8, ft_steps=32, ft_warmup=8, ft_demos=2)
+    cfg = smoke_cfg(max_episode_steps=8, ft_steps=32, ft_warmup=8, ft_demos=2)
     m.fine_tune("installation", cfg, "none", str(tmp_path / "run"), log=lambda s: None,
                 encoder_state=m.PointNetVAE(cfg).state_dict())
     lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
@@ -3055,7 +3063,7 @@ def test_fine_tuning_logs_key_drift_gradient_ratio_and_q_on_demos(tmp_path):
 
 
 def test_fine_tuning_stores_time_outs_as_not_terminal(tmp_path):
-    cfg = smoke_cfg(tmp_path, max_episode_steps=8, ft_steps=24, ft_warmup=24)
+    cfg = smoke_cfg(max_episode_steps=8, ft_steps=24, ft_warmup=24)
     m.fine_tune("sealing", cfg, "no-pretrain", str(tmp_path / "run"), log=lambda s: None)
     state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
     episodes = state["online"]["episodes"]
@@ -3122,7 +3130,7 @@ def test_probe_scores_on_embeddings_that_hold_the_answer_or_nothing():
 
 
 def test_probe_experiment_lists_every_encoder_and_says_what_is_missing(tmp_path):
-    cfg = smoke_cfg(tmp_path, fig_episodes=8)
+    cfg = smoke_cfg(fig_episodes=8)
     result = m.experiment_probe("disentanglement", cfg, root=str(tmp_path), log=lambda s: None)
     rows = result["rows"]
     assert list(rows) == ["random init", "Stage I", "INR-DOM", "INR-DOM -cl", "INR-DOM -p"]

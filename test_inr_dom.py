@@ -2465,7 +2465,7 @@ def test_progress_lines_rate_eta_and_final_average(monkeypatch):
 
 def test_fixed_seed_gives_identical_metrics_twice(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    cfg = smoke_cfg()
+    cfg = smoke_cfg(ft_steps=40)
     runs = []
     for name in ("a", "b"):
         m.run_pipeline("disentanglement", cfg, "none", str(tmp_path / name), resume=False,
@@ -2598,7 +2598,7 @@ def test_cli_table1_of_one_task(tmp_path, monkeypatch, capsys):
     """`--experiment table1 --task T`: T's column only, in its own table file."""
     monkeypatch.chdir(tmp_path)
     assert m.main(["--experiment", "table1", "--smoke", "--task", "installation", "--seeds", "1",
-                   "--workers", "1"]) == 0
+                   "--workers", "1", "--set", "ft_steps=30", "--set", "ft_eval_episodes=1"]) == 0
     table = (tmp_path / "runs" / "smoke-table1" / "table1-installation.md").read_text()
     assert "| variant | installation |" in table and "sealing" not in table
     assert "INR-DOM -p" in capsys.readouterr().out

@@ -58,6 +58,10 @@ from scipy.spatial.distance import cdist
 from scipy.spatial.transform import Rotation
 from torch import nn
 
+# MKL's strict reproducibility mode, read at its first call: no number depends on the thread count
+# (README, Setup). A user's own MKL_CBWR is kept.
+os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
+
 # ==================================================================================================
 # 1. Config: every default of the reference, declared once
 # ==================================================================================================
@@ -241,7 +245,7 @@ class Config:
     # --- runtime: where and how wide the work runs; no number depends on it (README, Speed) -------
     threads: int = 0  # torch CPU threads; 0 = the cores this process may use
     workers: int = 0  # processes for independent work (test episodes, data set, table1 cells); 0 = cores
-    device: str = "auto"  # the networks' device: "auto" = cuda if available, else cpu (the simulator: CPU)
+    device: str = "auto"  # the networks' device: "auto" = cuda if available, else cpu (GPU numbers differ)
     # ----------------------------------------------------------------------------------------------
     seed: int = 0  # master seed
 
@@ -287,11 +291,9 @@ def resolve_device(cfg: Config) -> torch.device:
 
 
 def configure_runtime(cfg: Config) -> None:
-    """Torch threads (cfg.threads, 0 = all cores) with numbers that do not depend on them: MKL's
-    strict reproducibility mode (read at MKL's first call, so call this before any torch math)."""
+    """Torch threads: cfg.threads, 0 = one per core (no number depends on it: MKL_CBWR above)."""
     if cfg.threads < 0 or cfg.workers < 0:
         raise ValueError(f"threads and workers must be >= 0 (0 = the cores), got {cfg.threads}, {cfg.workers}")
-    os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
     torch.set_num_threads(cfg.threads or available_cores())
 
 
@@ -2575,7 +2577,7 @@ class PointNetVAE(nn.Module):
         """(z, mu, logvar); z = mu + sigma * eps in training mode, z = mu in eval mode."""
         mu, logvar = self.moments(points)
         if self.training:  # reparameterisation trick
-            eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype, device=mu.device)
+            eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype).to(mu.device)  # a CPU generator
             z = mu + torch.exp(0.5 * logvar) * eps
         else:
             z = mu
@@ -3548,7 +3550,7 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
     model = INR(cfg, seed).to(device)
     optimiser = make_stage1_optimiser(model, cfg)
     rng = np.random.default_rng(seed)
-    generator = torch.Generator(device).manual_seed(seed)
+    generator = torch.Generator().manual_seed(seed)  # on the CPU: a checkpoint loads on any device
     step, window, horizon = 0, {}, steps  # horizon: the steps the learning-rate schedule spans
     if resume and ckpt_path.exists():
         ckpt = read_stage1_checkpoint(ckpt_path)
@@ -4392,7 +4394,7 @@ class Actor(nn.Module):
     def sample(self, x: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         """Reparameterised action a = tanh(u) and log pi(a | x) with the tanh correction. (B, A), (B,)"""
         mean, log_std = self(x)
-        eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
+        eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype).to(mean.device)  # a CPU generator
         u = mean + log_std.exp() * eps
         log_gauss = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
         log_det = (2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))).sum(-1)  # log(1 - tanh(u)^2)
@@ -4448,7 +4450,7 @@ class SACAgent:
             self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.sac_lr_actor)
             self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.sac_lr_alpha)
         self.target_entropy = -float(action_dim)  # -|A|
-        self.generator = torch.Generator(device).manual_seed(seed)
+        self.generator = torch.Generator().manual_seed(seed)  # on the CPU: a checkpoint loads on any device
         self.n_updates = 0
 
     def tensor(self, a) -> torch.Tensor:
@@ -4645,14 +4647,13 @@ def record_episode(env, policy: Callable, seed: int):
 
 class GreedyPolicy:
     """A policy factory of a trained agent's deterministic policy tanh(mean) (Sec. IV-A's tests):
-    it carries the actor's and encoder's weights, so it pickles into evaluation workers, and
-    rebuilds the agent (on the CPU) wherever it first runs."""
+    it carries CPU copies of the actor and the encoder, so it pickles into evaluation workers, and
+    rebuilds an acting agent wherever it first runs."""
 
     def __init__(self, agent: SACAgent):
-        self.cfg, self.action_dim = agent.cfg.replace(device="cpu"), agent.action_dim
+        self.cfg, self.dims, self.embed = agent.cfg.replace(device="cpu"), (agent.proprio_dim, agent.action_dim), agent.embed
         self.actor = {k: v.detach().cpu().clone() for k, v in agent.actor.state_dict().items()}
-        self.encoder = ({k: v.detach().cpu().clone() for k, v in agent.encoder.state_dict().items()}
-                        if agent.has_encoder else None)
+        self.encoder = copy.deepcopy(agent.encoder).cpu() if agent.has_encoder else None
         self._agent = None
 
     def __getstate__(self):
@@ -4660,11 +4661,9 @@ class GreedyPolicy:
 
     def __call__(self, env) -> Callable:
         if self._agent is None:
-            factory = None if self.encoder is None else (lambda: FramedEncoder(self.cfg).eval())
-            self._agent = SACAgent(PROPRIO_DIM, self.action_dim, self.cfg, factory, seed=0, optimisers=False)
+            factory = None if self.encoder is None else (lambda: self.encoder)
+            self._agent = SACAgent(*self.dims, self.cfg, factory, self.embed, seed=0, optimisers=False)
             self._agent.actor.load_state_dict(self.actor)
-            if self.encoder is not None:
-                self._agent.encoder.load_state_dict(self.encoder)
         return lambda obs: self._agent.act(obs, deterministic=True)
 
 
@@ -5088,7 +5087,7 @@ def print_bench_sim(cfg: Config):
           f"negatives) {sac['updates_per_s']:.1f} updates/s ({split})")
     print(f"  Stage I step (batch {cfg.pretrain_batch}, {cfg.data_n_surface + cfg.data_n_near + cfg.data_n_uniform} "
           f"+ {cfg.n_medial} queries per shape) {bench_stage1(cfg):.1f} steps/s")
-    print(f"  (torch threads {torch.get_num_threads()}, device cpu)")
+    print(f"  (torch threads {torch.get_num_threads()}, device {resolve_device(cfg)})")
     return r
 
 
@@ -5623,7 +5622,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "runs/figures/; probe: linear read-outs of twist sign and progress from z, and "
                    "cross-episode alignment, for each encoder found (--task, default disentanglement)")
     p.add_argument("--seeds", type=int, default=3, help="training seeds of --experiment table1")
-    p.add_argument("--workers", type=int, default=Config.workers, help="processes for test episodes, the "
+    p.add_argument("--workers", type=int, default=None, help="processes for test episodes, the "
                    "Stage I data set and the cells of table1 and recon (0 = one per core)")
     p.add_argument("--steps", type=int, default=None, help=f"Stage II environment steps (default "
                    f"{Config.ft_steps}; {Config.table1_steps} per cell for --experiment table1)")
@@ -5693,7 +5692,7 @@ def main(argv=None) -> int:
         args.steps = Config.table1_steps if args.experiment == "table1" else Config.ft_steps
     for name, least in (("steps", 1), ("pretrain_steps", 1), ("data_pairs", 1), ("eval_episodes", 1),
                         ("utd", 1), ("n_points", 1), ("seeds", 1), ("threads", 0), ("workers", 0)):
-        if getattr(args, name) < least:
+        if getattr(args, name) is not None and getattr(args, name) < least:
             print(f"error: --{name.replace('_', '-')} must be >= {least}, got {getattr(args, name)}",
                   file=sys.stderr)
             return 2
@@ -5701,7 +5700,7 @@ def main(argv=None) -> int:
         print(f"error: --demos must be >= 0, got {args.demos}", file=sys.stderr)
         return 2
     cfg = Config(seed=args.seed, n_points=args.n_points, ft_steps=args.steps, threads=args.threads,
-                 workers=args.workers, device=args.device,
+                 device=args.device,
                  pretrain_steps=args.pretrain_steps, ft_demos=args.demos,
                  sac_utd_ratio=args.utd, ft_eval_episodes=args.eval_episodes, seal_arc=args.seal_arc,
                  stage1_lr_schedule=args.stage1_lr_schedule, data_pairs_per_type=args.data_pairs)
@@ -5709,6 +5708,8 @@ def main(argv=None) -> int:
         cfg = cfg.replace(sac_critic_layer_norm=False, sac_bc_weight=0.0)
     if args.smoke:
         cfg = cfg.replace(**SMOKE)
+    if args.workers is not None:  # after SMOKE: an explicit --workers wins over its 1
+        cfg = cfg.replace(workers=args.workers)
     try:
         cfg = cfg.replace(**parse_overrides(args.set))
         configure_runtime(cfg)

@@ -2425,6 +2425,12 @@ def test_installation_expert_seats_the_ring_and_random_actions_do_not():
 _SMOKE_DATA: dict = {}  # one data cache for every smoke run of the session (keyed by its config)
 
 
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    yield
+    torch.set_num_threads(1)  # m.main() sets one thread per core; the next test runs serial again
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _smoke_data_dir(tmp_path_factory):
     _SMOKE_DATA["dir"] = tmp_path_factory.mktemp("smoke-data")
@@ -3258,6 +3264,9 @@ def test_evaluation_gives_the_same_results_with_one_and_two_workers():
     two, _ = m.run_episodes("sealing", policy, 3, cfg.replace(workers=2), seed=7)
     assert json.dumps(one, default=str) == json.dumps(two, default=str)
     assert len({r["return"] for r in one}) == 3  # three different episodes, not one repeated
+    state_only = m.SACAgent(2, 2, cfg, None, seed=0)  # any agent: its own sizes and encoder
+    obs = {"proprio": np.array([0.3, -0.2], dtype=np.float32)}
+    assert np.array_equal(m.GreedyPolicy(state_only)(None)(obs), state_only.act(obs, deterministic=True))
 
 
 def test_device_setting_resolves_or_says_why_not():

@@ -242,7 +242,7 @@ class Config:
     fig_episodes: int = 16  # scripted held-out episodes of the latent map and the probe (T = -2, -1, 1, 2 in turn)
     fig_probe_ridge: float = 100.0  # ridge penalty of the probe's read-outs (standardised z)
     fig_band: tuple = (0.08, 0.015)  # (d_ID, d_CSD) [m] of the reconstruction panel: no training type
-    # --- runtime: where and how wide the work runs; no number depends on it (README, Speed) -------
+    # --- runtime: where and how wide the work runs; threads and workers change no number -------
     threads: int = 0  # torch CPU threads; 0 = the cores this process may use
     workers: int = 0  # processes for independent work (test episodes, data set, table1 cells); 0 = cores
     device: str = "auto"  # the networks' device: "auto" = cuda if available, else cpu (GPU numbers differ)
@@ -2638,10 +2638,10 @@ class ConditionedSiren(nn.Module):
         return torch.baddbmm(b.unsqueeze(1), h, W.transpose(1, 2))  # linear output, (B, Q, 1)
 
     def laplacian(self, x: torch.Tensor, z: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
-        """Delta_x Omega (B, Q, 1) in one forward pass that carries each unit's x-gradient J and
+        """Eq. (4)'s Delta_x Omega (B, Q, 1) in one forward pass that carries each unit's x-gradient J and
         Laplacian L (forward mode): a = W h + b gives J_a = W J_h, L_a = W L_h; h = sin(omega a)
         gives J_h = omega cos(omega a) J_a, L_h = omega cos(omega a) L_a - omega^2 sin(omega a) |J_a|^2.
-        Equals `laplacian(self(x, z, theta), x)` at a third of the cost of nested autograd."""
+        Equals `laplacian(self(x, z, theta), x)` without its nested autograd passes."""
         B, Q, _ = x.shape
         params = split_theta(theta, self.shapes)
         W1, b1 = params[0]
@@ -4443,7 +4443,7 @@ class SACAgent:
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.encoder_target = copy.deepcopy(self.encoder).requires_grad_(False) if self.has_encoder else None
         self.log_alpha = torch.tensor(math.log(cfg.sac_init_alpha), requires_grad=True, device=device)
-        if optimisers:  # an agent that only acts skips them (torch's first Adam imports its compiler, ~3 s)
+        if optimisers:  # an agent that only acts skips them (torch's first Adam imports its compiler)
             critic_params = list(self.critic.parameters()) + (list(self.encoder.parameters()) if self.has_encoder else [])
             self.critic_opt = torch.optim.Adam(critic_params, lr=cfg.sac_lr_critic)
             self.cl_opt = torch.optim.Adam(self.encoder.parameters(), lr=cfg.cl_lr) if self.has_encoder else None

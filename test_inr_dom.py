@@ -3233,10 +3233,7 @@ def test_sac_and_stage1_steps_give_the_same_bits_on_one_and_two_torch_threads():
             agent.update(buf.sample_transitions(cfg.sac_batch_size, rng),
                          m.assign_keys(buf, empty, agent.key_embeddings, rng, cfg.replace(cl_pool=4)))
         g = torch.Generator().manual_seed(0)
-        shapes = {"partial": cfg.n_points, "complete": cfg.n_points, "surface": cfg.data_n_surface,
-                  "normals": cfg.data_n_surface, "offsurface": 2 * cfg.data_n_near, "medial": cfg.n_medial}
-        batch = {k: torch.rand(cfg.pretrain_batch, n, 3, generator=g) - 0.5 for k, n in shapes.items()}
-        batch["normals"] = F.normalize(batch["normals"], dim=-1)
+        batch = m.random_stage1_batch(cfg, g)
         model = m.INR(cfg, seed=0)
         opt = m.make_stage1_optimiser(model, cfg)
         m.pretrain_step(model, opt, batch, cfg, g)

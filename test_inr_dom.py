@@ -1142,6 +1142,13 @@ def test_encoder_samples_in_training_and_returns_mu_in_eval():
     torch.testing.assert_close(model.embed(pts), mu)
     # max-pool: the embedding ignores point order
     torch.testing.assert_close(model.embed(pts[:, torch.randperm(50)]), mu)
+    # each cloud alone: a per-point MLP, then the max over its points, then the mean head
+    phi = model.encoder
+    for b in range(2):
+        h = [p for p in pts[b]]
+        for layer in phi.shared:
+            h = [torch.relu(layer.weight @ p + layer.bias) for p in h]
+        torch.testing.assert_close(phi.mu_head(torch.stack(h).max(dim=0).values), mu[b])
 
 
 @pytest.mark.parametrize("bad, message", [

@@ -2565,11 +2565,11 @@ class PointNetVAE(nn.Module):
     def moments(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Posterior mean and log-variance, (B, N_z) each, of a cloud (B, N, 3)."""
         check_points(points, "point cloud")
-        B, N, _ = points.shape
-        h = points.reshape(B * N, 3)  # shared per-point MLP on all points at once, (B N, C)
-        for layer in self.shared:
-            h = torch.relu(layer(h))
-        g = h.reshape(B, N, -1).max(dim=1).values  # symmetric max-pool, (B, C); its backward scatters, amax's masks
+        h = points
+        for layer in self.shared:  # shared per-point MLP, (B, N, C)
+            h = torch.relu_(layer(h))
+        # symmetric max-pool, (B, C): amax has the cheaper forward, max the cheaper backward (a scatter)
+        g = h.max(dim=1).values if h.requires_grad else h.amax(dim=1)
         mu = self.mu_head(g)  # (B, N_z)
         logvar = self.logvar_head(g).clamp(-self.logvar_bound, self.logvar_bound)  # (B, N_z)
         return mu, logvar

@@ -58,8 +58,7 @@ from scipy.spatial.distance import cdist
 from scipy.spatial.transform import Rotation
 from torch import nn
 
-# MKL's strict reproducibility mode, read at its first call: no number depends on the thread count
-# (README, Setup). A user's own MKL_CBWR is kept.
+# MKL's strict reproducibility mode, read at its first call: no number depends on threads (README, Setup).
 os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
 
 # ==================================================================================================
@@ -70,8 +69,8 @@ os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
 
 @dataclass
 class Config:
-    # --- 2.5D band simulator (DESIGN Sec. 1; numbers found stable by a prototype) -----------------
-    dt: float = 0.005  # physics step [s]; 10 ms tunnels off thin poles at 2x stretch
+    # --- 2.5D band simulator (section 3) ---------------------------------------------------------
+    dt: float = 0.005  # physics step [s]; short enough that particles do not tunnel through thin poles
     substeps: int = 20  # physics steps per control step: 20 x 5 ms = the paper's 10 Hz policy
     particle_mass: float = 1e-3  # mass of one band particle [kg]
     spring_omega: float = 150.0  # neighbour spring stiffness k = m omega^2 [rad/s]
@@ -85,7 +84,7 @@ class Config:
     height_iters: int = 3  # fixed-point passes of the height rules (stacks up to 3 deep)
     crossing_gap: float = 0.95  # a new crossing needs a height gap >= this x d_CSD (rule 1)
     max_stretch: float = 3.0  # a spring longer than this x its rest length ends the episode
-    # --- simulated parallel-jaw gripper (DESIGN Sec. 2) -------------------------------------------
+    # --- simulated parallel-jaw gripper (section 4) -----------------------------------------------
     grasp_radius: float = 0.012  # jaw capture radius around the tip, in x-y [m]
     grasp_height: float = 0.012  # ... and its vertical reach beyond the particle radius [m]
     grasp_max_force: float = 2.0  # force limit of the pins that hold grasped particles [N]
@@ -101,7 +100,7 @@ class Config:
     # --- real-robot adapter (Sec. IV-B: 10 Hz policy over a 1 kHz impedance controller) ----------
     control_hz: float = 10.0  # policy rate [Hz]
     watchdog_s: float = 0.3  # no action for this long -> command zero velocity [s]
-    # --- depth camera (DESIGN Sec. 3) --------------------------------------------------------------
+    # --- depth camera (section 5) ------------------------------------------------------------------
     n_points: int = 128  # N_p, points per partial cloud after FPS (paper: 1024, Sec. IV-A)
     n_medial: int = 128  # medial-axis nodes tracked along the band (Sec. IV-A)
     n_complete: int = 1024  # points of the complete cloud p-bar
@@ -112,11 +111,11 @@ class Config:
     cam_target: tuple = (0.0, 0.0, 0.0)  # a point on the optical axis [m]
     cam_voxel: float = 0.0  # voxel edge [m] thinning FPS candidates first; 0 = no thinning
     cam_depth_noise: float = 0.0  # std [m] of Gaussian range noise (needs an rng)
-    # --- tasks (Sec. IV-A; DESIGN Sec. 4) ----------------------------------------------------------
+    # --- tasks (Sec. IV-A) -------------------------------------------------------------------------
     max_episode_steps: int = 200  # the paper's episode length
-    delta_sealing: float = 0.005  # the paper's success check CD(p_t, p_des) <= delta [m], ...
-    delta_installation: float = 0.006  # ... reported beside the success predicate (it cannot ...
-    delta_disentanglement: float = 0.006  # ... see the twist, README); not in the reward
+    delta_sealing: float = 0.005  # delta [m] of the paper's check CD(p_t, p_des) <= delta, ...
+    delta_installation: float = 0.006  # ... reported beside success (the cloud cannot see the ...
+    delta_disentanglement: float = 0.006  # ... twist: README, Deviations); not in the reward
     reward_alpha: float = 100.0  # alpha of Eq. (5) [1/m]
     random_band_prob: float = 0.3  # share of random band sizes (30 of the paper's 100 test bands)
     task_rest_speed: float = 0.005  # success needs every particle slower than this [m/s] all step
@@ -124,8 +123,8 @@ class Config:
     task_hold_steps: int = 20  # idle steps after a success in which evaluations check it holds
     seal_seat_tolerance: float = 0.5  # seated: centre >= this x r outside the block (contact slop)
     seal_stretch: float = 1.25  # groove centre line / band rest length (the band must stretch)
-    seal_arc: float = 0.35  # share of the band that starts out of the groove, taut across one corner
-    # of the block's top (the rest starts seated); >= 1: the whole band lies on the top (Config.paper)
+    seal_arc: float = 0.35  # share of the band starting taut across one corner of the block's top, the
+    # rest seated; >= 1: the whole band on the top (Config.paper; README, Deviations)
     groove_height: float = 0.015  # height of the groove's inner block [m] (outer walls: twice)
     install_stretch: float = 1.2  # ring around the cylinder / ring at rest (cylinder is wider)
     cylinder_height: float = 0.03  # [m]
@@ -139,12 +138,12 @@ class Config:
     loop_stretch: float = 1.15  # band length around the poles / rest length
     # --- Stage I: PointNet-VAE, hypernetwork, SIREN and the five losses (Sec. III-B) ------------
     n_z: int = 64  # latent size N_z (Sec. III-B)
-    encoder_widths: tuple[int, ...] = (64, 128, 256)  # PointNet shared per-point MLP widths (paper: 64-64-64-128-1024)
+    encoder_widths: tuple[int, ...] = (64, 128, 256)  # PointNet per-point MLP (paper: 64-64-64-128-1024)
     encoder_logvar_bound: float = 10.0  # |log sigma^2| clamp of the encoder head (numerical safety)
-    encoder_logvar_init: float = -12.0  # initial log sigma^2 (bias of the head): sigma starts at 0.0025
+    encoder_logvar_init: float = -12.0  # initial log sigma^2 (head bias): small, so z does not collapse
     hyper_hidden: int = 256  # hypernetwork Psi hidden width (Sec. III-B)
     hyper_layers: int = 3  # hypernetwork Psi hidden layers (Sec. III-B)
-    hyper_out_weight_scale: float = 1e-2  # factor on Psi's Kaiming-init output weights (SIREN hypernet)
+    hyper_out_weight_scale: float = 1e-2  # factor on Psi's Kaiming-init output weights (SIREN's hypernet)
     siren_width: int = 64  # SIREN hidden width (paper-scale 128, see Config.paper)
     siren_layers: int = 3  # SIREN hidden (sine) layers (Sec. III-B)
     siren_omega: float = 30.0  # SIREN frequency omega_0 of sin(omega_0 .)
@@ -156,18 +155,18 @@ class Config:
     sdf_w_eikonal: float = 5e1  # weight of | |grad f| - 1 | on all queries, Eq. (3) (SIREN)
     sdf_w_offsurface: float = 1e2  # weight of exp(-alpha |f|) off surface, Eq. (3) (SIREN)
     skel_eps: float = 1e-3  # epsilon of max(Laplacian f, eps), Eq. (4)
-    lambda_skel: float = 1.0  # l1: L_skel weight (-log Laplacian ~ -3 at a fitted torus; ablation: 0)
-    lambda_kl: float = 1e-3  # l2: L_KL weight (KL ~160 at the initial sigma: 0.16, <1 % of L_SDF)
+    lambda_skel: float = 1.0  # l1: L_skel weight (0: the -skel ablation)
+    lambda_kl: float = 1e-3  # l2: L_KL weight (small: the KL term must not outweigh L_SDF)
     lambda_weight: float = 1e2  # l3: L_weight weight (SIREN's hypernet fw_weight, same normalisation)
-    lambda_cns: float = 1e1  # l4: L_cns weight (error 1 per latent dim costs 10, ~L_SDF/4 when fitted)
-    stage1_lr: float = 3e-4  # Adam learning rate of Stage I (SIREN's SDF rate is 1e-4; measured, Sec. 11)
+    lambda_cns: float = 1e1  # l4: L_cns weight
+    stage1_lr: float = 3e-4  # Adam learning rate of Stage I (README, Deviations)
     stage1_lr_schedule: str = "cosine"  # "cosine": stage1_lr decays to 0 over the run; or "constant"
     stage1_grad_clip: float = 1.0  # gradient-norm clip of a Stage I step (SIREN's hypernet clip_grad)
     extract_candidates: int = 32  # candidate points per requested surface point (extraction)
     extract_iters: int = 10  # Newton projections x <- x - f grad f / |grad f|^2
     extract_tol: float = 2e-3  # keep projected points with |f| below this (normalised units)
     extract_bound: float = 1.0  # Newton iterates are clamped to [-bound, bound]^3 (the frame cube)
-    extract_box_margin: float = 0.02  # candidates uniform in the partial cloud's box +- this [m]; <0: whole cube
+    extract_box_margin: float = 0.02  # candidates uniform in the partial cloud's box +- this [m]; <0: cube
     extract_link_radius: float = 0.05  # level-set points closer than this are one component
     # --- Stage I data set (Sec. IV-A "Occlusion recovery") -----------------------------------------
     data_pairs_per_type: int = 256  # (partial, complete) pairs per band type (paper: 10,000)
@@ -191,21 +190,21 @@ class Config:
     data_box_margin: float = 0.05  # uniform queries: bounding box of p-bar +- this [m] ...
     data_uniform_frame_fraction: float = 0.1  # ... except this share, uniform in the whole frame cube
     # --- Stage I pre-training loop ------------------------------------------------------------------
-    pretrain_steps: int = 8_000  # optimiser steps of `pretrain` (README, Measured)
+    pretrain_steps: int = 8_000  # optimiser steps of `pretrain` (paper scale: README, Deviations)
     pretrain_batch: int = 8  # shapes per batch (drawn without replacement within a batch)
     pretrain_resample_queries: bool = True  # fresh queries per batch from the stored p-bar
     pretrain_log_every: int = 100  # progress line + metrics record every this many steps
     pretrain_ckpt_every: int = 250  # checkpoint every this many steps (and at the end / Ctrl-C)
     # --- reconstruction evaluation (Sec. IV-A, Fig. occlusion recovery) -----------------------------
     eval_points: int = 128  # every scored set has this many points for CD / EMD (<= N_p)
-    eval_dense_factor: int = 4  # the reconstruction is extracted at this x eval_points, then FPS-reduced
+    eval_dense_factor: int = 4  # reconstruction extracted at this x eval_points, then FPS-reduced
     eval_samples: int = 32  # held-out shapes evaluated per band type (0: all)
     eval_extract_attempts: int = 3  # surface extraction tries, 4x extract_candidates each retry
-    loo_dir: str = "runs/loo"  # the leave-one-out folds go to <this>/stage1-<hash of the Stage I config>
+    loo_dir: str = "runs/loo"  # leave-one-out folds go to <this>/stage1-<hash of the Stage I config>
     # --- Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A) ---------------------------
     sac_hidden: tuple[int, ...] = (256, 128, 64)  # actor and critic MLP widths, ReLU (Sec. IV-A)
     sac_critic_layer_norm: bool = True  # LayerNorm in the Q heads (RLPD: bounds Q off the data)
-    sac_bc_weight: float = 0.4  # BC on demonstration rows x mean |Q| (TD3+BC: 1 / alpha, alpha 2.5); 0 = off
+    sac_bc_weight: float = 0.4  # BC on demo rows x mean |Q| (TD3+BC: 1 / alpha, alpha 2.5); 0 = off
     sac_gamma: float = 0.99  # discount factor
     sac_tau: float = 0.005  # Polyak rate of the target Q heads
     sac_lr_critic: float = 3e-4  # Adam learning rate of the Q heads and the encoder
@@ -228,18 +227,18 @@ class Config:
     replay_capacity_episodes: int = 200  # whole episodes kept; the oldest is dropped
     replay_points_dtype: str = "float32"  # storage dtype of point clouds ("float16" halves memory)
     rlpd_demo_fraction: float = 0.5  # share of each batch drawn from demonstrations (RLPD)
-    ft_steps: int = 8_000  # environment steps of Stage II fine-tuning (CPU budget: ~20 min on one core)
+    ft_steps: int = 8_000  # environment steps of Stage II fine-tuning (CPU budget: README, Deviations)
     ft_warmup: int = 1_000  # random-action steps before the first update
     ft_demos: int = 20  # scripted-expert demonstrations mixed into batches (RLPD; 0 = pure SAC)
     ft_demo_seed: int = 50_000  # seeds of the demonstration episodes
     ft_eval_episodes: int = 100  # fresh seeded test episodes (paper: 100)
     eval_seed: int = 90_000  # first seed of the test episodes (disjoint from training seeds)
-    table1_steps: int = 2_500  # Stage II env steps per `--experiment table1` cell (27 cells: 95 min on 2 cores)
+    table1_steps: int = 2_500  # Stage II env steps per `--experiment table1` cell (27 cells, CPU budget)
     checkpoint_every_episodes: int = 10  # Stage II checkpoint period
     log_every_s: float = 10.0  # seconds between progress lines
     # --- figures (`--experiment figures`) -----------------------------------------------------------
     fig_dir: str = "runs/figures"  # where figures.json and the PNGs go
-    fig_episodes: int = 16  # scripted held-out episodes of the latent map and the probe (T = -2, -1, 1, 2 in turn)
+    fig_episodes: int = 16  # held-out expert episodes of the latent map and probe (T = -2, -1, 1, 2 in turn)
     fig_probe_ridge: float = 100.0  # ridge penalty of the probe's read-outs (standardised z)
     fig_band: tuple = (0.08, 0.015)  # (d_ID, d_CSD) [m] of the reconstruction panel: no training type
     # --- runtime: where and how wide the work runs; threads and workers change no number -------
@@ -251,10 +250,9 @@ class Config:
 
     @classmethod
     def paper(cls, **overrides) -> Config:
-        """The paper's numbers (Sec. III, IV-A) where they differ from the CPU default:
-        N_p = 1024 (with an image large enough to show that many band pixels), PointNet
-        64-64-64-128-1024 and SIREN width 128 (N_theta = 41,857); sealing starts with the whole
-        band on the block's top ("a randomly placed band")."""
+        """The paper's numbers (Sec. III, IV-A) where they differ from the CPU default: N_p = 1024
+        (a 384 x 384 image shows that many band pixels), PointNet 64-64-64-128-1024, SIREN width 128
+        (N_theta = 41,857), 10,000 pairs per band type, and sealing with the whole band on the top."""
         values = {"n_points": 1024, "cam_width": 384, "cam_height": 384, "seal_arc": 1.0,
                   "encoder_widths": (64, 64, 64, 128, 1024), "siren_width": 128,
                   "data_pairs_per_type": 10_000, "data_n_surface": 1024, "data_n_near": 1024,
@@ -300,21 +298,13 @@ def configure_runtime(cfg: Config) -> None:
 # ==================================================================================================
 # 2. Geometry utilities: FPS, Chamfer, EMD, medial axis, SDF of a tube (Sec. III-B, IV-A)
 # ==================================================================================================
-# The band is a tube: the set of points within radius r of its closed centre-line polyline
-# (particle centres in index order, segment i -> i+1 and n-1 -> 0). Equivalently it is the union
-# of capsules, one per segment, i.e. the union of spheres of radius r around the densely resampled
-# polyline. Everything below uses that one definition, so the SDF, the complete cloud p-bar and the
-# rendered partial cloud p agree to rounding error:
-# - tube_sdf: exact signed distance (distance to the polyline minus r, negative inside).
-# - complete_cloud: points uniform by area on the outer tube surface with outward unit normals.
-#   Candidates are drawn on every segment's cylinder and every node's sphere (the capsule pieces);
-#   candidates with tube_sdf < -1 nm lie inside another piece (the inner side of a bend, where one
-#   strand rests on or crosses another) and are DROPPED, so p-bar is the true outer surface and its
-#   normals equal the SDF gradient.
-# - medial axis: the centre line resampled to 128 equally spaced nodes (Sec. IV-A).
-# - Chamfer distance: PCN's L1 convention, the mean of the two directed mean nearest-neighbour
-#   Euclidean distances, in metres. EMD: exact, by linear assignment on equal-size sets.
-# - farthest_point_sampling: the iterative FPS of Sec. IV-B (one distance update per chosen point).
+# The band is a tube: the points within radius r of its closed centre-line polyline (particle
+# centres in index order), i.e. a union of capsules, one per segment. tube_sdf, the complete cloud
+# p-bar and the camera's partial cloud p (section 5) all use this one definition, so they agree to
+# rounding. p-bar drops samples lying inside another capsule (inner side of a bend, a crossing), so
+# it is the true outer surface and its normals equal the SDF gradient. Medial axis: the centre line
+# at 128 equally spaced nodes (Sec. IV-A). CD is PCN's L1 form in metres; EMD is exact (linear
+# assignment); FPS is the paper's iterative farthest point sampling (Sec. IV-A).
 
 
 # -------------------------------------------------------------------------------- input checks
@@ -349,9 +339,8 @@ def _as_radius(r):
 def farthest_point_sampling(points, n, start=0):
     """Indices (n,) of iterative farthest point sampling of points (M, 3), from index `start`.
 
-    Deterministic: ties go to the lowest index (argmax). If M < n, all M points are ordered by FPS
-    and that order is repeated cyclically to length n (so every point appears, none is invented).
-    Distances use |p|^2 - 2 p.q + |q|^2 on centred coordinates: one mat-vec per chosen point."""
+    Deterministic: ties go to the lowest index. If M < n, the FPS order of all M points is repeated
+    cyclically to length n (every point appears, none is invented)."""
     p = _as_points("points", points, min_rows=1)
     n, m = int(n), len(p)
     if n < 1:
@@ -440,9 +429,7 @@ def _segments(c):
 def tube_sdf(points, centerline, radius):
     """Exact SDF (Q,) of the tube: distance to the closed polyline minus radius (< 0 inside).
 
-    The nearest segment is found for all points x segments with two mat-muls (centred
-    coordinates); the distance to that segment is then recomputed directly, so the value is exact
-    to rounding even on the surface."""
+    The distance to the nearest segment is recomputed directly, so it is exact on the surface."""
     p = _as_points("points", points, min_rows=0)
     c = _as_loop("centerline", centerline)
     radius = _as_radius(radius)
@@ -473,14 +460,9 @@ def _segment_normals(ab, l2):
 
 
 def complete_cloud(centres, r, n_points, rng):
-    """p-bar: n_points (n_points, 3) uniform by area on the outer tube surface, outward unit
-    normals (n_points, 3).
-
-    Candidates: on segment cylinders (area 2 pi r L_k: uniform arc parameter and angle, frame per
-    segment) and on node spheres (area 4 pi r^2, uniform directions); a candidate keeps the
-    radial direction of its own piece as normal. Candidates inside another piece (tube_sdf < -1 nm:
-    inner sides of bends, the contact of crossing strands) are dropped and more are drawn, so the
-    survivors are uniform on the true outer surface."""
+    """p-bar: points (n_points, 3) uniform by area on the outer tube surface and their outward
+    unit normals (n_points, 3), drawn on segment cylinders and node spheres; candidates inside
+    another piece (tube_sdf < -1 nm) are dropped and redrawn."""
     c = _as_loop("centres", centres)
     r = _as_radius(r)
     n_points = int(n_points)
@@ -511,8 +493,6 @@ def complete_cloud(centres, r, n_points, rng):
     return np.concatenate(pts)[:n_points], np.concatenate(nrm)[:n_points]
 
 
-
-
 def cyclic_distance(i, j, n: int):
     """Index distance along a closed ring of n particles."""
     d = np.abs(np.asarray(i) - np.asarray(j)) % n
@@ -520,11 +500,8 @@ def cyclic_distance(i, j, n: int):
 
 
 def segment_intersections(xy: np.ndarray):
-    """All x-y intersections of the closed polyline xy (n, 2) with itself.
-
-    Returns (a, b, ta, tb): segment a = (a, a+1) meets segment b = (b, b+1) at parameters ta, tb in
-    [0, 1), with a < b and the two segments not adjacent.
-    """
+    """All self-intersections (a, b, ta, tb) of the closed polyline xy (n, 2) in x-y: segment
+    (a, a+1) meets (b, b+1) at parameters ta, tb in [0, 1), a < b, the segments not adjacent."""
     n = len(xy)
     p, d = xy, np.roll(xy, -1, axis=0) - xy  # segment starts (n, 2) and directions (n, 2)
     a, b = np.triu_indices(n, k=2)
@@ -554,41 +531,26 @@ def cross2(u, v):
 
 
 # ==================================================================================================
-# 3. The 2.5D elastic-band simulator (Sec. IV-A; DESIGN Sec. 1)
+# 3. The 2.5D elastic-band simulator (Sec. IV-A)
 # ==================================================================================================
-# The paper simulates bands in IsaacSim. Here a band is a closed ring of pymunk circles on the
-# table plane: neighbours joined by stiff springs (stretch), second neighbours by weaker ones
-# (bending, with the circle as the rest shape). pymunk moves particles in x-y only; the third
-# dimension is *derived* each physics step, never integrated:
-#   * a resting particle sits on its support: the table, the top of an obstacle it is "HIGH" over,
-#     or the band particle it crosses over (sphere resting on sphere);
-#   * a held particle follows the gripper;
-#   * every other particle is at least as high as a "tent" hanging from each raised particle,
-#     falling off with arc length at `tent_slope`, so a lifted band looks like a lifted band.
-# Obstacles (poles, groove walls, the cylinder) are static pymunk shapes with a height. A particle
-# whose bottom rises above an obstacle's top becomes HIGH for that obstacle's height class (its
-# shape filter stops colliding with it, in C) and becomes LOW again only once it overlaps no such
-# obstacle in x-y (hysteresis: a contact re-enabled mid-overlap would pop particles through walls).
-# One exception, for an obstacle with a rounded top rim (the O-ring cylinder's lead-in): a particle
-# resting on it whose centre has passed the edge tips off, outward (LOW, pushed out radially).
-#
-# Crossings make the projected knot diagram honest. Band particles collide with each other, except
-# chain neighbours, through one `begin` callback. On first contact of a pair (i, j) it decides:
-#   rule 2: a pair next to an existing crossing entry inherits its over/under order;
-#   rule 3: ... unless the neighbouring entries disagree (two equal-sign crossings of a real twist
-#           meeting): then the pair collides, and the twist cannot undo itself;
-#   rule 4: a pair inside the gripper's jaws and its tent never becomes a crossing, so a crossing
-#           cannot slide into the grasp and vanish there;
-#   rule 1: otherwise a new crossing needs a height gap >= `crossing_gap` d_CSD (lifted over);
-#   else the pair collides. A rejected pair stays rejected until pymunk's `separate`, where its
-#   entry is dropped (rule 5). Annihilation of a lifted-over-and-laid-back strand (an R-II pair of
-#   opposite signs) needs no code: its two crossings slide together and the entries merge.
-# The signed twist count T is computed from centre-line segment intersections, the over/under of
-# each intersection read from the crossing table (rule 6). T may change only by a jaw event
-# (`BandSim.jaw_event`, driven by the gripper's yaw, section 4); any other change, or an
-# intersection with no table entry (a strand passed through another), ends the episode with that
-# reason. Sign convention: with t_over and t_under the strand tangents in particle-index order, a
-# crossing's sign is sign((t_over x t_under) . z); a +180 degree yaw adds +1.
+# The paper uses IsaacSim; here a band is a closed ring of pymunk circles in the table plane, stiff
+# springs to neighbours (stretch), weaker ones to second neighbours (bending); README, Deviations.
+# pymunk moves x-y only; heights are derived each physics step, never integrated: a particle rests
+# on its support (table, top of an obstacle it is HIGH over, the particle it crosses), follows the
+# gripper if held, and hangs no lower than a "tent" falling off at `tent_slope` from raised ones.
+# A particle whose bottom clears an obstacle's top is HIGH for it (its shape filter stops the
+# collision) and turns LOW only once clear of it in x-y: re-enabled mid-overlap, a contact would pop
+# it through walls. A rounded rim (the cylinder's lead-in) tips off a particle whose centre passed it.
+# Band pairs (chain neighbours excepted) are decided once, at first contact, in pymunk's `begin`:
+#   rule 1: absent rules 2-4, a new crossing (lifted over) needs a height gap >= `crossing_gap` d_CSD;
+#   rule 2: a pair next to an existing crossing entry inherits its over/under;
+#   rule 3: ... unless neighbouring entries disagree (a real twist): it collides, so no self-undoing;
+#   rule 4: a pair inside the jaws and their tent never crosses: no crossing vanishes in the grasp;
+#   rule 5: else the pair collides until pymunk's `separate`, where its crossing entry is dropped;
+#   rule 6: T = the sum of crossing signs, over/under from the table; it changes only by a jaw event
+#           (section 4): any other change, or an intersection with no entry, ends the episode.
+# Opposite-sign crossings (R-II) need no code: they slide together and their entries merge.
+# Sign: with tangents in particle-index order, sign((t_over x t_under) . z); +180 degrees yaw adds +1.
 
 BAND, CATEGORY_BITS = 1, 15  # shape-filter bit of band particles; obstacle height classes < 15
 
@@ -693,7 +655,7 @@ def footprint_distances(xy: np.ndarray, f: Footprints) -> np.ndarray:
 
 def particle_count(band: BandType, cfg: Config, r_min_obstacle: float = 0.01) -> int:
     """Particles on the ring so that at 2x stretch neither a thin pole nor a strand slips between
-    two neighbours: 2 L0 / n <= min(2.5 r, r + R_min) (DESIGN Sec. 1)."""
+    two neighbours: 2 L0 / n <= min(2.5 r, r + R_min)."""
     spacing = min(cfg.spacing_max_csd * band.r, band.r + cfg.spacing_pole_clear * r_min_obstacle)
     return math.ceil(2 * band.rest_length / spacing)
 
@@ -705,13 +667,9 @@ def circle_centres(band: BandType, n: int, center=(0.0, 0.0)) -> np.ndarray:
 
 
 def looped_centres(n: int, half_gap: float, lobe_radius: float, half_twists: int) -> np.ndarray:
-    """A band looped around two poles at (-half_gap, 0) and (+half_gap, 0), its two strands
-    between the poles twisted by `half_twists` half turns about the x axis (n, 3).
-
-    The third column is only the geometric height of the twisted ribbon; where the strands
-    overlap it decides which one is on top, so `BandSim(..., centres=...)` starts with exactly
-    |half_twists| crossings of equal sign: T = half_twists (tested).
-    """
+    """Centres (n, 3) of a band looped around poles at (+-half_gap, 0), its strands between them
+    twisted `half_twists` half turns about x; the heights only decide over/under, so
+    `BandSim(..., centres=...)` starts with T = half_twists."""
     m = 4000
     s = np.linspace(0.0, 1.0, m, endpoint=False)
     x = -half_gap + 2 * half_gap * s
@@ -734,10 +692,10 @@ def looped_centres(n: int, half_gap: float, lobe_radius: float, half_twists: int
 class BandSim:
     """One band, its obstacles and the simulated gripper in a pymunk space.
 
-    `centres` (n, 2) or (n, 3) places the band (default: its rest circle at the origin); with a
-    third column the heights decide over/under of the pairs that overlap at the start, which is how
-    twisted starting states are built geometrically. `step()` runs one control step (`substeps`
-    physics steps) of the gripper's current command.
+    `centres` (n, 2) or (n, 3) places the band (default: its rest circle at the origin); a third
+    column's heights decide over/under of pairs overlapping at the start (twisted starts).
+    `step()` runs one control step (`substeps` physics steps). Raises ValueError for a start with a
+    particle inside an obstacle or a crossing without over/under.
     """
 
     def __init__(self, band: BandType, obstacles=(), cfg: Config = None, centres=None, n=None):
@@ -885,8 +843,7 @@ class BandSim:
         return bool(self.held.any() and self.z[i] > self._floor[i] + 1e-4)
 
     def _inherited_order(self, i: int, j: int):
-        """Rule 2/3: the over particle a new pair (i, j) inherits from neighbouring entries, None if
-        there are none, or "conflict" if they disagree."""
+        """Rules 2-3: the over particle (i, j) inherits from neighbouring entries, None, or "conflict"."""
         votes = set()
         for (a, b), over in self.crossings.items():
             under = b if over == a else a
@@ -898,8 +855,7 @@ class BandSim:
         return votes.pop() if len(votes) == 1 else "conflict"
 
     def _band_contact(self, arbiter, space, data):
-        """pymunk `begin`: decide once, at first contact, whether a band pair crosses or collides
-        (a rejection lasts until `separate`, so no Python runs while a pair stays in contact)."""
+        """pymunk `begin`: at first contact, whether a band pair crosses or collides (rules 1-4)."""
         a, b = arbiter.shapes
         i, j = sorted((a.idx, b.idx))
         if (i, j) in self.crossings:
@@ -942,14 +898,12 @@ class BandSim:
         return footprint_distances(xy, self.footprints) < self.r
 
     def _update_heights(self, xy: np.ndarray, seg: np.ndarray):
-        """Derive z for every particle: support, held, tent (DESIGN Sec. 1, 'Heights')."""
+        """Derive z for every particle (support, held, tent) and update HIGH/LOW."""
         distance = footprint_distances(xy, self.footprints)  # (n, n_obstacles)
         overlap = distance < self.r
         if self._rounded.any():
-            # A rounded top rim (the O-ring cylinder's lead-in) holds nothing whose centre has
-            # passed its edge: the particle's weight on the rounded edge tips it off, outward. It
-            # loses the top's support and turns LOW with its centre outside the footprint, so the
-            # re-enabled contact pushes it outward (radially, for a cylinder), never through.
+            # A rounded rim holds no particle whose centre passed its edge: LOW with its centre
+            # outside, the re-enabled contact pushes it outward, never through (README, Deviations).
             overlap &= ~(self._rounded[None, :] & (distance > 0.0))
         floor = np.full(self.n, self.r)  # resting on the table
         if self.obstacles:
@@ -994,9 +948,8 @@ class BandSim:
 
     # --- topology: the signed twist count (rule 6) --------------------------------------------------
     def crossing_list(self, xy=None, table=None):
-        """The knot diagram's crossings: [(a, b, over_segment, sign)] for each intersection of
-        centre-line segments a and b, over/under read from the crossing table. Sets `_leak` if an
-        intersection has no entry. `xy` and `table` default to the current state."""
+        """The knot diagram's crossings [(a, b, over_segment, sign)], over/under from the crossing
+        table; sets `_leak` if an intersection has no entry. Defaults: the current state."""
         xy = self.xy() if xy is None else xy
         table = self.crossings if table is None else table
         a, b, _, _ = segment_intersections(xy)
@@ -1012,8 +965,7 @@ class BandSim:
         return out
 
     def _segment_order(self, sa: int, sb: int, table: dict):
-        """Which segment is on top at their intersection, from the table entries of the particles
-        at and beside the two segments; None if there is no entry (a strand passed through)."""
+        """The segment on top at the intersection, voted by nearby table entries; None if none."""
         n, votes = self.n, []
         for da in (0, 1, -1, 2):
             for db in (0, 1, -1, 2):
@@ -1070,10 +1022,9 @@ class BandSim:
         self.twist_count = t
         self.gripper.pending_twist_change = 0
 
-    # --- jaw events: yaw acts on the band as a discrete half twist (DESIGN Sec. 2) -------------------
+    # --- jaw events: yaw acts on the band as a discrete half twist (README, Deviations) ------------
     def _strand_offsets(self):
-        """Held run h0..h1 (contiguous in index order) and the two strands leaving the jaws:
-        A(k) = h1 + k and B(k) = h0 - k."""
+        """Ends h0, h1 of the held run; the strands leave the jaws as A(k) = h1 + k, B(k) = h0 - k."""
         held, n = self.held, self.n
         starts = np.flatnonzero(held & ~np.roll(held, 1))
         h0 = int(starts[0])
@@ -1081,8 +1032,7 @@ class BandSim:
         return h0, h1
 
     def _nearest_crossing(self, h0: int, h1: int):
-        """X: the diagram crossing between the two strands leaving the jaws that is nearest to
-        them (smallest enclosed lobe). Returns (ka, kb, sign, table entries at X) or None."""
+        """X, the crossing nearest the jaws between their two strands: (ka, kb, sign, entries) or None."""
         n, best = self.n, None
         for sa, sb, _, sign in self.crossing_list():
             for u, v in ((sa, sb), (sb, sa)):  # u on strand A's side, v on strand B's
@@ -1099,23 +1049,14 @@ class BandSim:
         return ka, kb, sign, group
 
     def jaw_event(self, direction: int) -> bool:
-        """A half twist of sign `direction` applied at the jaws (T changes by exactly +direction).
+        """A half twist of sign `direction` at the jaws: T changes by exactly `direction`, or nothing moves.
 
-        Cancel: if the nearest crossing X between the strands leaving the jaws has sign -direction,
-        mirror the lobe (jaws to X) across the line from X through the lobe's centroid, move the
-        particles next to X to their strand's new side, and drop X.
-        Create: otherwise turn the lobe (`lobe_particles` long, rooted at its
-        narrowest neck) by 180 degrees about the line from its root through its centroid: in
-        projection a mirror with over/under swapped inside the lobe; the strands re-join the band
-        through a ramp where they cross once, on top the strand that gives the new crossing the
-        sign `direction`.
-        If X has the sign the turn adds, the lobe is turned with X inside it and the new crossing
-        is put `twist_spacing` particles beyond X (a real, double twist).
-        The event moves the lobe only: it is deferred (returns False, the reason in `jaw_wait`)
-        while a particle it would move still rests on the table or an obstacle (the lobe must be
-        lifted, held or in the grasp's tent), if it would put a resting particle into an obstacle,
-        or if it would not change T by exactly `direction` (checked on the moved state before it
-        is committed).
+        Cancel (the nearest crossing X has sign -direction): mirror the lobe from the jaws to X across
+        the line from X through its centroid, and drop X. Create: turn the lobe (rooted at its
+        narrowest neck, or `twist_spacing` beyond an equal-sign X) 180 degrees about that line, over
+        and under swapped inside it, the strands crossing once in a ramp back to the band.
+        Returns False, the reason in `jaw_wait`, while a lobe particle rests on the table or an
+        obstacle, if the lobe would land inside an obstacle, or if T would not change by `direction`.
         """
         n, xy = self.n, self.xy()
         h0, h1 = self._strand_offsets()
@@ -1129,9 +1070,7 @@ class BandSim:
             lobe_a, lobe_b = range(1, ka + 1), range(1, kb + 1)
             axis_end = (xy[A(ka)] + xy[B(kb)]) / 2
         elif x is not None:
-            # X has the sign this turn would add: turn the lobe with X inside it and put the new
-            # crossing `twist_spacing` particles beyond X, so the two equal crossings of this
-            # real twist are apart and rule 3 (conflicting neighbours collide) keeps them.
+            # X has this turn's sign: the new crossing goes `twist_spacing` beyond X, so rule 3 keeps both.
             k = max(x[0], x[1]) + self.cfg.twist_spacing
             if k > free:
                 return self._defer("no room: the twist's second crossing would pass the band's middle")
@@ -1146,8 +1085,7 @@ class BandSim:
             lobe_a = lobe_b = range(1, k + 1)
             axis_end = (xy[A(k)] + xy[B(k)]) / 2
         lobe = np.array([A(k) for k in lobe_a] + [B(k) for k in lobe_b] + list(np.flatnonzero(self.held)))
-        # The turn axis runs from X (or the root) through the lobe's centroid: for a lobe still
-        # around its pole that is the pole's centre, so the mirrored lobe stays outside the pole.
+        # Axis from X (or the root) through the centroid: around a pole, its centre; the lobe stays outside.
         g = xy[lobe].mean(axis=0)
         u = axis_end - g
         if np.linalg.norm(u) < 1e-6:
@@ -1183,8 +1121,7 @@ class BandSim:
         if len(resting):  # the rest of the band never jumps: only a lifted lobe turns
             return self._defer(f"{len(resting)} particle(s) of the lobe still rest on the table or "
                                "an obstacle: lift it higher")
-        # Deferred if a moved particle below an obstacle's top would land inside it (deeper than
-        # half its radius: resting contact is allowed).
+        # A moved LOW particle may not land inside an obstacle (deeper than r/2: resting contact is fine).
         for o, c in zip(self.obstacles, self.obstacle_class):
             inside = o.footprint_distance(new[lobe]) < 0.5 * self.r
             if (inside & ~self.high[lobe, c]).any():
@@ -1217,8 +1154,7 @@ class BandSim:
         for i in np.unique(lobe):
             self.bodies[i].position = tuple(new[i])
             self.bodies[i].velocity = (0.0, 0.0)
-            # Drop the moved particle's contacts (their `separate` may pop entries), so that each
-            # contact is decided afresh by `begin` against the new table.
+            # Re-adding the shape drops its contacts, so `begin` decides each afresh against the new table.
             self.space.remove(self.shapes[i])
             self.space.add(self.shapes[i])
         self.crossings = table
@@ -1233,23 +1169,16 @@ class BandSim:
 
 
 # ==================================================================================================
-# 4. The Panda velocity interface (Sec. III-C "Action", Sec. IV-B; DESIGN Sec. 2)
+# 4. The Panda velocity interface (Sec. III-C "Action", Sec. IV-B)
 # ==================================================================================================
 # The paper's policy sends a_t = (v in R^3, w in R^3, gripper in {0, 1}) at 10 Hz to a 1 kHz
 # Cartesian impedance controller. One interface, two backends:
-#   SimGripper        a kinematic gripper in the band simulator: its 6-DoF pose integrates the
-#                     twist each physics step, clamped to speed limits, the workspace box and the
-#                     outside of obstacles; closing pins the particles inside the jaws (force-
-#                     limited pivots), opening releases them. Held particles keep their x-y offsets
-#                     and follow the translation, never below their support (table, obstacle
-#                     top, the strand under them); pitch and roll change only their heights; yaw
-#                     acts through jaw events (each passage of k x 180 degrees of yaw since the
-#                     grasp, once the held particles clear every obstacle and the lobe is off the
-#                     table: BandSim.jaw_event). Until then a turn waits, `yaw_status` says why,
-#                     and one still waiting when the jaws open is dropped, and said so.
-#   RealRobotAdapter  the same clamps over user-supplied callables (send a twist, read the state),
-#                     a watchdog that commands zero velocity when no action arrives in time, and
-#                     10 Hz rate control. No robot library is imported.
+#   SimGripper        kinematic jaws in BandSim: the pose integrates the clamped twist (speed limits,
+#                     workspace box, outside obstacles); closing pins the particles in the jaws with
+#                     force-limited pivots. Pitch and roll change only held heights; yaw acts by jaw
+#                     events, one per 180 degrees since the grasp (README, Deviations), each waiting
+#                     until the lobe is lifted (`yaw_status` says why), dropped if the jaws open first.
+#   RealRobotAdapter  the same clamps over user callables, a zero-velocity watchdog, 10 Hz rate control.
 # Proprioception s^p = [x_ee (3), q_ee (4, x-y-z-w), xdot_ee (3), w_ee (3), s_gripper (1)].
 
 PROPRIO_DIM = 14
@@ -1280,8 +1209,7 @@ class VelocityInterface:
 
 
 def half_turns(yaw: float, tol: float = math.radians(2.0)) -> int:
-    """Signed count of completed 180-degree turns in `yaw` [rad], the same either way; a turn
-    that falls `tol` short of 180 degrees counts (a commanded turn is not exact)."""
+    """Signed count of completed 180-degree turns in `yaw` [rad]; `tol` short of one counts."""
     return int(math.copysign(math.floor((abs(yaw) + tol) / math.pi), yaw))
 
 
@@ -1345,8 +1273,7 @@ class SimGripper(VelocityInterface):
                     self.pending_passages.pop()  # turned back before the event could run
                 else:
                     self.pending_passages.append(passage)
-        # Open jaws straddle the band; lowered to the table (below half a particle radius) the
-        # open tips push it like a finger. Closed, they only move what they hold.
+        # Open jaws lowered below r/2 push the band like a finger; otherwise they straddle it or hold it.
         low = self.position[2] < 0.5 * self.sim.r
         mask = BAND if (low and not self.closed) else 0
         if self.shape.filter.mask != mask:
@@ -1368,8 +1295,7 @@ class SimGripper(VelocityInterface):
             self.yaw_status = f"waiting: {self.sim.jaw_wait}"
 
     def held_heights(self) -> np.ndarray:
-        """Heights of the held particles: the tip height plus their offsets turned by the pitch
-        and roll since the grasp (yaw does not move them: it acts through jaw events)."""
+        """Held particles' heights: the tip's plus offsets tilted by pitch and roll since the grasp."""
         if not len(self.offsets):
             return np.zeros(0)
         if self._tilt is None:  # z row of the rotation since the grasp, applied to the offsets
@@ -1435,12 +1361,12 @@ class SimGripper(VelocityInterface):
 
 
 class RealRobotAdapter(VelocityInterface):
-    """The real-robot backend over user-supplied callables.
+    """The real-robot backend over user-supplied callables; no robot library is imported.
 
     send_twist(v (3,), w (3,), close: bool) forwards a command to the robot's Cartesian controller;
     read_state() -> (x_ee (3), q_ee (4), xdot_ee (3), w_ee (3), s_gripper). Commands are clamped
-    like the simulator's; `tick()` keeps the 10 Hz loop (sleeping the rest of the period) and fires
-    the watchdog, which commands zero velocity if no action arrived within `watchdog_s`.
+    like the simulator's; `tick()` keeps the 10 Hz loop and commands zero velocity if no action
+    arrived within `watchdog_s`.
     """
 
     def __init__(self, send_twist: Callable, read_state: Callable, cfg: Config = None,
@@ -1480,33 +1406,15 @@ class RealRobotAdapter(VelocityInterface):
 # ==================================================================================================
 # 5. Depth camera: depth-like partial observations (Sec. IV-A, IV-B)
 # ==================================================================================================
-# A pinhole depth camera above and in front of the table looks down at the workspace (like the
-# paper's table-mounted RGB-D camera): by default from (0, -0.45, 0.55) m at the origin, 32 deg
-# vertical field of view, so the image covers the table from y = -0.21 m (x +-0.16 m) to
-# y = +0.34 m (x +-0.26 m). It RAY-CASTS instead of splatting points: each pixel-centre ray is
-# intersected analytically with the band's capsules (one per centre-line segment, tested only
-# for the pixels in the capsule's exact screen box) and with the obstacles; the nearest hit wins
-# (a z-buffer). This is exact and hole-free at any resolution, and cheaper than splatting enough
-# surface samples to leave no holes. Back faces, self-occlusion, strand over strand and occlusion
-# by poles, groove walls and the cylinder all follow from "nearest hit".
-# - Obstacles are solids: upright cylinders and axis-aligned boxes between z_bottom and z_top
-#   (slab test, entry distance). The table is not an occluder: no band surface lies below it
-#   except inside an open groove channel, and it is never part of the segmented band cloud.
-# - Visible band pixels are back-projected as camera + t * ray (t the exact hit range), so every
-#   point of p lies on the tube surface (tube_sdf = 0 to rounding). Segmentation is given, as
-#   SAM2 gives it in the paper: only band pixels become points (raster order).
-# - p = FPS to N_p points (Sec. IV-B), after optional voxel thinning (cfg.cam_voxel; skipped when
-#   it would leave fewer than N_p candidates). Measured, thinning gains little below N_p = 1024.
-# - Fewer visible pixels than N_p: FPS orders all of them and repeats that order cyclically.
-#   No band pixel at all (band entirely hidden): p is all zeros, and the visible count (0) is
-#   returned on request, for the env's `info`. Nothing is borrowed from the privileged complete
-#   cloud: the camera returns only what a camera could see.
-# - Range noise (cfg.cam_depth_noise, default 0) moves points along their rays; it needs an rng.
-# Cost (time_observation, median ms on a shared 2-core CPU; render + FPS): 160 x 160 and
-# N_p = 128 (the CPU default): 0.4 + 0.5 for a 55-particle d_CSD 1 cm band (570 visible pixels),
-# 1.0 + 0.8 for d_CSD 3 cm (1,550 pixels); the smallest band (d_ID 6, d_CSD 1 cm) shows only
-# ~210 pixels, so N_p = 256 needs 192 x 192 (~310 pixels; 1.5-3 ms in all). Paper scale
-# (N_p = 1024) needs ~384 x 384 (1,200-9,000 pixels): 1-4 ms render + 5-20 ms FPS.
+# A pinhole depth camera above and in front of the table (the paper's table-mounted RGB-D camera),
+# by default at (0, -0.45, 0.55) m looking at the origin with a 32 degree vertical field of view.
+# It ray-casts (README, Deviations: Camera): each pixel ray meets the band's capsules (only pixels in
+# a capsule's screen box are tested) and the solid obstacles exactly, and the nearest hit wins, so
+# the image is hole-free and all occlusions follow. The table is not an occluder (no band lies below
+# it outside the groove channel). Segmentation is given, as SAM2 gives it (Sec. IV-B): band pixels
+# become points exactly on the tube surface. p = FPS to N_p (Sec. IV-A), after optional voxel
+# thinning (`cam_voxel`). Fewer band pixels than N_p: the FPS order repeats; none: p is all zeros.
+# Nothing is taken from the privileged complete cloud. `cam_depth_noise` moves points along rays.
 
 
 class DepthCamera:
@@ -1551,8 +1459,7 @@ class DepthCamera:
         """Nearest ray hit of the tube per covered pixel: pixel ids (K,) ascending, ranges (K,)."""
         a, ab, l2 = _segments(c)
         s = len(c)
-        # Screen box of each capsule = union of the exact screen boxes of its two end spheres
-        # (a capsule is their convex hull, and projection keeps convex hulls).
+        # A capsule's screen box = the union of its end spheres' exact boxes (projection keeps hulls).
         q = a - self.origin
         cam_xyz = np.stack([q @ self.right, q @ self.down, q @ self.forward])  # (3, S) camera frame
         ang = np.arctan2(cam_xyz[:2], cam_xyz[2])  # (2, S) direction of each node
@@ -1575,8 +1482,7 @@ class DepthCamera:
         local = np.arange(len(seg)) - np.repeat(np.cumsum(count) - count, count)
         bw = extent[0][seg]
         pix = (first[1][seg] + local // bw) * self.width + first[0][seg] + local % bw  # (P,)
-        # Ray-capsule entry (body: the infinite cylinder clipped to the segment; cap: the sphere
-        # at each segment start, which is also the end cap of the previous segment).
+        # Ray-capsule entry: the cylinder clipped to the segment, or the start sphere (= previous end cap).
         oa = self.origin - a  # (S, 3)
         baoa = np.einsum("ij,ij->i", ab, oa)[seg]
         oaoa = np.einsum("ij,ij->i", oa, oa)[seg]
@@ -1636,8 +1542,7 @@ class DepthCamera:
 
     # ----------------------------------------------------------------------------- public API
     def visible_points(self, centres, r, obstacles=()):
-        """All visible band pixels back-projected to 3D, (M, 3) in raster order, and their pixel
-        ids (M,)."""
+        """Visible band pixels back-projected to 3D (M, 3), in raster order, and their pixel ids (M,)."""
         c = _as_loop("centres", centres)
         r = _as_radius(r)
         pix, t = self._band_hits(c, r)
@@ -1648,8 +1553,9 @@ class DepthCamera:
     def observe(
         self, centres, r, obstacles=(), n_points=None, rng=None, return_visible_count=False
     ):
-        """Partial cloud p (n_points, 3): visible band surface, FPS-downsampled (Sec. IV-B).
-        With return_visible_count, also the number of visible band pixels (0: p is all zeros)."""
+        """Partial cloud p (n_points, 3): visible band surface, FPS-downsampled (Sec. IV-A).
+        With return_visible_count, also the number of visible band pixels (0: p is all zeros).
+        Raises ValueError if cam_depth_noise > 0 and no rng is given."""
         n_points = self.cfg.n_points if n_points is None else int(n_points)
         if n_points < 1:
             raise ValueError(f"n_points must be >= 1, got {n_points}")
@@ -1663,8 +1569,7 @@ class DepthCamera:
         return (out, m) if return_visible_count else out
 
     def downsample(self, pts, n_points):
-        """FPS of visible points (M >= 1, 3) to (n_points, 3), after voxel thinning when
-        cfg.cam_voxel > 0 and thinning leaves at least n_points candidates (Sec. IV-B)."""
+        """FPS of points (M >= 1, 3) to (n_points, 3), voxel-thinned first if that leaves >= n_points."""
         if self.cfg.cam_voxel > 0.0 and len(pts) > n_points:
             keep = voxel_thin(pts, self.cfg.cam_voxel)
             if len(keep) >= n_points:
@@ -1685,40 +1590,16 @@ class DepthCamera:
 # ==================================================================================================
 # 6. Tasks: sealing, installation, disentanglement as gymnasium environments (Sec. IV-A)
 # ==================================================================================================
-# Small-scale versions of the paper's three simulated tasks. Each episode draws a band: one of the
-# nine training types with probability 0.7, otherwise a random band with d_ID in [6, 14] cm and
-# d_CSD in [1, 3] cm (the paper's 100 test environments include 30 random bands), and a random
-# placement. The policy sees s = (s^p, p): the 14-D proprioception and the partial cloud of N_p
-# points. Actions are the paper's subspace of a_t = (v, w, gripper), scaled to [-1, 1]:
+# Small-scale versions of the paper's three simulated tasks (README, "The tasks"). The policy sees
+# s = (s^p, p): the 14-D proprioception and the partial cloud of N_p points. Actions are the paper's
+# subspace of a_t = (v, w, gripper), scaled to [-1, 1]; grip > 0 closes the jaws:
 #   sealing          (v_x, v_y, v_z, grip)            in R^4
 #   installation     (v_x, v_z, w_y, grip)            in R^4 (the jaws close along y)
 #   disentanglement  (v_x, v_y, v_z, w_z, grip)       in R^5
-# grip > 0 closes the jaws. Success is one predicate per task, read from the simulator's state
-# (the paper checks CD <= delta on a real robot, which cannot see the topology; ours can, and at
-# N_p = 128 a +k and a -k twisted cloud differ by less than any useful delta): the task's goal
-# (`goal_reached`), the jaws open with nothing held, and the band at rest (every particle slower
-# than `task_rest_speed`, so a success still holds when the band is left alone). The reward is
-# Eq. (5) with that indicator, R = 100 1[success] - alpha CD(p_t, p_des); success ends the episode,
-# so no return exceeds 100. p_des is the camera's cloud of the goal configuration simulated to rest
-# (`settled_goal`). 200 steps truncate an episode, and so does the simulator leaving its valid
-# regime (`info["truncation"]`). `info` carries success, the paper's check (`cd_check`), CD, the
-# yaw's fate (`yaw`: waiting and why, turned, or dropped at release) and the task state.
-#   sealing: a square block in a closed square groove whose centre line is longer than the band
-#     (the band must stretch by `seal_stretch`). Goal: every particle seated, its centre in the
-#     channel (`seal_seat_tolerance` r off the block: pymunk's contact slop) and on its floor. A
-#     particle pulled off the block's edge over the channel drops in, and the walls hold it there
-#     (LOW) until it is lifted. Small-scale start (CPU default): the band lies in the channel
-#     except `seal_arc` = 35 % of it, drawn taut straight across one random corner of the block's
-#     top; one grasp-pull-press seats it. Paper-scale start (`seal_arc` >= 1, Config.paper): the
-#     whole band lies on the top at a random offset and angle, several grasp-pull-press cycles;
-#     at the CPU budget SAC learned nothing from it (README, Deviations), hence the default.
-#   installation: an O-ring beside a cylinder wider than the ring (by `install_stretch`) on the
-#     x axis; it must be drawn over the cylinder and seat around its base. The cylinder's top rim
-#     is rounded (a lead-in, as O-ring handbooks ask of a shaft): a strand resting on the rim
-#     with its centre past the edge tips off it. Goal: the ring winds once around the cylinder,
-#     every particle below the rim (none on the top).
-#   disentanglement: a band looped around two poles with |T| in {1, 2} half twists either way;
-#     the goal is T = 0, the band winding once around each pole, none of it on a pole's top.
+# Success is one predicate per task read from the simulator's state, not CD <= delta (a cloud cannot
+# tell a +k from a -k twist: README, Deviations); it also needs the jaws open, nothing held and the
+# band at rest, so that a success lasts. The reward is Eq. (5) with that indicator; success ends the
+# episode. Sealing's start (`seal_arc`) and installation's rounded rim deviate: README, Deviations.
 
 import gymnasium
 from gymnasium import spaces
@@ -1866,8 +1747,7 @@ class BandTaskEnv(gymnasium.Env):
 
 
 def reward_eq5(success: bool, cd: float, alpha: float) -> float:
-    """Eq. (5) with the task's success predicate as its indicator, R = 100 1[success] - alpha CD
-    (the paper's indicator is CD <= delta, which cannot see the topology: README, Deviations)."""
+    """Eq. (5), R = 100 1[success] - alpha CD, with the task's success predicate as the indicator."""
     return 100.0 * float(success) - alpha * cd
 
 
@@ -1875,9 +1755,8 @@ VIEW_HALF = 0.2  # pictures show the table this many metres either side of the o
 
 
 def render_top_down(sim: BandSim, goal: np.ndarray, cfg: Config, size: int = 240) -> np.ndarray:
-    """A top-down RGB picture (size, size, 3) of the workspace drawn with numpy: obstacles grey
-    (darker = taller), the goal's centre line green, band particles blue (table) to red (lifted),
-    the gripper black (a ring when open, a disc when closed)."""
+    """A top-down RGB picture (size, size, 3): obstacles grey (darker = taller), the goal's centre
+    line green, the band blue (table) to red (lifted), the gripper black (ring: open, disc: closed)."""
     half = VIEW_HALF
     img = np.full((size, size, 3), 245, dtype=np.uint8)
     ys, xs = np.mgrid[0:size, 0:size]
@@ -1908,8 +1787,7 @@ TEXT_LEGEND = ("'#' obstacle (':' if lower than 2 cm), '.' goal centre line, 'o'
 
 
 def text_top_down(sim: BandSim, goal: np.ndarray, cfg: Config, cols: int = 64) -> str:
-    """The same view as text (render_mode "ansi"), characters as TEXT_LEGEND says. Characters
-    are about twice as tall as wide: rows = cols / 2."""
+    """The same view as text (render_mode "ansi"), legend TEXT_LEGEND; rows = cols / 2 (tall characters)."""
     rows = cols // 2
     grid = np.full((rows, cols), " ")
     centre_x = (np.arange(cols) + 0.5) / cols * 2 * VIEW_HALF - VIEW_HALF
@@ -1952,8 +1830,7 @@ class SealingEnv(BandTaskEnv):
         return a[:3] * self.cfg.v_max, np.zeros(3)
 
     def groove(self, band: BandType):
-        """Inner block half size, channel width: the band pressed against the block has a centre
-        line `seal_stretch` times its rest length."""
+        """(block half size, channel width): pressed against the block, the band is `seal_stretch` x L0."""
         h_in = self.cfg.seal_stretch * band.rest_length / 8 - band.r
         width = band.d_csd + 2 * self.cfg.gripper_radius + 0.004
         return h_in, width
@@ -1964,9 +1841,9 @@ class SealingEnv(BandTaskEnv):
         wall, top = 0.01, self.cfg.groove_height
         out = h_in + width + wall / 2  # centre of the outer walls
         block = Obstacle("box", (0.0, 0.0), half_size=(h_in, h_in), z_top=top)
-        rim = 2 * top  # the outer walls stand higher than the block: a band lifted off the block
+        rim = 2 * top  # outer walls higher than the block: a band lifted off it is not draped over them
         walls = [Obstacle("box", (0.0, s * out), half_size=(out + wall / 2, wall / 2), z_top=rim)
-                 for s in (-1, 1)]  # ... cannot be draped over them by accident
+                 for s in (-1, 1)]
         walls += [Obstacle("box", (s * out, 0.0), half_size=(wall / 2, out - wall / 2), z_top=rim)
                   for s in (-1, 1)]
         n = particle_count(band, self.cfg)
@@ -1984,9 +1861,8 @@ class SealingEnv(BandTaskEnv):
         return band, [block, *walls], centres, goal, np.array([0.0, -0.12, 0.08])
 
     def _corner_out_start(self, rng, n: int, side: float) -> np.ndarray:
-        """(n, 2): the band seated along the channel except an arc of `seal_arc` of the goal's
-        length around a random corner, which is drawn taut straight across the block's top (the
-        chord A -> B cuts the corner; the arc is split at random between the corner's two sides)."""
+        """(n, 2): seated in the channel except an arc of `seal_arc` of its length around a random
+        corner, drawn taut across the block's top (chord A -> B; the arc split at random between sides)."""
         lo, hi = SEAL_ARC_SPLIT
         corners = side * np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=float)  # counter-clockwise
         k = int(rng.integers(4))
@@ -2170,9 +2046,8 @@ def move(p, close, yaw=None):
 
 
 class SealingExpert(ScriptedExpert):
-    """Take the middle particle of the longest unseated stretch of band, draw it out over the
-    channel and press it in (its neighbours follow it off the block's edge); repeat until seated,
-    then let go."""
+    """Grasp the middle of the longest unseated stretch, draw it out over the channel and press it in
+    (its neighbours follow it off the block's edge); repeat until seated, then let go."""
 
     def action(self, v, close, yaw):
         return np.clip(np.r_[v, 1.0 if close else -1.0], -1, 1).astype(np.float32)
@@ -2214,16 +2089,10 @@ def middle_of_longest_run(mask: np.ndarray) -> int:
 
 
 class InstallationExpert(ScriptedExpert):
-    """One-sided contact: grasp the ring at its point nearest the cylinder and carry that point
-    over the top to the far base along an arch, then lower it beyond the base and let go.
-
-    Only the strand near the jaws rides over the top: the arch keeps the grasp
-    `install_arch_gain` x the distance to the rim (in y) above the top, so the tent lifts just
-    the arc that spans the top; the rest of the ring stays LOW, its two sides meet the cylinder
-    wall obliquely and slide round it, one each way, while the wall holds the ring's far side
-    (the one-sided contact). Lowered `install_overshoot` beyond the far base the ring is opened
-    wider than the cylinder; the last strands on the rim tip off its rounded edge, and released,
-    the ring contracts onto the base."""
+    """One-sided contact: grasp the ring at its point nearest the cylinder, carry that point over the
+    top along an arch, lower it `install_overshoot` beyond the far base and let go. The arch stays
+    `install_arch_gain` x the distance to the rim above the top, so only the strand spanning the top
+    rides over it; the rest stays LOW and slides round the wall, which holds the ring's far side."""
 
     def action(self, v, close, yaw):
         return np.clip(np.r_[v[0], v[2], 0.0, 1.0 if close else -1.0], -1, 1).astype(np.float32)
@@ -2297,9 +2166,8 @@ def do_nothing_policy(env) -> Callable:
 
 
 def run_episode(env, policy_factory: Callable, cfg: Config, seed: int, frames: bool = False):
-    """One seeded episode; returns its result and, if asked, a picture every 10th step. After a
-    success the band is left alone for `task_hold_steps` idle steps: `held` says whether the
-    success predicate held at every one of them (a success that falls apart is worth little)."""
+    """One seeded episode -> (result, a picture every 10th step if `frames`). After a success the
+    band is left alone `task_hold_steps` idle steps; `held` says whether success held throughout."""
     obs, info = env.reset(seed=seed)
     policy = policy_factory(env)
     ret, steps, pictures = 0.0, 0, []
@@ -2344,9 +2212,8 @@ ROLLOUT_STATE_KEYS = ("seated", "encircles", "around_poles", "twist")
 
 
 def summarise_rollouts(results: list) -> dict:
-    """Means over episodes: success, success that held through the idle steps, the paper's CD
-    check, return (and its maximum), length, the final CD to the goal [m] and the task's
-    privileged end state (seated fraction, encircling, |T|, ...): progress short of success."""
+    """Means over episodes: success, held, the paper's CD check, return (and max), length, final CD
+    [m] and the task's privileged end state (seated, encircles, |T|, ...): progress short of success."""
     mean = lambda key: float(np.mean([float(r[key]) for r in results]))
     out = {"success": mean("success"), "held": mean("held"), "cd_check": mean("cd_check"),
            "return": mean("return"), "max_return": float(max(r["return"] for r in results)),
@@ -2423,93 +2290,18 @@ def report_rollouts(task: str, policy: str, episodes: int, cfg: Config, out_dir:
 # 8. Model and Stage I losses: PointNet-VAE encoder, hypernetwork, z-conditioned SIREN
 #    (Sec. III-B, Eq. (1)-(4))
 # =====================================================================================
-# Stage I learns an occlusion-tolerant embedding z of a partial point cloud p by decoding it into
-# the signed distance function of the *complete* band. Three networks (Eq. (1)):
-#   Phi : p -> z       PointNet without T-Net (a T-Net would normalise away the very pose the
-#                      policy needs), shared per-point MLP + max-pool, heads for mu and log sigma^2.
-#                      Training samples z = mu + sigma * eps (reparameterisation), evaluation z = mu.
-#                      No BatchNorm: an embedding depends on its own cloud only, so single
-#                      observations (Stage II, the EMA key encoder) embed exactly as in training.
-#   Psi : z -> theta   MLP, three hidden layers of 256, ReLU, emitting every SIREN parameter.
-#   Omega_theta(x, z)  SIREN (sin(omega_0 .), omega_0 = 30) on the input concat(x, z), three
-#                      hidden layers, linear scalar output: the signed distance (outside > 0).
-# Paper discrepancy: the text says the SIREN has "32 units per layer", but the stated
-# N_theta = 41,857 is exactly (3 + 64) * 128 + 128 + 2 * (128 * 128 + 128) + 128 + 1, i.e. three
-# hidden layers of 128 units (32 units give 4,321). `Config.paper()` uses 128 and reproduces
-# N_theta = 41,857; the CPU default uses 64 (N_theta = 12,737).
-#
-# Hypernetwork initialisation (SIREN's meta_modules.HyperNetwork, Sitzmann et al. 2020): the
-# output layer's weights are Kaiming-normal scaled by 1e-2, so at initialisation theta is close to
-# the output bias; that bias is drawn chunk by chunk so that the generated SIREN starts at SIREN's
-# own initialisation: first-layer weights U(-1/in, 1/in), other weights
-# U(-sqrt(6/in)/omega_0, +sqrt(6/in)/omega_0), biases U(-1/sqrt(in), 1/sqrt(in)) (nn.Linear's
-# default, which SIREN's sine layers keep; SIREN's hypernetwork draws bias chunks U(-1/256, 1/256)
-# and all weight chunks U(-1/in, 1/in), which differs from the rule above by <10 % at width 128).
-# Three deviations, measured on the single-torus fit of the tests (300 Adam steps, lr 1e-4):
-# - First layer: the coordinate columns use in = 3 (SIREN's rule for its 3-D input), the latent
-#   columns in = 3 + N_z. With in = 67 everywhere the coordinate frequencies shrink 22-fold
-#   (omega_0 / 67 < 0.5 rad per unit): the fit ends at L_SDF 171 (normal term 54) instead of 37,
-#   and even a directly optimised SIREN stays at 1 - cos(grad f, n) ~ 0.3 (in = 3: ~0.001).
-# - The 1e-2 factor is applied in the forward pass, theta = b + 1e-2 W h with W Kaiming-normal
-#   (ProGAN's "equalised learning rate"). The function at initialisation is the same, but Adam
-#   moves each weight by ~lr per step, so with the factor folded into W (SIREN's form) a step
-#   moves theta by up to ~lr * sum|h| ~ 200 lr, against lr for a SIREN's own weights. Measured,
-#   300 steps on the torus, 3 seeds: L_SDF 37/34/36 and zero-set accuracy 0.004 here, against
-#   54/56/49 and 0.011 folded.
-# - The log-variance head starts at log sigma^2 = -12 (sigma = 0.0025). At sigma = 1 the sampled z
-#   shifts the first-layer phases by ~2 rad every step, the generated SDF is new noise each step
-#   and the fit ends at L_SDF 220 with the normal term near its random value (95 of ~100).
-# - Encoder init: Kaiming-normal (fan-in) per-point layers and mu head, zero biases (the FCBlock
-#   rule used for Psi). With nn.Linear's default init the embedding collapsed on the band data:
-#   across held-out shapes mu varied by 0.006 per dimension (below the sampling noise sigma 0.05),
-#   theta by 7e-5, i.e. the decoder fitted one mean SDF of all bands and L_cns sat at 0. Measured,
-#   one fold (held out ID10-CSD2, 300 steps, box extraction of Sec. 11, 16 shapes): CD / EMD
-#   18.0 / 31.3 mm (default init, sigma 0.05), 17.6 / 31.5 (sigma 0.0025), 14.2 / 25.0 (Kaiming +
-#   sigma 0.0025, mu spread 0.09); a mu head 3x / 10x larger was worse (15.4 / 28.4; 21.6 / 35.2,
-#   eikonal term 2,000). Lowering lambda_cns to 0.1 or raising the output scale to 0.1 changed
-#   nothing (18.3 / 31.8, 18.3 / 31.7).
-#
-# Coordinate frame. SIREN expects coordinates in about [-1, 1]. The simulator works in metres and
-# the bands span ~6-40 cm (up to 2x stretch), so every point set (partial and complete clouds,
-# queries, medial nodes) is mapped into a fixed workspace frame x_n = (x - c) / s with
-# s = `frame_half_size` metres (`normalise_frame`). The frame is fixed, not per cloud, because the
-# encoder must keep the band's pose (no T-Net). Distances scale with it: an SDF value f_n in the
-# normalised frame is f_n * s metres (so alpha = 100 acts on |f| ~ 1/100 of s = 3 mm), gradients
-# and normals are unchanged, and a Laplacian in the frame is s times the one in metres (1/m).
-# The callers normalise; every function below takes normalised coordinates.
-#
-# Query batch (all in the normalised frame):
-#   surface (B, Q_s, 3) with unit outward normals (B, Q_s, 3)   the set bar-Q of Eq. (3)
-#   offsurface (B, Q_o, 3)   near-surface and uniform points     Q \ bar-Q
-#   medial (B, N_m, 3)       medial-axis nodes (paper: 128)      Q_* of Eq. (4)
-#   partial (B, N, 3), complete (B, M, 3)                        p and bar-p
-#
-# Losses, L = L_SDF + l1 L_skel + l2 L_KL + l3 L_weight + l4 L_cns (Eq. (2)); each integral of
-# Eq. (3)/(4) is the mean over its query set (Monte-Carlo estimate up to the set's volume).
-# Choices the paper leaves open, documented where they are made:
-# - normal term: we use 1 - cos(grad f, n) (SIREN's implementation) rather than the literal
-#   1 - grad f . n. The two agree when the eikonal term holds (|grad f| = 1), but the literal
-#   form is unbounded below: with SIREN's weights (1e2 on the normal term > 5e1 on the eikonal
-#   term) it rewards |grad f| -> infinity on the surface.
-# - L_KL is summed over the N_z dimensions and averaged over the batch.
-# - L_cns compares embeddings, i.e. posterior means: z = mu(partial), z_bar = mu(complete) (a
-#   sampled z would add sum sigma^2, a second pull on sigma that fights L_KL). z_bar is
-#   detached: the complete cloud is the target the partial view is pulled toward; an undetached
-#   z_bar would also pull the complete view toward the partial one (both toward a collapse).
-# - eikonal term on all of Q (surface and off-surface queries), never on the medial nodes (where
-#   the true SDF is not differentiable).
-# - the lambda values are not given in the paper; the defaults are explained in `Config`.
-#
-# Surface extraction (evaluation, Sec. IV-A) replaces marching cubes by Newton projection of
-# random points onto the zero level set, keeping the level-set components that the observed
-# cloud lies on. Candidates are drawn in the observed cloud's box +- extract_box_margin (a bounded
-# marching-cubes grid around where the band can be: on the data set the complete cloud leaves the
-# partial cloud's box by 6-12 mm on average (max over a shape), 53 mm at worst, ID14 types); on
-# the 0.6 m cube SIREN's far-field zero sets are extracted too. Measured (ID10-CSD2 held out, 300
-# steps, old init): CD 61 mm on the whole cube, 27 mm at margin 5 cm, 18 mm at 2 cm (SIREN's far field is constrained only by the eikonal term and a short fit leaves
-# spurious zero crossings away from the data; measured on the torus fit after 300 steps: about
-# half of the projected points lay on such crossings, mean true |SDF| of the extracted points
-# 0.30 without the filter, 0.004 with it).
+# Stage I learns an occlusion-tolerant embedding z of a partial cloud p by decoding it into the
+# signed distance function of the *complete* band. Three networks (Eq. (1)):
+#   Phi : p -> z       PointNet without T-Net (it would normalise away the pose the policy needs) and
+#                      without BatchNorm (a single observation embeds as in training); z = mu in eval.
+#   Psi : z -> theta   ReLU MLP emitting every SIREN parameter.
+#   Omega_theta(x, z)  SIREN (sin(omega_0 .)) on concat(x, z); linear output: the SDF, outside > 0.
+# Deviations (README, Deviations): SIREN width 128 at paper scale (the paper's N_theta, not its
+# text's 32); the initialisation choices commented where they are made; the normal term as
+# 1 - cos(grad f, n); Newton projection onto the zero level set instead of marching cubes.
+# Every function below takes coordinates in the fixed workspace frame of `normalise_frame` (fixed,
+# not per cloud: the encoder must keep the pose). Each integral of Eq. (3)/(4) is a mean over its
+# query set; the lambda values are explained in `Config`.
 
 # ------------------------------------------------------------------------------ input checks
 def check_points(points: torch.Tensor, name: str, dims: int = 3) -> None:
@@ -2532,9 +2324,8 @@ def _frame_center(points, center, scale: float):
 def normalise_frame(points, center, scale: float):
     """Map metres into the normalised workspace frame: x_n = (x - center) / scale, (..., 3).
 
-    SDF values and distances computed in this frame are in units of `scale` metres; normals are
-    unchanged; Laplacians are multiplied by `scale`. Works for numpy arrays and torch tensors;
-    the project passes cfg.frame_center and cfg.frame_half_size."""
+    SDF values and distances in this frame are in units of `scale` metres; normals are unchanged;
+    Laplacians are multiplied by `scale`. Numpy arrays or torch tensors."""
     return (points - _frame_center(points, center, scale)) / scale
 
 
@@ -2553,12 +2344,13 @@ class PointNetVAE(nn.Module):
         self.shared = nn.ModuleList(nn.Linear(a, b) for a, b in itertools.pairwise(widths))
         self.mu_head = nn.Linear(widths[-1], cfg.n_z)
         self.logvar_head = nn.Linear(widths[-1], cfg.n_z)
-        with torch.no_grad():  # Kaiming init (see the section comment: nn.Linear's default collapses z)
+        with torch.no_grad():  # Kaiming init: with nn.Linear's default z collapsed (README, Deviations)
             for layer in self.shared:
                 nn.init.kaiming_normal_(layer.weight, nonlinearity="relu", mode="fan_in")
                 nn.init.zeros_(layer.bias)
             nn.init.kaiming_normal_(self.mu_head.weight, nonlinearity="linear", mode="fan_in")
             nn.init.zeros_(self.mu_head.bias)
+            # a small initial sigma: at sigma = 1 the sampled z makes the generated SDF new noise each step
             self.logvar_head.bias.fill_(cfg.encoder_logvar_init)
         self.logvar_bound = cfg.encoder_logvar_bound
 
@@ -2676,14 +2468,15 @@ class HyperNetwork(nn.Module):
                 nn.init.kaiming_normal_(layer.weight, a=0.0, nonlinearity="relu", mode="fan_in")
             nn.init.kaiming_normal_(self.out.weight, a=0.0, nonlinearity="relu", mode="fan_in")
             self.out.bias.copy_(self.siren_init_vector(cfg))
-        self.out_scale = cfg.hyper_out_weight_scale  # applied in forward (equalised learning rate)
+        # applied in forward (equalised lr): folded into W, Adam would move theta 1/scale x faster
+        self.out_scale = cfg.hyper_out_weight_scale
 
     def siren_init_vector(self, cfg: Config) -> torch.Tensor:
         """A theta drawn from SIREN's own initialisation (the output bias, i.e. theta at init)."""
         chunks = []
         for layer, (out_f, in_f) in enumerate(self.shapes):
             W = torch.empty(out_f, in_f)
-            if layer == 0:  # SIREN first_layer_sine_init, per input group (see the section comment)
+            if layer == 0:  # first_layer_sine_init per input group: fan-in 3 + N_z would damp x's frequencies
                 W[:, :3].uniform_(-1.0 / 3.0, 1.0 / 3.0)  # coordinate columns: fan-in 3
                 W[:, 3:].uniform_(-1.0 / in_f, 1.0 / in_f)  # latent columns: fan-in 3 + N_z
             else:
@@ -2763,14 +2556,13 @@ def laplacian(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
 def sdf_loss_terms(f_surface, grad_surface, normals, f_off, grad_off, cfg: Config) -> dict:
     """The four weighted terms of Eq. (3); each integral is a mean over its query set.
 
-    f_surface (B, Q_s, 1), grad_surface / normals (B, Q_s, 3) on bar-Q; f_off (B, Q_o, 1),
-    grad_off (B, Q_o, 3) on Q \\ bar-Q. Weights: sdf_w_eikonal on | |grad f| - 1 | over all of Q,
-    sdf_w_value on |f| and sdf_w_normal on 1 - cos(grad f, n) over bar-Q, sdf_w_offsurface on
-    exp(-alpha |f|) over Q \\ bar-Q."""
+    f_surface (B, Q_s, 1), grad_surface / normals (B, Q_s, 3) on bar-Q; f_off (B, Q_o, 1), grad_off
+    (B, Q_o, 3) on Q \\ bar-Q. The eikonal term covers all of Q, never the medial nodes (no gradient)."""
     grad_all = torch.cat([grad_surface.reshape(-1, 3), grad_off.reshape(-1, 3)])  # (|Q|, 3)
     eikonal = (grad_all.norm(dim=-1) - 1.0).abs().mean()  # Eq. (3), first integral
     value = f_surface.abs().mean()  # Eq. (3), second integral, |f|
-    normal = (1.0 - F.cosine_similarity(grad_surface, normals, dim=-1)).mean()  # Eq. (3), 1 - grad f . n
+    # SIREN's 1 - cos(grad f, n): the literal 1 - grad f . n is unbounded below (README, Deviations)
+    normal = (1.0 - F.cosine_similarity(grad_surface, normals, dim=-1)).mean()  # Eq. (3)
     offsurface = torch.exp(-cfg.sdf_alpha * f_off.abs()).mean()  # Eq. (3), third integral
     return {
         "sdf_eikonal": cfg.sdf_w_eikonal * eikonal,
@@ -2811,6 +2603,7 @@ def total_loss(l_sdf, l_skel, l_kl, l_weight, l_cns, cfg: Config) -> torch.Tenso
             + cfg.lambda_weight * l_weight + cfg.lambda_cns * l_cns)  # Eq. (2)
 
 
+# p, bar-p, bar-Q of Eq. (3) with its normals, Q \ bar-Q, the medial nodes Q_* of Eq. (4)
 STAGE1_BATCH_KEYS = ("partial", "complete", "surface", "normals", "offsurface", "medial")
 
 
@@ -2833,7 +2626,7 @@ def stage1_losses(model: INR, batch: dict, cfg: Config, generator: torch.Generat
     check_stage1_batch(batch)
     z, mu, logvar = model.encode(batch["partial"], generator)  # (B, N_z) each
     with torch.no_grad():
-        z_bar = model.embed(batch["complete"])  # embedding of the complete cloud, a detached target
+        z_bar = model.embed(batch["complete"])  # the target: undetached, it would drift to the partial view
     theta = model.hyper(z)  # (B, N_theta)
     surface = batch["surface"].detach().requires_grad_(True)
     off = batch["offsurface"].detach().requires_grad_(True)
@@ -2848,24 +2641,22 @@ def stage1_losses(model: INR, batch: dict, cfg: Config, generator: torch.Generat
     out["skel"] = loss_skel(lap_medial, cfg)  # Eq. (4)
     out["kl"] = loss_kl(mu, logvar)
     out["weight"] = loss_weight(theta)
-    out["cns"] = loss_cns(mu, z_bar)  # on embeddings (posterior means), z_bar detached
+    out["cns"] = loss_cns(mu, z_bar)  # posterior means: a sampled z would add a pull on sigma vs L_KL
     out["total"] = total_loss(out["sdf"], out["skel"], out["kl"], out["weight"], out["cns"], cfg)  # Eq. (2)
     return out
 
 
 def make_stage1_optimiser(model: INR, cfg: Config) -> torch.optim.Optimizer:
     """Adam over all Stage I parameters (encoder and hypernetwork)."""
-    return torch.optim.Adam(model.parameters(), lr=cfg.stage1_lr, fused=True)  # fused: ~6x faster on CPU
+    return torch.optim.Adam(model.parameters(), lr=cfg.stage1_lr, fused=True)  # fused: faster on CPU
 
 
 STAGE1_LR_SCHEDULES = ("cosine", "constant")
 
 
 def stage1_learning_rate(cfg: Config, step: int, horizon: int) -> float:
-    """Adam's rate for step `step` + 1 of a run planned for `horizon` steps: stage1_lr, or with
-    the "cosine" schedule stage1_lr * (1 + cos(pi step / horizon)) / 2, from stage1_lr to 0
-    (SGDR without restarts; the paper gives no schedule). Measured (Sec. 11, ID14-CSD1 held out):
-    after 4,000 steps L_SDF 56 with the cosine, 67 at the constant rate, 59 at it after 8,000."""
+    """Adam's rate for step `step` + 1 of a run planned for `horizon` steps: stage1_lr, or with the
+    "cosine" schedule a decay from stage1_lr to 0 (SGDR without restarts; the paper gives none)."""
     if cfg.stage1_lr_schedule == "constant":
         return cfg.stage1_lr
     return cfg.stage1_lr * 0.5 * (1.0 + math.cos(math.pi * min(step, horizon) / max(horizon, 1)))
@@ -2907,11 +2698,8 @@ def project_to_zero_level(model: INR, x: torch.Tensor, z: torch.Tensor, theta: t
 
 
 def observed_components(level_points: np.ndarray, partial: np.ndarray, radius: float) -> np.ndarray:
-    """Mask of the level-set points whose connected component passes within `radius` of the cloud.
-
-    Components: the graph linking level-set points closer than `radius`. A short or imperfect fit
-    has spurious zero crossings far from the data (SIREN's far field is only eikonal-constrained);
-    the band itself is the component(s) the observation lies on."""
+    """Mask of the level-set points whose component (points linked within `radius`) passes within
+    `radius` of the cloud: a short fit leaves spurious zero sets in SIREN's eikonal-only far field."""
     tree = cKDTree(level_points)
     pairs = tree.query_pairs(radius, output_type="ndarray")  # (P, 2)
     n = len(level_points)
@@ -2936,13 +2724,11 @@ def extract_surface_points(model: INR, partial, cfg: Config, n_points: int,
                            rng: np.random.Generator) -> np.ndarray:
     """Points on the zero level set of Omega(., Phi(partial)) (normalised frame), (n_points, 3).
 
-    Stands in for the paper's marching cubes (Sec. IV-A): n_points * extract_candidates points
-    are projected onto the zero level set
-    (`project_to_zero_level`); those ending with |f| < extract_tol and on a level-set component
-    that touches the observed cloud (`observed_components`, extract_link_radius; 0 disables)
-    are kept, and n_points of them are drawn without replacement. `partial` (N, 3) or (1, N, 3),
-    normalised frame. Candidates: uniform in `extraction_box` (the observed cloud's box + margin).
-    Raises ValueError if fewer than n_points survive."""
+    Stands in for marching cubes (Sec. IV-A): n_points * extract_candidates points uniform in
+    `extraction_box` (bounded, as a grid would be: the whole cube also yields far-field zero sets)
+    are Newton-projected; those with |f| < extract_tol on a component touching the observed cloud
+    (`observed_components`) are kept, n_points drawn without replacement. `partial` (N, 3) or
+    (1, N, 3), normalised frame. Raises ValueError if fewer than n_points survive."""
     if n_points < 1:
         raise ValueError(f"n_points must be >= 1, got {n_points}")
     partial = torch.as_tensor(partial, dtype=torch.float32)
@@ -2975,71 +2761,26 @@ def extract_surface_points(model: INR, partial, cfg: Config, n_points: int,
 # =====================================================================================
 # 9. Stage I data: the random-manipulation data set (Sec. IV-A "Occlusion recovery")
 # =====================================================================================
-# The paper twists and stretches each of the nine bands at random in IsaacSim and records 10,000
-# (partial, complete) point-cloud pairs per band type, "a maximum of one twist in each direction,
-# and a maximum stretch of twice the original length". Here one pair is drawn as follows.
-#   1. Shape: a band looped around two poles (`looped_centres`) with k half twists, k uniform in
-#      {-1, 0, +1} (data_max_half_twists), lobe radius rho = pole radius + r + clearance, and a
-#      stretch s ~ U[1, data_max_stretch]: the half gap is solved (secant steps) so that the x-y
-#      centre-line length is s times the rest length L0 = pi (d_ID + d_CSD). s is measured as the
-#      simulator measures it (x-y length, `BandSim.band_length`), the springs being planar.
-#   2. Poles hold the stretch. A stretched band with nothing inside it contracts to its rest circle
-#      within one control step, so a stretched state needs something to hold it: each looped
-#      sample keeps its two poles (radius ~ U[data_pole_radius], height data_pole_height), and the
-#      poles are rendered as occluders (thin poles in front of a strand hide it, as in the
-#      disentanglement task). A fraction data_free_fraction of the samples has no poles and
-#      stretch 1 (a free, possibly twisted band, as the sealing task sees it).
-#   3. Pose: a uniform rotation about z (it keeps crossing signs, T = k) and a translation of at
-#      most data_translation per axis, clipped so that the band's box plus data_box_margin stays
-#      in the normalised workspace frame of the model (frame_center, frame_half_size).
-#   4. Physics: `BandSim(band, poles, cfg, centres=...)` derives the physical heights (strands
-#      resting on strands) from the geometric start; then 0..data_max_pulls random pulls: the open
-#      tip is placed on a random particle (as `bench_sim` places it), closes, and moves at a random
-#      velocity (random horizontal direction, upward component) for 1..data_pull_steps control
-#      steps through `gripper.command` + `sim.step()`. Between pulls the jaws open and the band
-#      settles data_settle_steps steps; after the last pull the band stays held (lifted) or is
-#      released, with equal probability.
-#   5. Rejection: a draw is skipped (and tallied, the tallies stored with the data) when the
-#      start is invalid (a particle inside a pole: lobes wider than the gap, twisted lobes crowding
-#      a pole; the twist count not k), a step returns a truncation reason, the final stretch
-#      exceeds data_max_stretch, nothing is visible, or the band leaves the frame. So the thick
-#      short bands (ID6-CSD3) have their twisted samples at larger stretches, where they fit.
-#   6. Observation: the depth camera's partial cloud p (N_p points, FPS), the complete cloud p-bar
-#      (n_complete points with outward unit normals), its FPS subset of N_p points (the complete
-#      view the encoder sees for L_cns: PointNet's max-pool depends on the point count, so the
-#      two views are compared at the same N_p), the 128 medial-axis nodes, and one stored query
-#      set: data_n_near near-surface points (complete points + N(0, data_near_sigma^2) per axis)
-#      and data_n_uniform uniform points: half (data_uniform_frame_fraction) in the whole frame
-#      cube, half in the band's box (bounding box of p-bar +- data_box_margin, clipped to the
-#      cube). Box points resolve the space around the band; cube points put the eikonal and
-#      off-surface terms on the far field, which the surface extraction samples (SIREN samples its
-#      whole domain). Measured: at the CPU budget this did not clean the far field; with or
-#      without cube points, after 300 steps 55-85 % of the extraction's Newton candidates
-#      converged onto spurious zero sets (|f| ~ 0.1 normalised over most of the cube, where the
-#      true SDF is 0.3-1). Since the extraction samples only the observed box (Sec. 8) the default
-#      share is 0.1 (measured, one fold, 300 steps: CD / EMD 12.5 / 22.6 mm against 12.9 / 23.4 at
-#      0.5). Everything is stored in metres; the model's frame is applied when a batch is built.
-#      The frame cannot shrink: bands reach |x| = 0.26 m (ID14 at 2x stretch, span up to 0.52 m).
-# Queries: training draws fresh surface/near/uniform queries for every batch from the stored
-# complete cloud and normals (`sample_queries`, the same function that made the stored set;
-# pretrain_resample_queries = False uses the stored set and the first data_n_surface complete
-# points instead). With 256 pairs per type a fixed query set would be seen ~30 times per run.
-# Seeds: one np.random.Generator per (data_seed, band type), consumed in order, so the same seed
-# and config give the same arrays bit for bit. Cache: one .npz per band type in data_cache_dir,
-# named by the band and a hash of everything that can change the arrays: the band, the number of
-# pairs, the seed, a format version and every Config field except those that cannot (model,
-# losses, training, evaluation, paths: `_NOT_DATA_FIELD_PREFIXES`). An unknown field is thus part
-# of the key: a new field regenerates rather than reuses a stale set. The key is stored in the
-# file and checked on load; a file that fails to load or to match is regenerated.
+# The paper records 10,000 (partial, complete) pairs per band type of randomly twisted (at most one
+# twist each way) and stretched (at most 2x) bands. One pair here (`random_band_state`):
+#   1. Shape: looped around two poles, k in {-1, 0, +1} half twists, x-y length U[1, data_max_stretch] L0.
+#   2. The poles hold the stretch (a free stretched band contracts at once); data_free_fraction: no poles.
+#   3. Pose: a random rotation about z (it keeps T = k) and a shift keeping the band in the frame.
+#   4. Physics: `BandSim` derives the heights; up to data_max_pulls random pulls, then held or released.
+#   5. Rejected draws (invalid start, truncation, over-stretch, unseen, out of frame) are tallied.
+#   6. Observation: p, bar-p with normals, bar-p's FPS subset of N_p points (L_cns compares the views
+#      at equal N_p: PointNet's max-pool depends on the count), the medial nodes and a query set.
+# Arrays are in metres; the model's frame is applied per batch. One Generator per (data_seed, band
+# type): the same seed and config give the same arrays bit for bit. The cache key hashes every Config
+# field not in `_NOT_DATA_FIELD_PREFIXES`, so a new field regenerates the data, never reuses a stale set.
 
 DATA_FORMAT_VERSION = 1  # bump when the generator below changes what it produces
-# Config fields that cannot change the data set (model, losses, optimiser, training loop,
-# evaluation, paths, the master seed). Every other field is part of the cache key.
-# Fields of the tasks, of Stage II and of the figures: they change neither the data set nor Stage I.
+# Config fields of the tasks, of Stage II and of the figures: they change neither the data set nor Stage I.
 TASK_AND_STAGE2_PREFIXES = ("max_episode_steps", "task_", "delta_", "reward_", "random_band_prob", "seal_",
                             "groove_", "install_", "cylinder_", "pole_", "loop_stretch", "sac_",
                             "cl_", "replay_", "rlpd_", "ft_", "checkpoint_every", "log_every", "fig_",
                             "table1_")
+# Config fields that cannot change the data set; every other field is part of the cache key.
 _NOT_DATA_FIELD_PREFIXES = ("n_z", "encoder_", "hyper_", "siren_", "sdf_", "skel_",
                             "lambda_", "stage1_", "extract_", "pretrain_", "eval_", "loo_",
                             "data_cache_dir", "seed", "control_hz", "watchdog_s", "threads", "workers",
@@ -3054,11 +2795,8 @@ def loop_length_xy(centres: np.ndarray) -> float:
 
 
 def stretched_loop(band: BandType, n: int, stretch: float, lobe_radius: float, half_twists: int):
-    """`looped_centres` whose x-y length is `stretch` x the rest length: (centres (n, 3), half_gap).
-
-    The length grows almost linearly with the half gap (4 per unit: two strands of 2 h), so a few
-    secant steps from the untwisted estimate (L - 2 pi rho) / 4 reach it to < 1e-9 relative.
-    Returns (None, h) when the lobes alone are longer than the band (h <= 0)."""
+    """`looped_centres` of x-y length `stretch` x the rest length, by secant steps on the half gap h
+    (the length grows ~4 per unit of h): (centres (n, 3), h), or (None, h) if h <= 0."""
     target = stretch * band.rest_length
     h = (target - 2.0 * np.pi * lobe_radius) / 4.0
     if h <= 0.0:
@@ -3186,7 +2924,7 @@ def query_box(complete: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray
 def sample_queries(complete, normals, box_lo, box_hi, cfg: Config, rng: np.random.Generator) -> dict:
     """Fresh query set of one shape (metres): surface (Q_s, 3) + normals (Q_s, 3), a subset of p-bar
     (bar-Q of Eq. (3)); near (Q_n, 3) = p-bar points + N(0, sigma^2); uniform (Q_u, 3): a share
-    data_uniform_frame_fraction uniform in the whole frame cube, the rest uniform in the box."""
+    data_uniform_frame_fraction uniform in the whole frame cube (the far field), the rest in the box."""
     m = len(complete)
     centre, half = np.asarray(cfg.frame_center, dtype=float), cfg.frame_half_size
     n_frame = round(cfg.data_uniform_frame_fraction * cfg.data_n_uniform)
@@ -3336,34 +3074,19 @@ def load_or_generate_dataset(band: BandType, cfg: Config, n_pairs: int | None = 
 # =====================================================================================
 # 10. Stage I pre-training loop: batches, progress, checkpoints, resumption (Sec. III-B)
 # =====================================================================================
-# `pretrain` trains INR with `pretrain_step` (Eq. (2)) on the data sets of the given band types.
-# - A batch: pretrain_batch shapes drawn uniformly without replacement (within the batch) from
-#   all pairs of all types; per shape fresh queries (`sample_queries`); all point sets mapped into
-#   the model's frame (`normalise_frame`), float32. Keys as `stage1_losses` expects them:
-#   partial = p, complete = the N_p-point FPS subset of p-bar, surface/normals = bar-Q,
-#   offsurface = near + uniform, medial = the 128 medial nodes.
-# - Randomness: one np.random.Generator (batches, queries) and one torch.Generator (the VAE's
-#   reparameterisation), both seeded from `seed`; the model is `INR(cfg, seed)`.
-# - Learning rate: Adam's rate is set before each step by `stage1_learning_rate`, by default a
-#   cosine from stage1_lr to 0 over the run's `steps` (its horizon, kept in the checkpoint).
-# - Output (out_dir): `stage1.pt`, the last checkpoint (model, optimiser, completed steps, the
-#   schedule's horizon, both generator states, the config dict, band types, seed), written
-#   atomically every pretrain_ckpt_every steps, at the end and on Ctrl-C; `stage1_metrics.jsonl`,
-#   one record per pretrain_log_every steps (step, elapsed s, it/s, each loss averaged over the
-#   window).
-# - Resumption: with resume=True an existing checkpoint is loaded and training continues the same
-#   sequence (same batches, same noise): a resumed run ends with the same parameters, bit for
-#   bit, as an uninterrupted one (tested). Metrics records past the checkpoint are dropped first.
-#   A checkpoint written with another config (any field that changes the trajectory; the output
-#   cadence, paths and the step budget may differ), other band types or another seed raises a
-#   ValueError naming the differences; an unreadable file raises a ValueError too. The budget
-#   may grow only at the constant rate: a cosine run continued past its horizon raises too.
-# - Ctrl-C: in the main thread SIGINT is deferred to the end of the current step, which is then
-#   checkpointed and KeyboardInterrupt re-raised; a second Ctrl-C stops at once. A
-#   KeyboardInterrupt that arrives inside a step some other way (another thread, the second
-#   Ctrl-C) leaves the last periodic checkpoint in place: a half-applied step is never saved.
+# `pretrain` trains INR with `pretrain_step` (Eq. (2)) on the pairs of the given band types.
+# - A batch: pretrain_batch pairs without replacement, fresh queries per shape, all sets in the model's
+#   frame (`normalise_frame`); complete = FPS subset of p-bar, surface = bar-Q, offsurface = Q \ bar-Q.
+# - Adam's rate is set before each step by `stage1_learning_rate` (cosine to 0 over the run's horizon,
+#   README, Deviations); the horizon is kept in the checkpoint, so a cosine run cannot be extended.
+# - Output: out_dir/stage1.pt (last checkpoint, written atomically) and stage1_metrics.jsonl.
+# - Resumption replays the same batches and noise: a resumed run ends bit for bit as an uninterrupted
+#   one (tested); a checkpoint of another config, band types or seed raises a ValueError.
+# - Ctrl-C is deferred to the end of the step, which is then checkpointed: a half-applied step is never
+#   saved; a second Ctrl-C stops at once.
 CHECKPOINT_FORMAT = "inr-dom-stage1-checkpoint-v1"
 CHECKPOINT_NAME, METRICS_NAME = "stage1.pt", "stage1_metrics.jsonl"
+# fields that do not change the trajectory: they may differ when a run is resumed
 _RESUME_FREE_FIELDS = frozenset({"pretrain_steps", "pretrain_log_every", "pretrain_ckpt_every",
                                  "threads", "workers", "device",
                                  "data_cache_dir", "eval_points", "eval_samples", "eval_dense_factor",
@@ -3376,9 +3099,7 @@ _TRAIN_KEYS = ("partial", "complete", "normals", "complete_np", "medial", "near"
 
 
 def stage1_dir(cfg: Config, root: str = "runs") -> str:
-    """Where the Stage I checkpoint of this config lives: one directory per Stage I config, so a
-    second `--task` run reuses it (fields of the tasks, of Stage II and of how Stage I reports and
-    is scored do not count). `leave_one_out` keys its folds the same way under cfg.loo_dir."""
+    """Directory of this config's Stage I checkpoint, keyed by Stage I fields only (`--task` reuses it)."""
     keep = {k: v for k, v in asdict(cfg).items()
             if not k.startswith(TASK_AND_STAGE2_PREFIXES) and k not in STAGE1_REPORTING_FIELDS}
     digest = hashlib.sha1(json.dumps(keep, sort_keys=True, default=str).encode()).hexdigest()[:10]
@@ -3436,9 +3157,7 @@ def _band_list(band_types) -> list:
 
 def save_stage1_checkpoint(path, model, optimiser, step, rng, generator, cfg, band_types, seed,
                            window: dict, lr_horizon: int) -> None:
-    """Write the checkpoint atomically (a temporary file renamed over `path`). `window`: the
-    losses of the steps since the last metrics record (so a resumed run averages the same steps);
-    `lr_horizon`: the steps the learning-rate schedule spans."""
+    """Write the checkpoint atomically, with `window` (so a resumed run averages the same steps)."""
     path = Path(path)
     ckpt = {"format": CHECKPOINT_FORMAT, "step": int(step), "window": dict(window),
             "lr_horizon": int(lr_horizon),
@@ -3465,8 +3184,7 @@ def read_stage1_checkpoint(path) -> dict:
 
 
 def check_checkpoint_matches(ckpt: dict, path, cfg: Config, band_types, seed: int) -> None:
-    """ValueError naming every difference between the checkpoint's run and this one (fields of
-    the tasks and of Stage II do not concern Stage I: they are not compared)."""
+    """ValueError naming every Stage I difference between the checkpoint's run and this one."""
     now, then = asdict(cfg), ckpt["config"]
     diffs = [f"{k}: checkpoint {then.get(k, '<absent>')!r}, now {now.get(k, '<absent>')!r}"
              for k in sorted(set(now) | set(then))
@@ -3528,8 +3246,9 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
              seed: int | None = None, resume: bool = True, log=print):
     """Stage I pre-training (Sec. III-B) on the data sets of `band_types`.
 
-    Returns (model, records): the INR after `steps` optimiser steps (eval mode) and the metrics
-    records of the whole run (read back from out_dir/stage1_metrics.jsonl)."""
+    Returns (model, records): the INR after `steps` optimiser steps (eval mode, CPU) and the metrics
+    records of the whole run (out_dir/stage1_metrics.jsonl). With resume, continues out_dir/stage1.pt;
+    a checkpoint of another run, or an unreadable one, raises a ValueError. Deterministic given seed."""
     steps = cfg.pretrain_steps if steps is None else int(steps)
     seed = cfg.seed if seed is None else int(seed)
     band_types = list(band_types)
@@ -3623,42 +3342,21 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
 # =====================================================================================
 # 11. Reconstruction evaluation and the leave-one-out study (Sec. IV-A, Fig. occlusion recovery)
 # =====================================================================================
-# The paper reconstructs the held-out band type from its partial cloud and scores the surface
-# points against the complete cloud with CD and EMD, in leave-one-out cross-validation over the
-# nine types, for INR-DOM and INR-DOM -skel (lambda_1 = 0).
-# - Reconstruction: `extract_surface_points` (Newton projection onto the zero level set, the
-#   components the observed cloud lies on; it stands in for marching cubes) of the SDF decoded
-#   from z = mu(p), converted back to metres.
-# - Scores: every set has eval_points points. The target is a uniform random subset of p-bar (its
-#   points are uniform by area); each set scored against it is reduced to eval_points by farthest
-#   point sampling, as the camera reduces its pixels to N_p (Sec. IV-B): the reconstruction is
-#   extracted at eval_dense_factor x eval_points points and FPS-reduced. One rule for all, because
-#   at 128 points the spread of a sample matters: the partial cloud is FPS-spread by the camera,
-#   and a random draw of the reconstruction scored 1.0-1.5 mm CD worse than its FPS reduction
-#   (measured, ID10-CSD2 held out: 12.22 vs 10.71 mm after 700 steps, 9.62 vs 8.62 after 4,000).
-#   CD is PCN's L1 Chamfer distance, EMD the exact assignment, both in metres (the table shows mm).
-# - The honest floor: "copy the partial input", i.e. score p itself against p-bar at the same
-#   sizes. p lies exactly on the surface, so its p -> p-bar half of CD is ~0 and the score
-#   measures only what is missing; a reconstruction that does not beat it has learned nothing
-#   the camera did not already give. A shape whose extraction finds too few zero-level points
-#   after eval_extract_attempts tries (extract_candidates x 1, 4, 16: a short fit leaves spurious
-#   zero sets that capture most Newton candidates, so finding N points on the observed component
-#   can need many candidates; measured after 1,500 steps: 50-100 of 4,096 candidates, 32 per
-#   point, landed on it) is counted as a failure and left out of the means (the count is reported
-#   in the table, never hidden).
-# - The metric's resolution, "perfect": the rest of p-bar (disjoint from the target), FPS-reduced
-#   to eval_points, scored against the target: what an exact reconstruction would score. At 128
-#   points it is ~7 mm CD, and the copy-input floor lies close above it (the hidden underside of a
-#   band is only d_CSD away from the seen top), so beating that floor at this size needs a nearly
-#   exact surface. (Probe at 1,024 points, ID10-CSD2, 700 steps, before the FPS rule: perfect 2.6,
-#   copy-input 4.7, INR-DOM 7.5 mm.)
-# - Randomness: sample i uses np.random.default_rng([seed, i]) for its subsets and candidates.
-# Measured: the README's reconstruction table (`--experiment recon`).
+# The paper scores the reconstruction of a held-out band type against its complete cloud with CD and
+# EMD, leave-one-out over the nine types, for INR-DOM and INR-DOM -skel (lambda_1 = 0).
+# - Reconstruction: `extract_surface_points` (Newton projection, in place of marching cubes) of the SDF
+#   decoded from z = mu(p), in metres. CD is PCN's L1 Chamfer distance, EMD the exact assignment.
+# - The target is a uniform random eval_points subset of p-bar; every set scored against it is
+#   FPS-reduced to eval_points, the camera's rule (README, Deviations "Reconstruction scores").
+# - Floors: "copy-input" scores p itself (it lies on the surface, so it measures only what is missing);
+#   "perfect" scores the rest of p-bar, the metric's resolution.
+# - An extraction short of zero-level points after eval_extract_attempts tries (4x the candidates each:
+#   a short fit's spurious zero sets capture most of them) fails: out of the means, counted in the table.
+# - Randomness: sample i uses np.random.default_rng([seed, i]).
 
 
 def spread_subset(points: np.ndarray, n: int) -> np.ndarray:
-    """The n points (n, 3) of `points` chosen by farthest point sampling: how every scored set is
-    reduced to eval_points (the camera's rule for its own cloud)."""
+    """The n points (n, 3) of `points` chosen by farthest point sampling (how every scored set is reduced)."""
     if len(points) < n:
         raise ValueError(f"cannot reduce {len(points)} points to {n} (eval_points too large)")
     return points[farthest_point_sampling(points, n)]
@@ -3754,12 +3452,9 @@ def loo_table_markdown(rows: list) -> str:
     return head + body + "| **mean** | " + " | ".join(_mm(v) for v in means) + " |\n"
 
 
-# Ctrl-C with workers. The terminal sends SIGINT to every process: each worker's training saves
-# its checkpoint and raises KeyboardInterrupt. Escaping a pool worker, that would kill the
-# process and lose its job (the parent would wait for its result forever); so `_pool_call` turns
-# it into an `_Interrupted` result and sets a stop flag shared by the pool, and no worker starts
-# another job. The parent then waits for the running jobs to finish saving (terminate() would
-# kill them mid-save) and re-raises; a second Ctrl-C stops at once.
+# Ctrl-C with workers: every process gets SIGINT and each worker saves its checkpoint. `_pool_call` turns
+# its KeyboardInterrupt into an `_Interrupted` result (escaping, it would kill the worker and hang the
+# parent) and sets the pool's stop flag; the parent lets running jobs finish saving, then re-raises.
 class _Interrupted:
     """The result of a job that a Ctrl-C stopped (after it saved its checkpoint)."""
 
@@ -3785,9 +3480,8 @@ def _pool_call(fn_and_job):
 
 
 def parallel_map(fn: Callable, jobs: list, workers: int):
-    """Yield fn(job) for each job, in order, running `workers` spawned processes at a time (no
-    state shared with this one). workers = 1 runs the jobs here, one after another. A Ctrl-C
-    lets the running jobs save, starts no other, and raises KeyboardInterrupt here."""
+    """Yield fn(job) for each job, in order, on `workers` spawned processes (workers = 1: here).
+    A Ctrl-C lets the running jobs save, starts no other, and raises KeyboardInterrupt here."""
     if workers <= 1:
         yield from map(fn, jobs)
         return
@@ -3817,8 +3511,7 @@ def parallel_map(fn: Callable, jobs: list, workers: int):
 
 
 def run_logged(log_path: str, fn: Callable, *args):
-    """fn(*args, log=...) with one torch thread (a worker's share of the cores), its log lines
-    appended to log_path."""
+    """fn(*args, log=...) on one torch thread, its log lines appended to log_path."""
     torch.set_num_threads(1)
     os.makedirs(os.path.dirname(log_path), exist_ok=True)
     with open(log_path, "a") as f:
@@ -3833,8 +3526,7 @@ LOO_VARIANTS = {"full": {}, "noskel": {"lambda_skel": 0.0}}  # INR-DOM and INR-D
 
 def loo_run(band: BandType, variant: str, cfg: Config, band_types: list, out_dir: Path, steps: int,
             seed: int, log: Callable = print) -> dict:
-    """One leave-one-out training: pre-train `variant` on every type but `band`, then score it on
-    `band` (`evaluate_reconstruction`, plus the run's wall time in "seconds"). Resumable."""
+    """One resumable leave-one-out run: pre-train `variant` on every type but `band`, score it on `band`."""
     t0 = time.perf_counter()
     c = cfg.replace(**LOO_VARIANTS[variant])
     model, _ = pretrain(c, [b for b in band_types if b != band], Path(out_dir) / str(band) / variant,
@@ -3853,12 +3545,10 @@ def leave_one_out(cfg: Config, band_types=BAND_TYPES, held_out=None, steps: int 
                   seed: int | None = None, out_dir=None, workers: int = 1, log=print) -> dict:
     """Leave-one-out over band types (Sec. IV-A): for each held-out type (default: every type),
     pre-train INR-DOM and INR-DOM -skel (lambda_skel = 0) on the others for `steps` steps and score
-    both, and the copy-input floor, on the held-out type's pairs. The 2 x folds trainings run
-    `workers` at a time (each in its own process, logging to its run directory, when workers > 1).
+    both, and the floors, on its pairs; the trainings run `workers` processes at a time.
 
-    Returns {"rows": [...], "table": Markdown}; each fold's runs live in out_dir/<type>/{full,
-    noskel} (resumable: a finished run is loaded, not retrained). The default out_dir is keyed by
-    the Stage I config like `stage1_dir`, so a study of another config starts its own folds."""
+    Returns {"rows": [...], "table": Markdown}. Runs live in out_dir/<type>/{full, noskel} and resume
+    (a finished one is loaded); the default out_dir is keyed by the Stage I config like `stage1_dir`."""
     band_types = list(band_types)
     held_out = band_types if held_out is None else list(held_out)
     steps = cfg.pretrain_steps if steps is None else int(steps)
@@ -3903,49 +3593,18 @@ def leave_one_out(cfg: Config, band_types=BAND_TYPES, held_out=None, steps: int 
 # =============================================================================
 # 12. Stage II: SAC, contrastive key assignment and InfoNCE (Sec. III-C, IV-A)
 # =============================================================================
-# Stage II fine-tunes the Stage I encoder Phi while learning the manipulation
-# policy with soft actor-critic (SAC, Haarnoja et al. 2018) plus an auxiliary
-# InfoNCE loss (Eq. 6), following CURL (Laskin et al. 2020):
-#
-# - Observations are dicts {"proprio": (14,), "points": (N_p, 3)}; actions live
-#   in [-1, 1]^A. Actor and critics take x = concat(s^p, z), z = Phi(p).
-# - One encoder, owned by the critic: the critic loss and InfoNCE update it; the
-#   actor sees a detached z (CURL's recipe). A single EMA copy of the encoder,
-#   phi_key = m phi_key + (1 - m) phi, serves both as MoCo's key encoder (Eq. 6)
-#   and as the target critic's encoder (CURL does the same). The target Q heads
-#   follow the online ones by Polyak averaging with rate sac_tau.
-# - In the critic target, the next action is drawn from the actor on the online
-#   encoder's z' (no grad), and Q' is evaluated on the target encoder's z'
-#   (CURL). The actor update reuses the critic step's z, detached.
-# - Episodes are kept whole in the replay buffer (EpisodeReplay): an episode of
-#   T steps stores T + 1 observations o_0..o_T (the next observation of step t is
-#   o_{t+1}), T actions, rewards and terminated flags (only the last step may be
-#   terminal). Episodes become sampleable when they end.
-# - Key assignment (Sec. III-C), `assign_keys`, one draw per update from its own generator (so
-#   the -cl ablation sees the same RL batches): B holds the online episodes and the
-#   demonstrations; B' and a search pool are drawn from B as the RL batch is (half
-#   demonstrations); a few observations of each pool episode (always o_0 and o_T) are embedded
-#   by the current key encoder, so d_sg and DTW never compare embeddings of different encoders.
-#   Query (i, t) from B'; the positive episode is the top-M by d_sg with the smallest DTW
-#   distance, t' the lower median of the observations DTW matches to t's nearest embedded one;
-#   K negatives from B' without the query's and the positive's episodes. The search covers a
-#   sample of B, not all of it (README, deviations: embedding all of B per update is too slow). Embeddings are L2-normalised, so d_sg's dot product
-#   is a cosine and "largest d_sg" is the paper's "minimal start-and-goal distance".
-# - InfoNCE updates the encoder in its own Adam step after the SAC step (CURL's order); the
-#   gradient norms of both losses on the encoder are logged (grad_rl, grad_nce, grad_ratio).
-# - The paper gives no momentum m; cl_momentum = 0.95 is CURL's encoder_tau 0.05
-#   (MoCo's 0.999 would freeze the target critic's encoder for too long).
-# - InfoNCE uses L2-normalised embeddings and tau = 0.1 (MoCo's convention).
-# - Option (Sec. IV-B, RLPD): half of each batch from demonstrations
-#   (sample_mixed); the update-to-data ratio is the caller's loop.
-# - Two additions beyond the paper: LayerNorm after each hidden layer of the Q heads (RLPD), and
-#   a behaviour-cloning term on the demonstration rows of the actor loss, normalised as TD3+BC
-#   does (sac_bc_weight x mean|Q|). `--plain-sac` removes both.
-# - DemoWatch logs Q on fixed demonstration transitions beside their Monte-Carlo returns.
-# - encoder_factory=None gives a state-only agent (x = s^p) for testing SAC.
-# - Point clouds are stored as float32 by default (200 steps x 256 points x 3 x
-#   4 B = 600 KB per episode); replay_points_dtype = "float16" halves that.
-#   Samples are always returned as float32.
+# Stage II fine-tunes the Stage I encoder Phi while learning the policy with SAC plus InfoNCE (Eq. (6)),
+# following CURL (Laskin et al. 2020); actor and critics take x = concat(s^p, z), z = Phi(p).
+# - The critic owns the encoder (the critic loss and InfoNCE update it; the actor sees a detached z);
+#   one EMA copy is both MoCo's key encoder (Eq. (6)) and the target critic's encoder, as in CURL.
+# - Critic target: a' from the actor on the online encoder's z', Q' on the target encoder's z' (CURL).
+# - The paper gives no momentum m: cl_momentum is CURL's (MoCo's 0.999 would freeze the target critic's
+#   encoder too long). Embeddings are L2-normalised, so d_sg is a cosine and the largest d_sg is the
+#   paper's "minimal start-and-goal distance"; InfoNCE's tau is MoCo's.
+# - Keys are searched in a sample of B embedded fresh by the key encoder (README, Deviations), drawn from
+#   their own generator so the -cl ablation sees the same RL batches; InfoNCE steps after SAC (CURL).
+# - Sec. IV-B's RLPD option: half of each batch from demonstrations (`sample_mixed`; `--demos 0` off).
+#   Two additions, LayerNorm in the Q heads and a TD3+BC term (README, Deviations; `--plain-sac` off).
 
 # ----------------------------------------------------------------------------
 # Dynamic time warping and InfoNCE
@@ -3960,12 +3619,7 @@ def _check_sequence(x: np.ndarray, name: str) -> np.ndarray:
 
 
 def dtw_accumulated_cost(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Accumulated DTW cost matrix (T_a, T_b) with squared Euclidean local cost.
-
-    D[i, j] = c[i, j] + min(D[i-1, j-1], D[i-1, j], D[i, j-1]). Each row is
-    vectorised: with tmp[j] = c[i, j] + min(D[i-1, j-1], D[i-1, j]) and the row's
-    prefix sums S[j] = sum_{l <= j} c[i, l], D[i, j] = S[j] + min_{k <= j}(tmp[k] - S[k]).
-    """
+    """Accumulated DTW cost (T_a, T_b): D[i, j] = |a_i - b_j|^2 + min(D[i-1, j-1], D[i-1, j], D[i, j-1])."""
     a = _check_sequence(a, "a")
     b = _check_sequence(b, "b")
     if a.shape[1] != b.shape[1]:
@@ -3977,9 +3631,9 @@ def dtw_accumulated_cost(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         prev = acc[i - 1]
         tmp = cost[i].copy()
         tmp[0] += prev[0]
-        tmp[1:] += np.minimum(prev[:-1], prev[1:])
-        prefix = np.cumsum(cost[i])
-        acc[i] = prefix + np.minimum.accumulate(tmp - prefix)
+        tmp[1:] += np.minimum(prev[:-1], prev[1:])  # tmp[j] = c[i, j] + min(D[i-1, j-1], D[i-1, j])
+        prefix = np.cumsum(cost[i])  # S[j] = sum_{l <= j} c[i, l]
+        acc[i] = prefix + np.minimum.accumulate(tmp - prefix)  # D[i, j] = S[j] + min_{k <= j}(tmp[k] - S[k])
     return acc
 
 
@@ -4234,10 +3888,7 @@ def sample_mixed(online_buffer: EpisodeReplay, demo_buffer: EpisodeReplay, batch
 # Contrastive key assignment (Sec. III-C)
 # ----------------------------------------------------------------------------
 def start_goal_similarity(z_i: np.ndarray, first: np.ndarray, last: np.ndarray) -> np.ndarray:
-    """d_sg(E^i, E^j) = z_1^i . z_1^j + z_T^i . z_T^j for all j (Sec. III-C).
-
-    z_i: (T_i + 1, N_z) sequence of episode i; first, last: (n_ep, N_z). Returns (n_ep,).
-    """
+    """d_sg(E^i, E^j) = z_1^i . z_1^j + z_T^i . z_T^j for all j (Sec. III-C): (n_ep,)."""
     return first @ z_i[0] + last @ z_i[-1]
 
 
@@ -4264,8 +3915,7 @@ def match_episode(z_seqs: list[np.ndarray], i: int, top_m: int) -> tuple[int, np
 
 
 def key_frames(n_obs: int, n_frames: int, rng: np.random.Generator) -> np.ndarray:
-    """Observation indices embedded for one episode: o_0 and o_T (d_sg needs them) and
-    n_frames - 2 distinct others drawn uniformly, sorted; every index if the episode is shorter."""
+    """Sorted indices of the observations to embed: o_0, o_T (d_sg needs them), n_frames - 2 random."""
     if n_obs <= n_frames:
         return np.arange(n_obs)
     inner = rng.choice(np.arange(1, n_obs - 1), size=n_frames - 2, replace=False)
@@ -4274,9 +3924,7 @@ def key_frames(n_obs: int, n_frames: int, rng: np.random.Generator) -> np.ndarra
 
 def draw_episodes(is_demo: np.ndarray, lengths: np.ndarray, n: int, demo_fraction: float,
                   rng: np.random.Generator, exclude: tuple | np.ndarray = ()) -> np.ndarray:
-    """n distinct episodes (indices) drawn as an RL batch draws transitions (sample_mixed):
-    round(demo_fraction n) demonstrations, the rest online, each with probability proportional
-    to its length; a source with too few episodes left is topped up from the other."""
+    """n distinct episodes drawn as sample_mixed draws transitions (demo_fraction, length-weighted)."""
     free = np.ones(len(lengths), dtype=bool)
     free[np.asarray(exclude, dtype=np.int64)] = False
     n_demo_free, n_online_free = int((free & is_demo).sum()), int((free & ~is_demo).sum())
@@ -4293,17 +3941,14 @@ def assign_keys(online: EpisodeReplay, demos: EpisodeReplay, embed_fn: Callable[
                 rng: np.random.Generator, cfg: Config) -> dict:
     """Queries and their positive and negative keys for one InfoNCE step (Sec. III-C, Eq. 6).
 
-    B is the online episodes and the demonstrations (which move the band, so DTW has something to
-    align). B' (cfg.cl_episodes) and a search pool (cfg.cl_pool, B' included) are drawn from B as
-    the RL batch is drawn; cfg.cl_frames observations of each pool episode are embedded now by
-    embed_fn (the current key encoder), so every embedding compared is of one encoder. A query is
-    an observation of a B' episode at a uniform time t; its positive is the observation that DTW
-    matches to t's nearest embedded one, in the pool episode match_episode picks; negatives are
-    embedded observations of B' episodes other than the query's and the positive's (of the pool
-    if B' has none).
-    Returns "query" clouds (B, N_p, 3), key embeddings "positive_z" (B, N_z) and "negative_z"
-    (B, K, N_z), the episode ids and observation indices of all three, and the ids of B'
-    ("batch_episodes"; demonstrations have ids -1 - their demo buffer id).
+    B is the online episodes plus the demonstrations (which move the band, so DTW has something to
+    align). B' (cfg.cl_episodes) and a search pool (cfg.cl_pool, B' included) are drawn from B as the
+    RL batch is; cfg.cl_frames observations of each pool episode are embedded now by embed_fn (the
+    current key encoder). A query is a B' observation at a uniform time t; its positive, the
+    observation DTW matches to t's nearest embedded one in match_episode's episode; its negatives,
+    embedded observations of B' episodes other than those two (of the pool if B' has none).
+    Returns "query" (B, N_p, 3), "positive_z" (B, N_z), "negative_z" (B, K, N_z), the episode ids and
+    observation indices of all three, and "batch_episodes" (B'; a demonstration's id is -1 - its id).
     """
     episodes = demos.episodes + online.episodes
     if len(episodes) < 3:
@@ -4352,8 +3997,7 @@ def assign_keys(online: EpisodeReplay, demos: EpisodeReplay, embed_fn: Callable[
 # Soft actor-critic with an encoder (Sec. III-C)
 # ----------------------------------------------------------------------------
 class LayerNorm(nn.LayerNorm):
-    """nn.LayerNorm with its affine part as plain ops: the fused kernel sums the affine gradients
-    over the batch in per-thread chunks, which would tie the numbers to the thread count."""
+    """nn.LayerNorm, affine part as plain ops (the fused kernel's gradients depend on the thread count)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return F.layer_norm(x, self.normalized_shape, eps=self.eps) * self.weight + self.bias
@@ -4538,9 +4182,8 @@ class SACAgent:
 
     def actor_loss(self, proprio: torch.Tensor, z: torch.Tensor | None, demo_actions: torch.Tensor | None = None,
                    demo: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """E[alpha log pi - min Q] on a detached z (the actor never updates the encoder), plus, on
-        the demonstration rows (demo (B,) = 1), sac_bc_weight x mean|Q| x mean_A (tanh(mean) - a_demo)^2
-        (TD3+BC: lambda = alpha / mean|Q| on Q, i.e. 1 / alpha = 0.4 on BC; the weight holds whatever the reward scale)."""
+        """E[alpha log pi - min Q] on a detached z, plus on demonstration rows (demo = 1) TD3+BC's
+        sac_bc_weight x mean|Q| x mean_A (tanh(mean) - a_demo)^2 (README, Deviations)."""
         x = proprio if z is None else torch.cat([proprio, z.detach()], dim=-1)
         a, logp = self.actor.sample(x, self.generator)
         q = torch.min(*self.critic(x, a))
@@ -4605,18 +4248,14 @@ class SACAgent:
 # ==================================================================================================
 # 13. Stage II fine-tuning and evaluation: the end-to-end pipeline (Sec. III-C, IV-A)
 # ==================================================================================================
-# `python inr_dom.py --task sealing` runs: Stage I pre-training (or reuse of the cached checkpoint)
-# -> SAC fine-tuning of the pre-trained encoder with InfoNCE on DTW-assigned keys -> evaluation of
-# the deterministic policy on fresh seeded episodes (paper: 100). The encoder sees clouds in
-# metres; `FramedEncoder` maps them into Stage I's normalised frame first. Ablations (Table I):
-#   none            INR-DOM
-#   no-pretrain     INR-DOM -p: the same encoder, randomly initialised
-#   no-contrastive  INR-DOM -cl: no InfoNCE term
-# Option (Sec. IV-B): `demos` scripted-expert episodes, mixed into half of each batch (RLPD).
-# Episodes are seeded by index, so a run is reproducible. A checkpoint is the whole state at an
-# episode boundary (agent, optimisers, replay, random generators); Ctrl-C saves
-# the last boundary and exits, dropping the unfinished episode, and `--resume` continues from it
-# bit for bit: an interrupted and resumed run ends with the uninterrupted run's numbers.
+# `python inr_dom.py --task sealing`: Stage I pre-training (or its cached checkpoint) -> SAC
+# fine-tuning of the pre-trained encoder with InfoNCE on DTW-assigned keys -> evaluation of the
+# deterministic policy on fresh seeded episodes. The encoder sees clouds in metres; `FramedEncoder`
+# maps them into Stage I's normalised frame. Ablations (Table I): none = INR-DOM, no-pretrain =
+# INR-DOM -p (the same encoder, randomly initialised), no-contrastive = INR-DOM -cl (no InfoNCE).
+# Scripted-expert demonstrations fill half of each batch (RLPD, Sec. IV-B; README, Deviations).
+# A checkpoint is the whole state at an episode boundary; Ctrl-C saves the last one, and `--resume`
+# continues from it bit for bit (episodes are seeded by index).
 
 ABLATIONS = ("none", "no-pretrain", "no-contrastive")
 
@@ -4647,9 +4286,9 @@ def record_episode(env, policy: Callable, seed: int):
 
 
 class GreedyPolicy:
-    """A policy factory of a trained agent's deterministic policy tanh(mean) (Sec. IV-A's tests):
-    it carries CPU copies of the actor and the encoder, so it pickles into evaluation workers, and
-    rebuilds an acting agent wherever it first runs."""
+    """Policy factory of a trained agent's deterministic policy tanh(mean) (Sec. IV-A's tests).
+    Holds CPU copies of actor and encoder, so it pickles into evaluation workers; it rebuilds an
+    acting agent where it first runs."""
 
     def __init__(self, agent: SACAgent):
         self.cfg, self.dims, self.embed = agent.cfg.replace(device="cpu"), (agent.proprio_dim, agent.action_dim), agent.embed
@@ -4676,8 +4315,7 @@ def evaluate_policy(task: str, policy_factory: Callable, cfg: Config, episodes: 
 
 
 class Progress:
-    """Progress lines (step, rate, ETA, metrics) at most every `every` seconds; the rate is since
-    the last line, and over the whole run on a forced (final) line."""
+    """Progress lines (step, rate, ETA, metrics) at most every `every` s; a forced line: whole-run rate."""
 
     def __init__(self, total: int, every: float, log: Callable = print, start: int = 0,
                  unit: str = "step"):
@@ -4698,8 +4336,7 @@ class Progress:
 
 
 def save_checkpoint(path: str, state: dict) -> None:
-    """Write atomically (a temporary file renamed over `path`): a crash or a concurrent writer
-    never leaves a corrupt checkpoint behind. Used by Stage I and Stage II."""
+    """Write atomically (a temporary file renamed over `path`), so a crash leaves no corrupt checkpoint."""
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     tmp = f"{path}.tmp{os.getpid()}"
     torch.save(state, tmp)
@@ -4724,13 +4361,10 @@ def load_checkpoint(path: str, cfg: Config, kind: str) -> dict:
     return state
 
 
-# A resumed run may extend its budget or change how often it reports; nothing else (how Stage I
-# reports and is scored does not change the encoder it hands over).
+# A resumed run may change its budget and reporting only (Stage I's reporting leaves its encoder as is).
 STAGE2_RESUME_FREE_FIELDS = frozenset({"ft_steps", "ft_eval_episodes", "eval_seed", "log_every_s",
                                        "checkpoint_every_episodes"}) | STAGE1_REPORTING_FIELDS
-# Fields read only by Stage I (its data set, decoder, losses, optimiser, surface extraction; they
-# occur in Sec. 8-11 only): an INR-DOM -p run, whose encoder starts random, does not depend on
-# them, so a Stage I change does not refuse its checkpoint. The encoder's own fields still count.
+# Fields only Stage I reads (Sec. 8-11): a -p checkpoint ignores them; the encoder's own fields still count.
 STAGE1_ONLY_PREFIXES = ("data_", "hyper_", "siren_", "sdf_", "skel_", "lambda_", "stage1_",
                         "pretrain_", "extract_", "loo_")
 
@@ -4758,17 +4392,14 @@ def load_agent_state(agent: SACAgent, state: dict) -> None:
 
 
 def mean_logs(logs: list[dict]) -> dict:
-    """Each logged quantity averaged over an episode's updates (a key only some updates carry,
-    over those)."""
+    """Each logged quantity averaged over an episode's updates (a key only some carry, over those)."""
     keys = dict.fromkeys(k for entry in logs for k in entry)
     return {k: float(np.mean([entry[k] for entry in logs if k in entry])) for k in keys}
 
 
 class DemoWatch:
-    """Per-episode diagnostics on 64 demonstration transitions drawn once (their own generator):
-    Q of the online critic beside the Monte-Carlo return, and the key encoder's drift
-    since the last call, 1 - cos of its embeddings (what a key cache refreshed once per episode
-    would be off by; assign_keys embeds fresh, so its own keys have none)."""
+    """Per-episode diagnostics on fixed demo transitions: online Q beside the Monte-Carlo return, and
+    the key encoder's drift since the last call, 1 - cos (README, Deviations: key assignment)."""
 
     def __init__(self, demos: EpisodeReplay, cfg: Config, n: int = 64):
         idx = np.random.default_rng([cfg.seed, 2]).integers(demos.n_transitions, size=n)
@@ -4788,8 +4419,7 @@ class DemoWatch:
 
 
 def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
-    """G_t = sum_k gamma^k r_(t+k) to the episode's end, no bootstrap (the experts' demonstrations
-    end in success; Q also holds SAC's entropy bonus, which this leaves out). (T,)"""
+    """G_t = sum_k gamma^k r_(t+k) to the episode's end: no bootstrap, no entropy bonus. (T,)"""
     g, out = 0.0, np.empty(len(rewards))
     for t in range(len(rewards) - 1, -1, -1):
         g = rewards[t] + gamma * g
@@ -4851,8 +4481,7 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
         os.remove(metrics_path)
 
     def boundary_state() -> dict:
-        """Everything a resume needs, copied at an episode boundary: what a checkpoint holds.
-        Resuming from it continues the run bit for bit."""
+        """Everything a resume needs, copied at an episode boundary (what a checkpoint holds)."""
         return {"kind": kind, "config": asdict(cfg), "agent": copy.deepcopy(agent_state(agent)),
                 "online": online.state_dict(), "rng": rng.bit_generator.state,
                 "key_rng": key_rng.bit_generator.state, "step": step, "episode": episode,
@@ -4924,8 +4553,7 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
 
 
 def bench_sim(cfg: Config, control_steps: int = 200) -> dict:
-    """Physics and control-step rates for a typical band (d_ID 10 cm, d_CSD 1 cm) looped around
-    two poles, the gripper holding its lobe and moving, with the full observation each step."""
+    """Physics and control-step rates of a band looped round two poles, gripper moving, observed each step."""
     band = BandType(0.10, 0.01)
     poles = [Obstacle("cylinder", (x, 0.0), radius=0.01, z_top=0.03) for x in (-0.07, 0.07)]
     sim = BandSim(band, poles, cfg, centres=looped_centres(particle_count(band, cfg), 0.07, 0.018, 1))
@@ -4993,8 +4621,7 @@ def sac_bench_buffers(cfg: Config, rng: np.random.Generator, action_dim: int = 4
 
 
 def bench_sac(cfg: Config, updates: int = 30, action_dim: int = 4) -> dict:
-    """SAC + InfoNCE updates per second at cfg's sizes (batch, N_p, encoder, contrastive batch),
-    on a buffer of random 200-step episodes: the Stage II cost without the simulator."""
+    """SAC + InfoNCE updates per second at cfg's sizes on random episodes (Stage II without the simulator)."""
     rng = np.random.default_rng(cfg.seed)
     agent = SACAgent(PROPRIO_DIM, action_dim, cfg, lambda: FramedEncoder(cfg).eval(), seed=cfg.seed)
     buffer, no_demos = sac_bench_buffers(cfg, rng, action_dim)
@@ -5033,8 +4660,7 @@ def bench_stage1(cfg: Config, steps: int = 20) -> float:
 
 
 def print_profile(cfg: Config, top: int = 6) -> None:
-    """`--bench profile`: the top costs of an env step (cProfile, own time), of a Stage I step and
-    of a Stage II update (torch's profiler, self CPU time), each as a share of its total."""
+    """`--bench profile`: top own-time costs of an env step, a Stage I step and a Stage II update."""
     import cProfile
     import pstats
 
@@ -5095,23 +4721,14 @@ def print_bench_sim(cfg: Config):
 # ==================================================================================================
 # 15. Figures (Sec. IV-A): reward curves, the occlusion-recovery panel, the latent-space map
 # ==================================================================================================
-# `python inr_dom.py --experiment figures` computes what the paper's figures show and writes it
-# to runs/figures/figures.json (always), and draws PNGs there when matplotlib is installed (it is
-# imported lazily, here only: the reference itself needs only the card's packages).
-#   reward curves   episode return against environment step, per variant and task, mean over the
-#                   training seeds of `--experiment table1` (read from its metrics.jsonl files)
-#   reconstruction  partial input, reconstructed surface points and complete cloud of a twisted
-#                   band of a size none of the nine training types has (Fig. occlusion recovery)
-#   latent map      z of every state of scripted disentanglement episodes (T = +-1, +-2 at the
-#                   start), projected to 2-D by PCA (numpy SVD; the paper uses t-SNE), coloured by
-#                   the twist count T. Two numbers test the paper's reading of its t-SNE figure:
-#                   `sign_accuracy`, how often the sign of a T = +-1 state is told by the nearer
-#                   class centroid of the *other* episodes, beside its chance level (a
-#                   permutation test over the episodes' signs: not 0.5, see
-#                   `sign_accuracy_chance`), and `convergence`, the
-#                   mean pairwise distance of the episodes' last states over that of their first
-#                   (< 1: trajectories converge as the task completes). Both for the Stage I
-#                   encoder and, when a fine-tuned disentanglement run exists, its encoder.
+# `python inr_dom.py --experiment figures` writes the figures' data to runs/figures/figures.json, and
+# PNGs if matplotlib is installed (imported lazily, here only: the reference needs only the card's packages).
+#   reward curves   episode return vs environment step per variant and task, mean over table1's seeds
+#   reconstruction  partial, reconstructed and complete cloud of a twisted band of an unseen size
+#   latent map      z of scripted disentanglement states, PCA to 2-D (paper: t-SNE), coloured by T;
+#                   `sign_accuracy` (T = +-1 sign from the other episodes' centroids, beside its
+#                   permutation chance) and `convergence` (last / first states' mean pairwise
+#                   distance; < 1: trajectories converge) test the paper's reading of its figure.
 
 
 def pca_2d(x: np.ndarray) -> np.ndarray:
@@ -5136,16 +4753,10 @@ def sign_accuracy(z: np.ndarray, sign: np.ndarray, episode: np.ndarray) -> float
 
 def sign_accuracy_chance(z: np.ndarray, sign: np.ndarray, episode: np.ndarray,
                          max_relabelings: int = 4096, seed: int = 0) -> dict:
-    """What `sign_accuracy` scores when z says nothing about the sign: a permutation test. Under
-    that null the episodes' signs are exchangeable, so every rearrangement of them over the
-    episodes (as many + episodes as really are) is as likely as the real one: all of them when
-    there are at most `max_relabelings`, else that many random permutations drawn with `seed`.
-    Returns the mean accuracy over the rearrangements, the rule's chance level (not exactly 0.5:
-    leaving an episode out thins its own sign's centroid), and p, two-sided: the fraction of them
-    at least as far from that level as the real signs' accuracy. A small p says z groups the
-    states by sign, above chance or below it; below it (accuracy < chance) a held-out episode
-    sits nearer the other sign's centroid, as when one sign's episodes spread wider than the
-    other's around a common centre. Each episode's states must share one sign."""
+    """Permutation test of `sign_accuracy`: the episodes' signs rearranged over the episodes (all
+    arrangements up to `max_relabelings`, else that many drawn with `seed`). Returns "chance", the
+    mean accuracy (not 0.5: leaving an episode out thins its sign's centroid), and "p", two-sided.
+    Raises ValueError unless each episode's states share one sign."""
     episodes, index = np.unique(episode, return_inverse=True)  # index: (N,) episode as 0..E-1
     per_episode = np.zeros(len(episodes))
     np.add.at(per_episode, index, sign)
@@ -5173,9 +4784,8 @@ def mean_pairwise_distance(x: np.ndarray) -> float:
 
 
 def expert_states(task: str, cfg: Config, episodes: int) -> dict:
-    """Clouds (S, N_p, 3), twist counts (S,), episode index (S,), step (S,) and time fraction
-    (S,) of every state of `episodes` scripted-expert episodes on the test seeds (never trained
-    on); disentanglement starts with T = -2, -1, 1, 2 in turn."""
+    """Every state of scripted-expert episodes on the test seeds: points (S, N_p, 3), twist, episode,
+    t, progress (S,); disentanglement starts with T = -2, -1, 1, 2 in turn."""
     env = make_env(task, cfg)
     out = {"points": [], "twist": [], "episode": [], "t": []}
     for e in range(episodes):
@@ -5212,8 +4822,8 @@ def latent_map(encoder: nn.Module, states: dict) -> dict:
 
 def reward_curves(root: str, bins: int = 20) -> dict:
     """{task: {variant: (steps, mean return)}} from root/<task>-<ablation>-s<seed>/metrics.jsonl:
-    episode returns averaged in `bins` step bins, then over seeds. Only finished runs (with a
-    result.json) count: a run still training would bin its shorter span on the same axis."""
+    returns averaged in `bins` step bins, then over seeds. Only finished runs (with a result.json)
+    count: a run still training would bin its shorter span on the same axis."""
     curves: dict = {}
     for path in sorted(Path(root).glob("*-s*/metrics.jsonl")):
         if not (path.parent / "result.json").exists():
@@ -5289,10 +4899,9 @@ def experiment_figures(cfg: Config, table1_root: str = "runs/table1", log: Calla
 
 
 # --- the latent-space probe (`--experiment probe`): the t-SNE figure's claims as numbers ----------
-# On held-out scripted episodes (alternate blocks of four fit and score): a closed-form
-# ridge read-out of the twist sign (T = +-k, states with T = 0 left out) and of task progress (the
-# episode's time fraction) from z; and cross-episode alignment, the gap in progress between a state
-# and its nearest state (cosine, in z) in another scored episode (chance: any state of another).
+# On held-out scripted episodes (alternate blocks of four fit and score): ridge read-outs of the
+# twist sign (T = 0 left out) and of progress (time fraction) from z, and cross-episode alignment,
+# the progress gap to a state's nearest (cosine) state in another episode (chance: any state).
 
 
 def ridge_fit(x: np.ndarray, y: np.ndarray, penalty: float) -> np.ndarray:
@@ -5308,10 +4917,9 @@ def ridge_predict(w: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 
 def probe_scores(z: np.ndarray, states: dict, penalty: float, top_m: int = 5) -> dict:
-    """Twist-sign accuracy, progress R^2 and cross-episode alignment error of embeddings z (S, D),
-    and what key assignment (match_episode, whole sequences) makes of them: the progress gap
-    between query and positive, and how often the positive episode starts with the query's
-    twist sign (InfoNCE pulls a query towards its positive)."""
+    """Twist-sign accuracy, progress R^2 and alignment error of embeddings z (S, D), and what key
+    assignment (match_episode) makes of them: the query-positive progress gap, and how often the
+    positive starts with the query's twist sign (InfoNCE pulls a query towards its positive)."""
     fit = states["episode"] // 4 % 2 == 0  # blocks of four episodes: each split has every start T
     score = ~fit
     mean, std = z[fit].mean(0), z[fit].std(0) + 1e-8
@@ -5346,8 +4954,7 @@ def probe_scores(z: np.ndarray, states: dict, penalty: float, top_m: int = 5) ->
 
 
 def probe_encoders(task: str, cfg: Config, root: str = "runs") -> dict:
-    """name -> FramedEncoder, or a string saying why it is missing: random init, the Stage I
-    encoder of cfg's Stage I config, and the encoders of `--task` runs of cfg.seed."""
+    """name -> FramedEncoder (random init, Stage I, `--task` runs of cfg.seed), or why it is missing."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
         found: dict = {"random init": FramedEncoder(cfg)}
@@ -5371,9 +4978,8 @@ def probe_encoders(task: str, cfg: Config, root: str = "runs") -> dict:
 
 
 def stage2_diagnostics(metrics_path: Path, warmup: int) -> dict:
-    """From a run's metrics.jsonl, over the episodes that end after the warm-up: the key
-    encoder's drift per episode (median, max), the critic / InfoNCE gradient-norm ratio (median,
-    10 and 90 %), and the last Q on the fixed demo transitions beside their Monte-Carlo return."""
+    """Key drift and critic / InfoNCE gradient-norm ratio after the warm-up, and the last demo Q vs
+    Monte-Carlo return, from a run's metrics.jsonl."""
     lines = [json.loads(x) for x in metrics_path.read_text().splitlines()]
     after = [x for x in lines if x["step"] > warmup]
     values = lambda k: np.array([x[k] for x in after if k in x and np.isfinite(x[k])])
@@ -5490,7 +5096,7 @@ def plot_figures(result: dict, out: Path, log: Callable = print) -> list[str]:
 # ==================================================================================================
 
 
-SMOKE = {  # `--smoke`: every stage at a tiny size, end to end in well under a minute
+SMOKE = {  # `--smoke`: every stage at a tiny size, end to end
     "n_points": 32, "cam_width": 64, "cam_height": 64, "n_complete": 64, "n_medial": 16,
     "data_pairs_per_type": 2, "data_n_surface": 32, "data_n_near": 32, "data_n_uniform": 32,
     "encoder_widths": (16, 32), "hyper_hidden": 32, "siren_width": 16, "pretrain_steps": 4,
@@ -5531,8 +5137,8 @@ def _table1_job(job) -> dict:
     """One Table I cell and seed, in a worker process (its own log file under its out dir)."""
     task, ablation, seed, cfg, out = job
     cfg = cfg.replace(seed=seed)
-    if os.path.exists(os.path.join(out, "result.json")):  # finished before: kept if it is this
-        try:                                              # config's run (at this budget)
+    if os.path.exists(os.path.join(out, "result.json")):  # finished before: kept if this config's run
+        try:
             load_checkpoint(os.path.join(out, "checkpoint.pt"), cfg, f"stage2-{task}-{ablation}")
         except ValueError as error:
             raise ValueError(f"{error}: a Table I of another config is in {os.path.dirname(out)}; "
@@ -5558,9 +5164,8 @@ def experiment_table1(cfg: Config, seeds=(0, 1, 2), tasks=TASKS, workers: int = 
     jobs = [(task, ablation, seed, cfg, os.path.join(root, f"{task}-{ablation}-s{seed}"))
             for task in tasks for ablation in VARIANTS for seed in seeds]
     to_train = [_finished_cell(out, cfg.ft_steps) is None for *_, out in jobs]  # the rest: loaded
-    # Stage I is part of a training seed: seed s's INR-DOM and -cl cells share the Stage I model
-    # pre-trained with seed s (-p has none). cfg's own seed, the one `--task` shares, trains here;
-    # the other seeds' in the workers, up front, so no two cells ever train one Stage I at once.
+    # Seed s's INR-DOM and -cl cells share seed s's Stage I: cfg's seed's trains here, the others'
+    # in the workers up front, so no two cells ever train one Stage I at once.
     others = sorted({seed for (_, ablation, seed, *_), train in zip(jobs, to_train)
                      if train and ablation != "no-pretrain" and seed != cfg.seed})
     log(f"[table1] Stage I of seed {cfg.seed}{''.join(f', {s}' for s in others)} "

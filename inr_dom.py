@@ -233,7 +233,6 @@ class Config:
     ft_demo_seed: int = 50_000  # seeds of the demonstration episodes
     ft_eval_episodes: int = 100  # fresh seeded test episodes (paper: 100)
     eval_seed: int = 90_000  # first seed of the test episodes (disjoint from training seeds)
-    table1_steps: int = 2_500  # Stage II env steps per `--experiment table1` cell (27 cells, CPU budget)
     checkpoint_every_episodes: int = 10  # Stage II checkpoint period
     log_every_s: float = 10.0  # seconds between progress lines
     # --- figures (`--experiment figures`) -----------------------------------------------------------
@@ -3603,8 +3602,8 @@ def leave_one_out(cfg: Config, band_types=BAND_TYPES, held_out=None, steps: int 
 #   paper's "minimal start-and-goal distance"; InfoNCE's tau is MoCo's.
 # - Keys are searched in a sample of B embedded fresh by the key encoder (README, Deviations), drawn from
 #   their own generator so the -cl ablation sees the same RL batches; InfoNCE steps after SAC (CURL).
-# - Sec. IV-B's RLPD option: half of each batch from demonstrations (`sample_mixed`; `--demos 0` off).
-#   Two additions, LayerNorm in the Q heads and a TD3+BC term (README, Deviations; `--plain-sac` off).
+# - Sec. IV-B's RLPD option: half of each batch from demonstrations (`sample_mixed`; `--set ft_demos=0` off).
+#   Two additions, LayerNorm in the Q heads and a TD3+BC term (README, Deviations; each off by `--set`).
 
 # ----------------------------------------------------------------------------
 # Dynamic time warping and InfoNCE
@@ -5228,24 +5227,6 @@ def build_parser() -> argparse.ArgumentParser:
                    "runs/figures/; probe: linear read-outs of twist sign and progress from z, and "
                    "cross-episode alignment, for each encoder found (--task, default disentanglement)")
     p.add_argument("--seeds", type=int, default=3, help="training seeds of --experiment table1")
-    p.add_argument("--workers", type=int, default=None, help="processes for test episodes, the "
-                   "Stage I data set and the cells of table1 and recon (0 = one per core)")
-    p.add_argument("--steps", type=int, default=None, help=f"Stage II environment steps (default "
-                   f"{Config.ft_steps}; {Config.table1_steps} per cell for --experiment table1)")
-    p.add_argument("--pretrain-steps", type=int, default=Config.pretrain_steps,
-                   help="Stage I optimiser steps")
-    p.add_argument("--stage1-lr-schedule", choices=STAGE1_LR_SCHEDULES, default=Config.stage1_lr_schedule,
-                   help="Stage I learning rate: cosine decay to 0 over the run, or constant "
-                   "(the earlier runs' rate)")
-    p.add_argument("--data-pairs", type=int, default=Config.data_pairs_per_type,
-                   help="Stage I data set: (partial, complete) pairs per band type (paper: 10,000)")
-    p.add_argument("--demos", type=int, default=Config.ft_demos,
-                   help="expert demonstrations in half of each batch (RLPD); 0 = pure SAC")
-    p.add_argument("--plain-sac", action="store_true", help="the paper's SAC: no LayerNorm in the "
-                   "Q heads, no behaviour-cloning term on demonstration rows")
-    p.add_argument("--utd", type=int, default=Config.sac_utd_ratio, help="updates per env step")
-    p.add_argument("--eval-episodes", type=int, default=Config.ft_eval_episodes,
-                   help="fresh seeded test episodes")
     p.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
     p.add_argument("--smoke", action="store_true", help="every stage at a tiny size (< 1 min)")
     p.add_argument("--out", default=None, help="output directory (default runs/TASK-ABLATION-sSEED)")
@@ -5259,13 +5240,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bench", choices=["sim", "profile"], help="sim: simulator, observation, SAC-update and "
                    "Stage I rates; profile: the top costs of an env step, a Stage I step and a SAC update")
     p.add_argument("--seed", type=int, default=Config.seed, help="master seed")
-    p.add_argument("--n-points", type=int, default=Config.n_points, help="N_p, points per cloud")
-    p.add_argument("--seal-arc", type=float, default=Config.seal_arc, help="sealing's start: the share "
-                   "of the band across one corner of the block's top; >= 1: the whole band on the top")
-    p.add_argument("--threads", type=int, default=Config.threads, help="torch CPU threads (0 = one per core)")
-    p.add_argument("--device", default=Config.device, help="the networks' device: auto, cpu, cuda or cuda:N")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override any Config field (repeatable), e.g. --set sac_critic_layer_norm=false")
+                   help="set any Config field, parsed by its type (repeatable; after --smoke), e.g. "
+                   "ft_steps=2000, ft_demos=0, n_points=256, seal_arc=1, workers=1, threads=1, device=cuda, "
+                   "sac_critic_layer_norm=false")
     return p
 
 
@@ -5292,32 +5270,26 @@ def parse_overrides(items: list[str]) -> dict:
     return out
 
 
+CLI_LEAST = {"ft_steps": 1, "ft_eval_episodes": 1, "sac_utd_ratio": 1, "ft_demos": 0, "pretrain_steps": 1,
+             "data_pairs_per_type": 1, "n_points": 1, "threads": 0, "workers": 0}
+
+
+def check_counts(cfg: Config) -> None:
+    """The CLI's budget fields in range before any stage starts (each stage checks the rest)."""
+    for name, least in CLI_LEAST.items():
+        if getattr(cfg, name) < least:
+            raise ValueError(f"{name} must be >= {least}, got {getattr(cfg, name)}")
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    if args.steps is None:
-        args.steps = Config.table1_steps if args.experiment == "table1" else Config.ft_steps
-    for name, least in (("steps", 1), ("pretrain_steps", 1), ("data_pairs", 1), ("eval_episodes", 1),
-                        ("utd", 1), ("n_points", 1), ("seeds", 1), ("threads", 0), ("workers", 0)):
-        if getattr(args, name) is not None and getattr(args, name) < least:
-            print(f"error: --{name.replace('_', '-')} must be >= {least}, got {getattr(args, name)}",
-                  file=sys.stderr)
-            return 2
-    if args.demos < 0:
-        print(f"error: --demos must be >= 0, got {args.demos}", file=sys.stderr)
+    if args.seeds < 1:
+        print(f"error: --seeds must be >= 1, got {args.seeds}", file=sys.stderr)
         return 2
-    cfg = Config(seed=args.seed, n_points=args.n_points, ft_steps=args.steps, threads=args.threads,
-                 device=args.device,
-                 pretrain_steps=args.pretrain_steps, ft_demos=args.demos,
-                 sac_utd_ratio=args.utd, ft_eval_episodes=args.eval_episodes, seal_arc=args.seal_arc,
-                 stage1_lr_schedule=args.stage1_lr_schedule, data_pairs_per_type=args.data_pairs)
-    if args.plain_sac:
-        cfg = cfg.replace(sac_critic_layer_norm=False, sac_bc_weight=0.0)
-    if args.smoke:
-        cfg = cfg.replace(**SMOKE)
-    if args.workers is not None:  # after SMOKE: an explicit --workers wins over its 1
-        cfg = cfg.replace(workers=args.workers)
+    cfg = Config(seed=args.seed).replace(**(SMOKE if args.smoke else {}))
     try:
         cfg = cfg.replace(**parse_overrides(args.set))
+        check_counts(cfg)
         configure_runtime(cfg)
         resolve_device(cfg)
     except ValueError as error:

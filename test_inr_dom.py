@@ -2493,13 +2493,13 @@ def test_ablations_and_bad_budgets_give_clear_errors(tmp_path, capsys):
         m.fine_tune("sealing", cfg, "no-skill", str(tmp_path / "x"))
     with pytest.raises(ValueError, match="ft_steps"):
         m.fine_tune("sealing", cfg.replace(ft_steps=0), "no-pretrain", str(tmp_path / "x"))
-    assert m.main(["--task", "sealing", "--steps", "-5"]) == 2
-    assert "--steps must be >= 1" in capsys.readouterr().err
-    assert m.main(["--stage", "pretrain", "--data-pairs", "0"]) == 2
-    assert "--data-pairs must be >= 1" in capsys.readouterr().err
-    assert m.main(["--experiment", "recon", "--workers", "-1"]) == 2
-    assert m.main(["--task", "sealing", "--expert", "1", "--seal-arc", "0.5"]) == 2  # impossible start
-    assert "--workers must be >= 0" in capsys.readouterr().err
+    assert m.main(["--task", "sealing", "--set", "ft_steps=-5"]) == 2  # before any stage starts
+    assert "ft_steps must be >= 1, got -5" in capsys.readouterr().err
+    assert m.main(["--stage", "pretrain", "--set", "data_pairs_per_type=0"]) == 2
+    assert "data_pairs_per_type must be >= 1" in capsys.readouterr().err
+    assert m.main(["--experiment", "recon", "--set", "workers=-1"]) == 2
+    assert "workers must be >= 0" in capsys.readouterr().err
+    assert m.main(["--task", "sealing", "--expert", "1", "--set", "seal_arc=0.5"]) == 2  # impossible start
     with pytest.raises(SystemExit):
         m.main(["--task", "sealing", "--ablation", "no-skill"])
 
@@ -2611,7 +2611,7 @@ def test_cli_table1_of_one_task(tmp_path, monkeypatch, capsys):
     """`--experiment table1 --task T`: T's column only, in its own table file."""
     monkeypatch.chdir(tmp_path)
     assert m.main(["--experiment", "table1", "--smoke", "--task", "installation", "--seeds", "1",
-                   "--workers", "1", "--set", "ft_steps=30", "--set", "ft_eval_episodes=1"]) == 0
+                   "--set", "workers=1", "--set", "ft_steps=30", "--set", "ft_eval_episodes=1"]) == 0
     table = (tmp_path / "runs" / "smoke-table1" / "table1-installation.md").read_text()
     assert "| variant | installation |" in table and "sealing" not in table
     assert "INR-DOM -p" in capsys.readouterr().out
@@ -3281,4 +3281,4 @@ def test_device_setting_resolves_or_says_why_not():
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="no CUDA device"):
             m.resolve_device(CFG.replace(device="cuda"))
-    assert m.main(["--task", "sealing", "--expert", "1", "--device", "tpu"]) == 2
+    assert m.main(["--task", "sealing", "--expert", "1", "--set", "device=tpu"]) == 2

@@ -2628,6 +2628,19 @@ def test_yaw_the_wrong_way_adds_a_half_twist(k):
         assert sim.twist() == expected
 
 
+def test_cache_keys_of_the_default_paper_and_smoke_configs_stay_put():
+    """Refactoring Config must not rename the cached Stage I checkpoints and data sets."""
+    configs = {"default": m.Config(), "paper": m.Config.paper(), "smoke": m.Config().replace(**m.SMOKE)}
+    expected = {"default": ("c5ce9421f5", "b42878d27ee4b11a", "f7500daa69bcf6b2"),
+                "paper": ("3ce3ebcd3d", "fd6522e18f9471c9", "3a2a2e3025a2e3c8"),
+                "smoke": ("c8164e1f12", "3fc66f9f307c84c9", "fe8c85f53da061f3")}
+    for name, cfg in configs.items():
+        stage1, id6, id10 = expected[name]
+        assert m.stage1_dir(cfg).endswith(f"stage1-{stage1}")
+        assert m.dataset_path(m.BAND_TYPES[0], cfg).name == f"ID6-CSD1-{id6}.npz"
+        assert m.dataset_path(m.BAND_TYPES[4], cfg).name == f"ID10-CSD2-{id10}.npz"
+
+
 def test_stage1_checkpoint_is_reused_when_only_stage2_fields_differ(tmp_path):
     cfg = smoke_cfg()
     out = str(tmp_path / "s1")

@@ -3824,21 +3824,11 @@ class EpisodeReplay:
     def _copied(state: dict) -> dict:
         return {**state, "episodes": list(state["episodes"]), "episode_ids": list(state["episode_ids"])}
 
-    def episode_length(self, pos: int) -> int:
-        """Number of steps T of the episode at buffer position pos (it has T + 1 observations)."""
-        return len(self.episodes[pos]["actions"])
-
     def points_sequence(self, pos: int) -> np.ndarray:
         """All T + 1 clouds of the episode at position pos, float32 (T + 1, N_p, 3)."""
         if self.n_points is None:
             raise ValueError("this buffer stores no point clouds")
         return self.episodes[pos]["points"].astype(np.float32)
-
-    def gather_points(self, pos: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """Clouds at (episode position, observation index) pairs, float32 (len, N_p, 3)."""
-        if self.n_points is None:
-            raise ValueError("this buffer stores no point clouds")
-        return np.stack([self.episodes[p]["points"][s] for p, s in zip(pos, t)]).astype(np.float32)
 
     def sample_transitions(self, batch: int, rng: np.random.Generator) -> dict:
         """Uniform sample of `batch` transitions (with replacement), float32 numpy arrays."""

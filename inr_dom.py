@@ -319,14 +319,6 @@ def _as_points(name, a, min_rows=1):
     return a
 
 
-def _as_loop(name, centres):
-    """A closed centre line: (n >= 3, 3), finite, with non-zero length."""
-    c = _as_points(name, centres, min_rows=3)
-    if not np.any(np.diff(np.vstack([c, c[:1]]), axis=0)):
-        raise ValueError(f"{name} has zero length (all nodes coincide)")
-    return c
-
-
 def _as_radius(r):
     r = float(r)
     if not (np.isfinite(r) and r > 0.0):
@@ -369,8 +361,6 @@ def farthest_point_sampling(points, n, start=0):
 def voxel_thin(points, voxel):
     """Indices (ascending) of the first point in each occupied cubic voxel of edge `voxel`."""
     p = _as_points("points", points, min_rows=0)
-    if not (np.isfinite(voxel) and voxel > 0.0):
-        raise ValueError(f"voxel must be a positive finite length, got {voxel}")
     if len(p) == 0:
         return np.zeros(0, dtype=np.intp)
     key = np.floor((p - p.min(axis=0)) / voxel).astype(np.int64)  # (M, 3) >= 0
@@ -404,10 +394,8 @@ def earth_movers_distance(a, b):
 # ------------------------------------------------------------------------------ the tube itself
 def resample_closed_polyline(centres, m):
     """m points equally spaced by arc length along the closed loop, starting at centres[0]."""
-    c = _as_loop("centres", centres)
+    c = _as_points("centres", centres, min_rows=3)
     m = int(m)
-    if m < 1:
-        raise ValueError(f"m must be >= 1, got {m}")
     closed = np.vstack([c, c[:1]])  # (n + 1, 3)
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))])
     s_new = np.arange(m) * (s[-1] / m)
@@ -430,7 +418,7 @@ def tube_sdf(points, centerline, radius):
 
     The distance to the nearest segment is recomputed directly, so it is exact on the surface."""
     p = _as_points("points", points, min_rows=0)
-    c = _as_loop("centerline", centerline)
+    c = _as_points("centerline", centerline, min_rows=3)
     radius = _as_radius(radius)
     origin = c.mean(axis=0)
     p, c = p - origin, c - origin
@@ -462,11 +450,9 @@ def complete_cloud(centres, r, n_points, rng):
     """p-bar: points (n_points, 3) uniform by area on the outer tube surface and their outward
     unit normals (n_points, 3), drawn on segment cylinders and node spheres; candidates inside
     another piece (tube_sdf < -1 nm) are dropped and redrawn."""
-    c = _as_loop("centres", centres)
+    c = _as_points("centres", centres, min_rows=3)
     r = _as_radius(r)
     n_points = int(n_points)
-    if n_points < 1:
-        raise ValueError(f"n_points must be >= 1, got {n_points}")
     a, ab, l2 = _segments(c)
     s = len(c)
     u, v = _segment_normals(ab, l2)
@@ -1542,7 +1528,7 @@ class DepthCamera:
     # ----------------------------------------------------------------------------- public API
     def visible_points(self, centres, r, obstacles=()):
         """Visible band pixels back-projected to 3D (M, 3), in raster order, and their pixel ids (M,)."""
-        c = _as_loop("centres", centres)
+        c = _as_points("centres", centres, min_rows=3)
         r = _as_radius(r)
         pix, t = self._band_hits(c, r)
         seen = t < self._obstacle_ranges(pix, list(obstacles))
@@ -1578,7 +1564,7 @@ class DepthCamera:
     def depth_image(self, centres, r, obstacles=()):
         """Depth image (H, W): z-depth along the optical axis of the nearest surface (band or
         obstacle), inf for background (the table is not rendered)."""
-        c = _as_loop("centres", centres)
+        c = _as_points("centres", centres, min_rows=3)
         r = _as_radius(r)
         ranges = self._obstacle_ranges(np.arange(self.width * self.height), list(obstacles))
         pix, t = self._band_hits(c, r)

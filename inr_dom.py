@@ -2399,12 +2399,6 @@ class ConditionedSiren(nn.Module):
         self.n_z = cfg.n_z
 
     def forward(self, x: torch.Tensor, z: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
-        check_points(x, "query points")
-        B = x.shape[0]
-        if z.shape != (B, self.n_z):
-            raise ValueError(f"z must have shape ({B}, {self.n_z}), got {tuple(z.shape)}")
-        if theta.shape != (B, self.n_theta):
-            raise ValueError(f"theta must have shape ({B}, {self.n_theta}), got {tuple(theta.shape)}")
         params = split_theta(theta, self.shapes)
         W1, b1 = params[0]
         shape_term = torch.bmm(W1[:, :, 3:], z.unsqueeze(-1)).squeeze(-1) + b1  # (B, width)
@@ -2714,14 +2708,9 @@ def extract_surface_points(model: INR, partial, cfg: Config, n_points: int,
     are Newton-projected; those with |f| < extract_tol on a component touching the observed cloud
     (`observed_components`) are kept, n_points drawn without replacement. `partial` (N, 3) or
     (1, N, 3), normalised frame. Raises ValueError if fewer than n_points survive."""
-    if n_points < 1:
-        raise ValueError(f"n_points must be >= 1, got {n_points}")
     partial = torch.as_tensor(partial, dtype=torch.float32)
     if partial.ndim == 2:
         partial = partial.unsqueeze(0)  # (1, N, 3)
-    check_points(partial, "partial point cloud")
-    if partial.shape[0] != 1:
-        raise ValueError(f"extract_surface_points takes one cloud, got a batch of {partial.shape[0]}")
     was_training = model.training
     model.eval()
     try:
@@ -2914,8 +2903,6 @@ def sample_queries(complete, normals, box_lo, box_hi, cfg: Config, rng: np.rando
     centre, half = np.asarray(cfg.frame_center, dtype=float), cfg.frame_half_size
     n_frame = round(cfg.data_uniform_frame_fraction * cfg.data_n_uniform)
     n_box = cfg.data_n_uniform - n_frame
-    if cfg.data_n_surface > m:
-        raise ValueError(f"data_n_surface ({cfg.data_n_surface}) exceeds the complete cloud ({m} points)")
     s = rng.choice(m, size=cfg.data_n_surface, replace=False)
     near = rng.choice(m, size=cfg.data_n_near, replace=cfg.data_n_near > m)
     return {
@@ -3342,8 +3329,6 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
 
 def spread_subset(points: np.ndarray, n: int) -> np.ndarray:
     """The n points (n, 3) of `points` chosen by farthest point sampling (how every scored set is reduced)."""
-    if len(points) < n:
-        raise ValueError(f"cannot reduce {len(points)} points to {n} (eval_points too large)")
     return points[farthest_point_sampling(points, n)]
 
 
@@ -3374,8 +3359,9 @@ def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int 
         rng = np.random.default_rng([seed, i])
         partial = np.asarray(data["partial"][i], dtype=float)
         complete = np.asarray(data["complete"][i], dtype=float)
-        if len(complete) < m:
-            raise ValueError(f"cannot subsample {len(complete)} points to {m} (eval_points too large)")
+        if min(len(partial), len(complete)) < m:
+            raise ValueError(f"cannot subsample {len(partial)} and {len(complete)} points to {m} "
+                             "(eval_points too large)")
         perm = rng.permutation(len(complete))
         target = complete[perm[:m]]  # (m, 3), uniform by area
         copy = spread_subset(partial, m)

@@ -3639,19 +3639,9 @@ def info_nce(q: torch.Tensor, k_pos: torch.Tensor, k_neg: torch.Tensor, tau: flo
 
     q, k_pos: (B, D); k_neg: (B, K, D). Returns -mean_b log softmax of the positive logit.
     """
-    if q.ndim != 2:
-        raise ValueError(f"q must be (B, D), got shape {tuple(q.shape)}")
-    if k_pos.shape != q.shape:
-        raise ValueError(f"k_pos must have q's shape {tuple(q.shape)}, got {tuple(k_pos.shape)}")
-    if k_neg.ndim != 3 or k_neg.shape[0] != q.shape[0] or k_neg.shape[2] != q.shape[1]:
-        raise ValueError(f"k_neg must be (B, K, D) = ({q.shape[0]}, K, {q.shape[1]}), got {tuple(k_neg.shape)}")
-    if k_neg.shape[1] < 1:
-        raise ValueError("k_neg needs at least one negative key (K >= 1)")
-    if not tau > 0:
-        raise ValueError(f"tau must be positive, got {tau}")
-    for name, x in (("q", q), ("k_pos", k_pos), ("k_neg", k_neg)):
-        if not torch.isfinite(x).all():
-            raise ValueError(f"{name} contains NaN or inf")
+    if k_pos.shape != q.shape or k_neg.ndim != 3 or k_neg.shape[::2] != q.shape:  # else keys may broadcast
+        raise ValueError(f"q must be (B, D), k_pos (B, D) and k_neg (B, K, D), got {tuple(q.shape)}, "
+                         f"{tuple(k_pos.shape)}, {tuple(k_neg.shape)}")
     q, k_pos, k_neg = (F.normalize(x, dim=-1) for x in (q, k_pos, k_neg))
     pos = (q * k_pos).sum(-1, keepdim=True)  # (B, 1)
     neg = torch.einsum("bd,bkd->bk", q, k_neg)  # (B, K)
@@ -3663,15 +3653,9 @@ def info_nce(q: torch.Tensor, k_pos: torch.Tensor, k_neg: torch.Tensor, tau: flo
 @torch.no_grad()
 def ema_update(key_net: nn.Module, net: nn.Module, m: float) -> None:
     """phi_key <- m phi_key + (1 - m) phi for parameters; buffers are copied (MoCo)."""
-    if not 0.0 <= m <= 1.0:
-        raise ValueError(f"momentum m must be in [0, 1], got {m}")
     key_params, params = dict(key_net.named_parameters()), dict(net.named_parameters())
     key_bufs, bufs = dict(key_net.named_buffers()), dict(net.named_buffers())
-    if key_params.keys() != params.keys() or key_bufs.keys() != bufs.keys():
-        raise ValueError("key_net and net must have the same parameter and buffer names")
     for name, p in params.items():
-        if key_params[name].shape != p.shape:
-            raise ValueError(f"parameter {name}: shape {tuple(key_params[name].shape)} != {tuple(p.shape)}")
         key_params[name].mul_(m).add_(p.detach(), alpha=1.0 - m)
     for name, b in bufs.items():
         key_bufs[name].copy_(b)
@@ -3703,8 +3687,6 @@ class EpisodeRecorder:
         return len(self.actions)
 
     def arrays(self) -> dict:
-        if not self.actions:
-            raise ValueError("an episode needs at least one step")
         return {
             "proprio": np.stack(self.proprio),  # (T + 1, P)
             "points": np.stack(self.points) if self._has_points else None,  # (T + 1, N_p, 3)
@@ -3723,10 +3705,6 @@ class EpisodeReplay:
 
     def __init__(self, capacity_episodes: int, proprio_dim: int, action_dim: int,
                  n_points: int | None, points_dtype: str):
-        if capacity_episodes < 1:
-            raise ValueError(f"capacity_episodes must be >= 1, got {capacity_episodes}")
-        if points_dtype not in ("float32", "float16"):
-            raise ValueError(f"points_dtype must be 'float32' or 'float16', got {points_dtype!r}")
         self.capacity = capacity_episodes
         self.proprio_dim, self.action_dim, self.n_points = proprio_dim, action_dim, n_points
         self.points_dtype = np.dtype(points_dtype)
@@ -3749,33 +3727,12 @@ class EpisodeReplay:
     def add_episode(self, proprio, actions, rewards, terminated, points=None) -> int:
         """Store one finished episode; returns its id."""
         actions = np.asarray(actions, dtype=np.float32)
-        if actions.ndim != 2 or actions.shape[0] < 1 or actions.shape[1] != self.action_dim:
-            raise ValueError(f"actions must be (T, {self.action_dim}) with T >= 1, got {actions.shape}")
-        T = actions.shape[0]
         proprio = np.asarray(proprio, dtype=np.float32)
         rewards = np.asarray(rewards, dtype=np.float32)
         terminated = np.asarray(terminated, dtype=bool)
-        if proprio.shape != (T + 1, self.proprio_dim):
-            raise ValueError(f"proprio must be (T + 1, P) = {(T + 1, self.proprio_dim)}, got {proprio.shape}")
-        if rewards.shape != (T,) or terminated.shape != (T,):
-            raise ValueError(f"rewards and terminated must be (T,) = ({T},), got {rewards.shape}, {terminated.shape}")
-        if terminated[:-1].any():
-            raise ValueError("only the last step of an episode may be terminal")
-        if np.abs(actions).max() > 1.0 + 1e-6:
-            raise ValueError("actions must lie in [-1, 1]")
-        for name, x in (("proprio", proprio), ("actions", actions), ("rewards", rewards)):
-            if not np.isfinite(x).all():
-                raise ValueError(f"{name} contains NaN or inf")
         ep = {"proprio": proprio, "actions": actions, "rewards": rewards, "terminated": terminated}
         if self.n_points is not None:
-            if points is None:
-                raise ValueError("this buffer stores point clouds: points is required")
-            points = np.asarray(points)
-            if points.shape != (T + 1, self.n_points, 3):
-                raise ValueError(f"points must be (T + 1, N_p, 3) = {(T + 1, self.n_points, 3)}, got {points.shape}")
-            if not np.isfinite(points).all():
-                raise ValueError("points contains NaN or inf")
-            ep["points"] = points.astype(self.points_dtype)
+            ep["points"] = np.asarray(points).astype(self.points_dtype)
         self.episodes.append(ep)
         self.episode_ids.append(self._next_id)
         self._next_id += 1
@@ -3798,16 +3755,10 @@ class EpisodeReplay:
 
     def points_sequence(self, pos: int) -> np.ndarray:
         """All T + 1 clouds of the episode at position pos, float32 (T + 1, N_p, 3)."""
-        if self.n_points is None:
-            raise ValueError("this buffer stores no point clouds")
         return self.episodes[pos]["points"].astype(np.float32)
 
     def sample_transitions(self, batch: int, rng: np.random.Generator) -> dict:
         """Uniform sample of `batch` transitions (with replacement), float32 numpy arrays."""
-        if not self.episodes:
-            raise ValueError("cannot sample from an empty replay buffer")
-        if batch < 1:
-            raise ValueError(f"batch must be >= 1, got {batch}")
         return self.transitions(rng.integers(self.n_transitions, size=batch))
 
     def transitions(self, idx: np.ndarray) -> dict:
@@ -3832,16 +3783,12 @@ def sample_mixed(online_buffer: EpisodeReplay, demo_buffer: EpisodeReplay, batch
                  rng: np.random.Generator, demo_fraction: float) -> dict:
     """RLPD batch: round(demo_fraction * batch) transitions from demonstrations, the rest online;
     "demo" (B,) marks the demonstration rows with 1."""
-    if not 0.0 <= demo_fraction <= 1.0:
-        raise ValueError(f"demo_fraction must be in [0, 1], got {demo_fraction}")
     n_demo = round(demo_fraction * batch)
     parts = [{**buf.sample_transitions(n, rng), "demo": np.full(n, float(is_demo), np.float32)}
              for buf, n, is_demo in ((demo_buffer, n_demo, True), (online_buffer, batch - n_demo, False))
              if n > 0]
     if len(parts) == 1:
         return parts[0]
-    if parts[0].keys() != parts[1].keys():
-        raise ValueError("online and demonstration buffers must store the same fields")
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
@@ -4400,6 +4347,11 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
             or cfg.cl_pool < 3:
         raise ValueError("cl_batch, cl_negatives, cl_top_m and cl_episodes must be >= 1, cl_frames >= 2 "
                          "(o_0 and o_T), cl_pool >= 3 (query, positive and negative episodes)")
+    if not (0 <= cfg.sac_tau <= 1 and 0 <= cfg.cl_momentum <= 1 and 0 <= cfg.rlpd_demo_fraction <= 1 and cfg.cl_tau > 0
+            and min(cfg.sac_batch_size, cfg.replay_capacity_episodes) >= 1
+            and cfg.replay_points_dtype in ("float32", "float16")):
+        raise ValueError("sac_tau, cl_momentum and rlpd_demo_fraction must be in [0, 1], cl_tau > 0, sac_batch_size "
+                         "and replay_capacity_episodes >= 1, replay_points_dtype 'float32' or 'float16'")
     if ablation != "no-pretrain" and encoder_state is None:
         raise ValueError("fine-tuning with pre-training needs the Stage I encoder state")
     torch.manual_seed(cfg.seed)

@@ -1581,10 +1581,6 @@ def test_info_nce_rejects_bad_shapes():
         m.info_nce(q, torch.zeros(4, 8), torch.zeros(3, 2, 8), 0.1)
     with pytest.raises(ValueError, match="q must be"):
         m.info_nce(torch.zeros(8), torch.zeros(8), torch.zeros(1, 2, 8), 0.1)
-    with pytest.raises(ValueError, match="tau"):
-        m.info_nce(q, q, torch.zeros(4, 2, 8), 0.0)
-    with pytest.raises(ValueError, match="NaN"):
-        m.info_nce(torch.full((4, 8), float("nan")), q, torch.zeros(4, 2, 8), 0.1)
 
 
 def test_ema_moves_key_by_exactly_one_minus_m_of_gap():
@@ -1604,10 +1600,6 @@ def test_ema_moves_key_by_exactly_one_minus_m_of_gap():
         torch.testing.assert_close(moved, (1 - momentum) * (p - old[name]), rtol=0, atol=1e-14)
     assert torch.equal(key[1].running_mean, net[1].running_mean)
     assert int(key[1].num_batches_tracked) == 9
-    with pytest.raises(ValueError, match="momentum"):
-        m.ema_update(key, net, 1.5)
-    with pytest.raises(ValueError, match="same parameter"):
-        m.ema_update(key, nn.Linear(3, 5).double(), 0.5)
 
 
 # ----------------------------------------------------------------------------
@@ -1646,26 +1638,6 @@ def test_replay_float16_storage_and_terminal_flag():
     last = np.isclose(batch["rewards"], ep["rewards"][-1])
     assert np.all(batch["terminated"][last] == 1.0) and np.all(batch["terminated"][~last] == 0.0)
     np.testing.assert_allclose(buf.points_sequence(0), ep["points"], atol=1e-2)
-
-
-def test_replay_rejects_bad_episodes():
-    rng = np.random.default_rng(7)
-    buf = m.EpisodeReplay(2, 14, 2, 16, "float32")
-    ep = random_episode(rng, 4)
-    with pytest.raises(ValueError, match="proprio"):
-        buf.add_episode(**{**ep, "proprio": ep["proprio"][:-1]})
-    with pytest.raises(ValueError, match="points"):
-        buf.add_episode(**{**ep, "points": ep["points"][:, :8]})
-    with pytest.raises(ValueError, match="last step"):
-        buf.add_episode(**{**ep, "terminated": np.array([True, False, False, False])})
-    with pytest.raises(ValueError, match=r"\[-1, 1\]"):
-        buf.add_episode(**{**ep, "actions": 2 * ep["actions"]})
-    bad = ep["points"].copy()
-    bad[1, 2, 0] = np.nan
-    with pytest.raises(ValueError, match="NaN"):
-        buf.add_episode(**{**ep, "points": bad})
-    with pytest.raises(ValueError, match="empty"):
-        buf.sample_transitions(4, rng)
 
 
 def test_sample_mixed_takes_half_from_demonstrations():
@@ -2502,6 +2474,15 @@ def test_ablations_and_bad_budgets_give_clear_errors(tmp_path, capsys):
     assert m.main(["--task", "sealing", "--expert", "1", "--set", "seal_arc=0.5"]) == 2  # impossible start
     with pytest.raises(SystemExit):
         m.main(["--task", "sealing", "--ablation", "no-skill"])
+
+
+def test_fine_tune_checks_the_fields_its_helpers_take_as_given(tmp_path):
+    """ema_update, info_nce, EpisodeReplay and sample_mixed do not check these: fine_tune does, before it starts."""
+    for field, value in (("sac_tau", -0.1), ("cl_momentum", 1.5), ("rlpd_demo_fraction", 2.0), ("cl_tau", 0.0),
+                         ("sac_batch_size", 0), ("replay_capacity_episodes", 0), ("replay_points_dtype", "int8")):
+        with pytest.raises(ValueError, match=field):
+            m.fine_tune("sealing", smoke_cfg().replace(**{field: value}), "no-pretrain", str(tmp_path / "x"))
+    assert not (tmp_path / "x").exists()
 
 
 def test_checkpoint_from_another_config_or_corrupt_is_a_clear_error(tmp_path):

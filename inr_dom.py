@@ -3926,9 +3926,7 @@ def embed_mean(encoder: nn.Module, points: torch.Tensor) -> torch.Tensor:
     out = encoder(points)
     if isinstance(out, torch.Tensor):
         return out
-    if isinstance(out, (tuple, list)) and len(out) == 3:
-        return out[1]
-    raise ValueError("encoder must return z (B, N_z) or a (z, mu, logvar) tuple")
+    return out[1]  # (z, mu, logvar)
 
 
 class Actor(nn.Module):
@@ -4015,10 +4013,7 @@ class SACAgent:
         return self.log_alpha.detach().exp().item()
 
     def _z(self, encoder: nn.Module, points: torch.Tensor) -> torch.Tensor:
-        z = self.embed(encoder, points)
-        if z.ndim != 2 or z.shape != (points.shape[0], self.cfg.n_z):
-            raise ValueError(f"embed must return (B, n_z) = ({points.shape[0]}, {self.cfg.n_z}), got {tuple(z.shape)}")
-        return z
+        return self.embed(encoder, points)
 
     def _features(self, proprio: torch.Tensor, points: torch.Tensor | None, encoder: nn.Module | None):
         if not self.has_encoder:
@@ -4032,11 +4027,7 @@ class SACAgent:
         points = None
         if self.has_encoder:
             pts = np.asarray(obs["points"], dtype=np.float32)
-            if pts.ndim != 2 or pts.shape[1] != 3:
-                raise ValueError(f"obs['points'] must be (N_p, 3), got {pts.shape}")
             points = self.tensor(pts)[None]  # (1, N_p, 3)
-        if not torch.isfinite(proprio).all() or (points is not None and not torch.isfinite(points).all()):
-            raise ValueError("observation contains NaN or inf")
         x = self._features(proprio, points, self.encoder)
         if deterministic:
             a = torch.tanh(self.actor(x)[0])
@@ -4047,8 +4038,6 @@ class SACAgent:
     @torch.no_grad()
     def key_embeddings(self, points: np.ndarray, chunk: int = 256) -> np.ndarray:
         """Key-encoder embeddings of clouds (T, N_p, 3) -> (T, N_z), for assign_keys."""
-        if not self.has_encoder:
-            raise ValueError("a state-only agent has no encoder")
         pts = self.tensor(points)
         return torch.cat([self._z(self.encoder_target, pts[s:s + chunk])
                           for s in range(0, len(pts), chunk)]).cpu().numpy()
@@ -4057,21 +4046,10 @@ class SACAgent:
         keys = ["proprio", "actions", "rewards", "terminated", "next_proprio"]
         keys += ["points", "next_points"] if self.has_encoder else []
         keys += ["demo"] if "demo" in batch else []  # optional: 1 on demonstration rows (sample_mixed)
-        missing = [k for k in keys if k not in batch]
-        if missing:
-            raise ValueError(f"batch lacks {missing}")
         t = {k: self.tensor(batch[k]) for k in keys}
-        B = t["rewards"].shape[0]
-        shapes = {"proprio": (B, self.proprio_dim), "next_proprio": (B, self.proprio_dim),
-                  "actions": (B, self.action_dim), "rewards": (B,), "terminated": (B,), "demo": (B,)}
-        for k, shape in shapes.items():
-            if k in t and tuple(t[k].shape) != shape:
-                raise ValueError(f"batch[{k!r}] must have shape {shape}, got {tuple(t[k].shape)}")
-        for k, v in t.items():
-            if k in ("points", "next_points") and (v.ndim != 3 or v.shape[0] != B or v.shape[2] != 3):
-                raise ValueError(f"batch[{k!r}] must be (B, N_p, 3), got {tuple(v.shape)}")
-            if not torch.isfinite(v).all():
-                raise ValueError(f"batch[{k!r}] contains NaN or inf")
+        B, rows = len(t["proprio"]), {k: tuple(t[k].shape) for k in ("rewards", "terminated", "demo") if k in t}
+        if set(rows.values()) != {(B,)}:  # a (B, 1) column would broadcast the Bellman target to (B, B)
+            raise ValueError(f"batch rewards, terminated and demo must be (B,) = ({B},), got {rows}")
         return t
 
     def critic_loss(self, t: dict) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -4105,8 +4083,6 @@ class SACAgent:
     def contrastive_loss(self, cb: dict) -> torch.Tensor:
         """InfoNCE (Eq. 6): queries by the online encoder; the keys came from the key encoder."""
         query, z_pos, z_neg = self.tensor(cb["query"]), self.tensor(cb["positive_z"]), self.tensor(cb["negative_z"])
-        if query.ndim != 3 or query.shape[2] != 3:
-            raise ValueError(f"contrastive batch: query must be (B, N_p, 3), got {tuple(query.shape)}")
         return info_nce(self._z(self.encoder, query), z_pos, z_neg, self.cfg.cl_tau)
 
     def _encoder_grad_norm(self) -> float:
@@ -4137,8 +4113,6 @@ class SACAgent:
         self.alpha_opt.step()
 
         if contrastive_batch is not None:
-            if not self.has_encoder:
-                raise ValueError("a state-only agent cannot take a contrastive batch")
             nce = self.contrastive_loss(contrastive_batch)
             self.cl_opt.zero_grad()
             nce.backward()

@@ -1946,17 +1946,8 @@ def test_agent_rejects_bad_input():
     buf, _ = filled_buffer(rng, 2)
     agent, _ = encoder_agent()
     batch = buf.sample_transitions(8, rng)
-    with pytest.raises(ValueError, match="NaN"):
-        agent.update({**batch, "rewards": np.full(8, np.nan, dtype=np.float32)})
-    with pytest.raises(ValueError, match="actions"):
-        agent.update({**batch, "actions": batch["actions"][:, :1]})
-    with pytest.raises(ValueError, match="lacks"):
-        agent.update({k: v for k, v in batch.items() if k != "next_points"})
-    with pytest.raises(ValueError, match=r"\(N_p, 3\)"):
-        agent.act({"proprio": batch["proprio"][0], "points": batch["points"][0, :, :2]}, True)
-    wrong_nz = m.SACAgent(14, 2, replace(m.Config(), n_z=5, sac_hidden=(8,)), lambda: TinyPointNet(8), seed=0)
-    with pytest.raises(ValueError, match="n_z"):
-        wrong_nz.act({"proprio": batch["proprio"][0], "points": batch["points"][0]}, True)
+    with pytest.raises(ValueError, match="rewards"):  # a (B, 1) column would broadcast silently
+        agent.update({**batch, "rewards": batch["rewards"][:, None]})
 
 
 # --------------------------------------------------------------------------------------------------

@@ -35,12 +35,10 @@ import itertools
 import json
 import math
 import os
-import pickle
 import signal
 import sys
 import threading
 import time
-import zipfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -3056,7 +3054,7 @@ def load_or_generate_dataset(band: BandType, cfg: Config, n_pairs: int | None = 
 #   one (tested); a checkpoint of another config, band types or seed raises a ValueError.
 # - Ctrl-C is deferred to the end of the step, which is then checkpointed: a half-applied step is never
 #   saved; a second Ctrl-C stops at once.
-CHECKPOINT_FORMAT = "inr-dom-stage1-checkpoint-v1"
+STAGE1_KIND = "inr-dom-stage1-checkpoint-v1"
 CHECKPOINT_NAME, METRICS_NAME = "stage1.pt", "stage1_metrics.jsonl"
 # fields that do not change the trajectory: they may differ when a run is resumed
 _RESUME_FREE_FIELDS = frozenset({"pretrain_steps", "pretrain_log_every", "pretrain_ckpt_every",
@@ -3127,60 +3125,6 @@ def _band_list(band_types) -> list:
     return [[float(b.d_id), float(b.d_csd)] for b in band_types]
 
 
-def save_stage1_checkpoint(path, model, optimiser, step, rng, generator, cfg, band_types, seed,
-                           window: dict, lr_horizon: int) -> None:
-    """Write the checkpoint atomically, with `window` (so a resumed run averages the same steps)."""
-    path = Path(path)
-    ckpt = {"format": CHECKPOINT_FORMAT, "step": int(step), "window": dict(window),
-            "lr_horizon": int(lr_horizon),
-            "model": model.state_dict(),
-            "optimiser": optimiser.state_dict(), "numpy_rng": rng.bit_generator.state,
-            "torch_rng": generator.get_state(), "config": asdict(cfg),
-            "band_types": _band_list(band_types), "seed": int(seed)}
-    save_checkpoint(str(path), ckpt)
-
-
-def read_stage1_checkpoint(path) -> dict:
-    """Load a checkpoint dict, or ValueError if the file is not a readable Stage I checkpoint."""
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, pickle.UnpicklingError, EOFError, OSError, ValueError, KeyError,
-            TypeError, AttributeError, zipfile.BadZipFile) as e:  # what torch raises on bad files
-        raise ValueError(f"checkpoint {path} is unreadable (corrupt or not a checkpoint): "
-                         f"{type(e).__name__}: {e}") from None
-    need = ("format", "step", "model", "optimiser", "numpy_rng", "torch_rng", "config",
-            "band_types", "seed")
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT or any(k not in ckpt for k in need):
-        raise ValueError(f"checkpoint {path} is not an {CHECKPOINT_FORMAT} file")
-    return ckpt
-
-
-def check_checkpoint_matches(ckpt: dict, path, cfg: Config, band_types, seed: int) -> None:
-    """ValueError naming every Stage I difference between the checkpoint's run and this one."""
-    now, then = asdict(cfg), ckpt["config"]
-    diffs = [f"{k}: checkpoint {then.get(k, '<absent>')!r}, now {now.get(k, '<absent>')!r}"
-             for k in sorted(set(now) | set(then))
-             if k not in _RESUME_FREE_FIELDS and not k.startswith(TASK_AND_STAGE2_PREFIXES)
-             and then.get(k, "<absent>") != now.get(k, "<absent>")]
-    if ckpt["band_types"] != _band_list(band_types):
-        diffs.append(f"band types: checkpoint {ckpt['band_types']}, now {_band_list(band_types)}")
-    if ckpt["seed"] != int(seed):
-        diffs.append(f"seed: checkpoint {ckpt['seed']}, now {seed}")
-    if diffs:
-        raise ValueError(f"checkpoint {path} belongs to a different run ({len(diffs)} difference(s): "
-                         + "; ".join(diffs) + "); use another out_dir or resume=False")
-
-
-def _restore(ckpt: dict, path, model, optimiser, rng, generator) -> None:
-    try:
-        model.load_state_dict(ckpt["model"])
-        optimiser.load_state_dict(ckpt["optimiser"])
-        rng.bit_generator.state = ckpt["numpy_rng"]
-        generator.set_state(ckpt["torch_rng"])
-    except (RuntimeError, ValueError, KeyError, TypeError) as e:
-        raise ValueError(f"checkpoint {path} does not fit this model: {e}") from None
-
-
 class _DeferredInterrupt:
     """Within the block, the first SIGINT only sets `pending` (main thread only)."""
 
@@ -3245,9 +3189,11 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
     generator = torch.Generator().manual_seed(seed)  # on the CPU: a checkpoint loads on any device
     step, window, horizon = 0, {}, steps  # horizon: the steps the learning-rate schedule spans
     if resume and ckpt_path.exists():
-        ckpt = read_stage1_checkpoint(ckpt_path)
-        check_checkpoint_matches(ckpt, ckpt_path, cfg, band_types, seed)
-        _restore(ckpt, ckpt_path, model, optimiser, rng, generator)
+        ckpt = load_checkpoint(str(ckpt_path), cfg, STAGE1_KIND, run={"band_types": _band_list(band_types), "seed": seed})
+        model.load_state_dict(ckpt["model"])
+        optimiser.load_state_dict(ckpt["optimiser"])
+        rng.bit_generator.state = ckpt["numpy_rng"]
+        generator.set_state(ckpt["torch_rng"])
         step, window = ckpt["step"], {k: list(v) for k, v in ckpt.get("window", {}).items()}
         horizon = int(ckpt.get("lr_horizon", steps))
         if cfg.stage1_lr_schedule != "constant" and step < steps != horizon:
@@ -3263,8 +3209,11 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
         log(f"[stage1] checkpoint is at step {step} > requested {steps}: returning it as is")
 
     def save():
-        save_stage1_checkpoint(ckpt_path, model, optimiser, step, rng, generator, cfg, band_types, seed,
-                               window, horizon)
+        save_checkpoint(str(ckpt_path), {
+            "kind": STAGE1_KIND, "config": asdict(cfg), "band_types": _band_list(band_types), "seed": int(seed),
+            "step": int(step), "model": model.state_dict(), "optimiser": optimiser.state_dict(),
+            "numpy_rng": rng.bit_generator.state, "torch_rng": generator.get_state(),
+            "window": dict(window), "lr_horizon": int(horizon)})  # the window: a resumed run averages the same steps
 
     t_start, step0, in_step = time.perf_counter(), step, False
     try:
@@ -4225,21 +4174,29 @@ def save_checkpoint(path: str, state: dict) -> None:
     os.replace(tmp, path)
 
 
-def load_checkpoint(path: str, cfg: Config, kind: str) -> dict:
-    """Load a checkpoint of `kind` written with this same config, or raise a clear ValueError."""
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
+def load_checkpoint(path: str, cfg: Config, kind: str, run: dict | None = None) -> dict:
+    """The checkpoint dict of `kind` at path, if its config (less the fields a resumed run may change)
+    and its `run` entries equal this run's; else a ValueError naming the differences.
+    One scheme for both stages: {"kind", "config", ...state}."""
+    try:  # Stage I holds tensors and plain data only; Stage II also numpy generator states
+        state = torch.load(path, map_location="cpu", weights_only=kind == STAGE1_KIND)
     except Exception as error:  # noqa: BLE001  (any unreadable file is the same user error)
-        raise ValueError(f"checkpoint {path} is corrupt or not a checkpoint ({error})") from None
-    if not isinstance(state, dict) or state.get("kind") != kind:
-        raise ValueError(f"checkpoint {path} is not a {kind} checkpoint")
-    theirs, ours = state.get("config") or {}, asdict(cfg)
-    unread = STAGE1_ONLY_PREFIXES if kind.endswith("-no-pretrain") else ()  # -p trains no Stage I
-    diff = sorted(k for k in set(theirs) | set(ours)
-                  if k not in STAGE2_RESUME_FREE_FIELDS and not k.startswith(unread)
-                  and theirs.get(k) != ours.get(k))
-    if diff:
-        raise ValueError(f"checkpoint {path} was written with another config (differs in {diff[:6]})")
+        raise ValueError(f"checkpoint {path} is unreadable (corrupt or not a checkpoint): "
+                         f"{type(error).__name__}: {error}") from None
+    if not isinstance(state, dict) or state.get("kind", state.get("format")) != kind or "config" not in state:
+        raise ValueError(f"checkpoint {path} is not an {kind} checkpoint")
+    if kind == STAGE1_KIND:  # Stage I reads none of the task and Stage II fields
+        free = lambda k: k in _RESUME_FREE_FIELDS or k.startswith(TASK_AND_STAGE2_PREFIXES)
+    else:  # -p trains no Stage I: a -p run ignores the Stage I fields
+        unread = STAGE1_ONLY_PREFIXES if kind.endswith("-no-pretrain") else ()
+        free = lambda k: k in STAGE2_RESUME_FREE_FIELDS or k.startswith(unread)
+    theirs, ours = state["config"], asdict(cfg)
+    diffs = [f"{k}: checkpoint {theirs.get(k, '<absent>')!r}, now {ours[k]!r}"
+             for k in sorted(ours) if not free(k) and theirs.get(k, "<absent>") != ours[k]]  # a removed field is read by no one
+    diffs += [f"{k}: checkpoint {state.get(k)!r}, now {v!r}" for k, v in (run or {}).items() if state.get(k) != v]
+    if diffs:
+        raise ValueError(f"checkpoint {path} belongs to a different run, another config ({'; '.join(diffs[:6])}); "
+                         "use another out_dir or resume=False")
     return state
 
 
@@ -4848,7 +4805,7 @@ def probe_encoders(task: str, cfg: Config, root: str = "runs") -> dict:
     path = Path(stage1_dir(cfg, root)) / CHECKPOINT_NAME
     if path.exists():
         model = INR(cfg)
-        model.load_state_dict(read_stage1_checkpoint(path)["model"])
+        model.load_state_dict(load_checkpoint(str(path), cfg, STAGE1_KIND)["model"])
         found["Stage I"] = FramedEncoder(cfg)
         found["Stage I"].phi.load_state_dict(model.encoder.state_dict())
     else:

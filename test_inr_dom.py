@@ -2492,6 +2492,9 @@ def test_checkpoint_from_another_config_or_corrupt_is_a_clear_error(tmp_path):
     torch.save({**state, "kind": "stage2-sealing-none"}, tmp_path / "full.pt")
     with pytest.raises(ValueError, match="pretrain_steps"):
         m.load_checkpoint(str(tmp_path / "full.pt"), stage1_change, kind="stage2-sealing-none")
+    # a field the Config no longer has is read by no one: an older run's checkpoint still loads
+    torch.save({**state, "config": {**state["config"], "retired_field": 1}}, tmp_path / "older.pt")
+    m.load_checkpoint(str(tmp_path / "older.pt"), cfg, kind="stage2-sealing-no-pretrain")
     # how Stage I reports and is scored is not part of the encoder: such a checkpoint still loads
     m.load_checkpoint(path, cfg.replace(pretrain_log_every=3, eval_dense_factor=2),
                       kind="stage2-sealing-no-pretrain")

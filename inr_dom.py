@@ -62,12 +62,13 @@ os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
 # ==================================================================================================
 # 1. Config: every default of the reference, declared once
 # ==================================================================================================
-# `Config()` is the CPU default; `Config.paper()` the paper's numbers where they differ.
+# `Config()` is the CPU default; `Config.paper()` the paper's numbers where they differ. The sections
+# are small dataclasses that `Config` inherits; the data-set cache and the checkpoints are keyed by
+# the sections they depend on (the sets below `Config`), so a field's section decides what it keys.
 
 
 @dataclass
-class Config:
-    # --- 2.5D band simulator (section 3) ---------------------------------------------------------
+class Simulator:  # 2.5D band simulator (section 3)
     dt: float = 0.005  # physics step [s]; short enough that particles do not tunnel through thin poles
     substeps: int = 20  # physics steps per control step: 20 x 5 ms = the paper's 10 Hz policy
     particle_mass: float = 1e-3  # mass of one band particle [kg]
@@ -82,7 +83,10 @@ class Config:
     height_iters: int = 3  # fixed-point passes of the height rules (stacks up to 3 deep)
     crossing_gap: float = 0.95  # a new crossing needs a height gap >= this x d_CSD (rule 1)
     max_stretch: float = 3.0  # a spring longer than this x its rest length ends the episode
-    # --- simulated parallel-jaw gripper (section 4) -----------------------------------------------
+
+
+@dataclass
+class Gripper:  # simulated parallel-jaw gripper (section 4)
     grasp_radius: float = 0.012  # jaw capture radius around the tip, in x-y [m]
     grasp_height: float = 0.012  # ... and its vertical reach beyond the particle radius [m]
     grasp_max_force: float = 2.0  # force limit of the pins that hold grasped particles [N]
@@ -95,10 +99,16 @@ class Config:
     workspace_lo: tuple = (-0.30, -0.30, 0.0)  # workspace box, lower corner [m]
     workspace_hi: tuple = (0.30, 0.30, 0.25)  # workspace box, upper corner [m]
     gripper_radius: float = 0.004  # footprint of the jaw tips, kept out of obstacles [m]
-    # --- real-robot adapter (Sec. IV-B: 10 Hz policy over a 1 kHz impedance controller) ----------
+
+
+@dataclass
+class RealRobot:  # real-robot adapter (Sec. IV-B: 10 Hz policy over a 1 kHz impedance controller)
     control_hz: float = 10.0  # policy rate [Hz]
     watchdog_s: float = 0.3  # no action for this long -> command zero velocity [s]
-    # --- depth camera (section 5) ------------------------------------------------------------------
+
+
+@dataclass
+class Camera:  # depth camera (section 5)
     n_points: int = 128  # N_p, points per partial cloud after FPS (paper: 1024, Sec. IV-A)
     n_medial: int = 128  # medial-axis nodes tracked along the band (Sec. IV-A)
     n_complete: int = 1024  # points of the complete cloud p-bar
@@ -109,7 +119,16 @@ class Config:
     cam_target: tuple = (0.0, 0.0, 0.0)  # a point on the optical axis [m]
     cam_voxel: float = 0.0  # voxel edge [m] thinning FPS candidates first; 0 = no thinning
     cam_depth_noise: float = 0.0  # std [m] of Gaussian range noise (needs an rng)
-    # --- tasks (Sec. IV-A) -------------------------------------------------------------------------
+
+
+@dataclass
+class Frame:  # the fixed workspace frame the encoder sees clouds in (section 8)
+    frame_center: tuple[float, float, float] = (0.0, 0.0, 0.0)  # workspace frame origin c (m)
+    frame_half_size: float = 0.3  # workspace half-size s (m): x_n = (x - c) / s, all bands inside
+
+
+@dataclass
+class Tasks:  # tasks (Sec. IV-A)
     max_episode_steps: int = 200  # the paper's episode length
     delta_sealing: float = 0.005  # delta [m] of the paper's check CD(p_t, p_des) <= delta, ...
     delta_installation: float = 0.006  # ... reported beside success (the cloud cannot see the ...
@@ -134,19 +153,24 @@ class Config:
     pole_radius: float = 0.01  # disentanglement poles [m]
     pole_height: float = 0.03  # [m]
     loop_stretch: float = 1.15  # band length around the poles / rest length
-    # --- Stage I: PointNet-VAE, hypernetwork, SIREN and the five losses (Sec. III-B) ------------
+
+
+@dataclass
+class Encoder:  # Stage I encoder Phi, the part Stage II fine-tunes (Sec. III-B)
     n_z: int = 64  # latent size N_z (Sec. III-B)
     encoder_widths: tuple[int, ...] = (64, 128, 256)  # PointNet per-point MLP (paper: 64-64-64-128-1024)
     encoder_logvar_bound: float = 10.0  # |log sigma^2| clamp of the encoder head (numerical safety)
     encoder_logvar_init: float = -12.0  # initial log sigma^2 (head bias): small, so z does not collapse
+
+
+@dataclass
+class Decoder:  # Stage I hypernetwork, SIREN and the five losses (Sec. III-B)
     hyper_hidden: int = 256  # hypernetwork Psi hidden width (Sec. III-B)
     hyper_layers: int = 3  # hypernetwork Psi hidden layers (Sec. III-B)
     hyper_out_weight_scale: float = 1e-2  # factor on Psi's Kaiming-init output weights (SIREN's hypernet)
     siren_width: int = 64  # SIREN hidden width (paper-scale 128, see Config.paper)
     siren_layers: int = 3  # SIREN hidden (sine) layers (Sec. III-B)
     siren_omega: float = 30.0  # SIREN frequency omega_0 of sin(omega_0 .)
-    frame_center: tuple[float, float, float] = (0.0, 0.0, 0.0)  # workspace frame origin c (m)
-    frame_half_size: float = 0.3  # workspace half-size s (m): x_n = (x - c) / s, all bands inside
     sdf_alpha: float = 100.0  # alpha of the off-surface term exp(-alpha |f|), Eq. (3)
     sdf_w_value: float = 3e3  # weight of |f| on surface queries, Eq. (3) (SIREN)
     sdf_w_normal: float = 1e2  # weight of 1 - cos(grad f, n) on surface queries, Eq. (3) (SIREN)
@@ -160,16 +184,12 @@ class Config:
     stage1_lr: float = 3e-4  # Adam learning rate of Stage I (README, Deviations)
     stage1_lr_schedule: str = "cosine"  # "cosine": stage1_lr decays to 0 over the run; or "constant"
     stage1_grad_clip: float = 1.0  # gradient-norm clip of a Stage I step (SIREN's hypernet clip_grad)
-    extract_candidates: int = 32  # candidate points per requested surface point (extraction)
-    extract_iters: int = 10  # Newton projections x <- x - f grad f / |grad f|^2
-    extract_tol: float = 2e-3  # keep projected points with |f| below this (normalised units)
-    extract_bound: float = 1.0  # Newton iterates are clamped to [-bound, bound]^3 (the frame cube)
-    extract_box_margin: float = 0.02  # candidates uniform in the partial cloud's box +- this [m]; <0: cube
-    extract_link_radius: float = 0.05  # level-set points closer than this are one component
-    # --- Stage I data set (Sec. IV-A "Occlusion recovery") -----------------------------------------
+
+
+@dataclass
+class Data:  # Stage I data set (Sec. IV-A "Occlusion recovery")
     data_pairs_per_type: int = 256  # (partial, complete) pairs per band type (paper: 10,000)
     data_seed: int = 0  # seed of the data set (fixed across training seeds)
-    data_cache_dir: str = "runs/data"  # one .npz per band type, keyed by the config
     data_max_half_twists: int = 1  # |k| <= this many half twists (paper: one twist each way)
     data_max_stretch: float = 2.0  # stretch s ~ U[1, this]; final stretch above it is rejected
     data_free_fraction: float = 0.25  # share of samples without poles (stretch 1, free on the table)
@@ -187,19 +207,35 @@ class Config:
     data_near_sigma: float = 0.005  # std of the near-surface offsets, per axis [m]
     data_box_margin: float = 0.05  # uniform queries: bounding box of p-bar +- this [m] ...
     data_uniform_frame_fraction: float = 0.1  # ... except this share, uniform in the whole frame cube
-    # --- Stage I pre-training loop ------------------------------------------------------------------
+
+
+@dataclass
+class Pretrain:  # Stage I pre-training loop (section 10)
     pretrain_steps: int = 8_000  # optimiser steps of `pretrain` (paper scale: README, Deviations)
     pretrain_batch: int = 8  # shapes per batch (drawn without replacement within a batch)
     pretrain_resample_queries: bool = True  # fresh queries per batch from the stored p-bar
+
+
+@dataclass
+class Reporting:  # how Stage I reports and is scored: no trained weight depends on these (section 11)
     pretrain_log_every: int = 100  # progress line + metrics record every this many steps
     pretrain_ckpt_every: int = 250  # checkpoint every this many steps (and at the end / Ctrl-C)
-    # --- reconstruction evaluation (Sec. IV-A, Fig. occlusion recovery) -----------------------------
+    data_cache_dir: str = "runs/data"  # one .npz per band type, keyed by the config
+    extract_candidates: int = 32  # candidate points per requested surface point (extraction)
+    extract_iters: int = 10  # Newton projections x <- x - f grad f / |grad f|^2
+    extract_tol: float = 2e-3  # keep projected points with |f| below this (normalised units)
+    extract_bound: float = 1.0  # Newton iterates are clamped to [-bound, bound]^3 (the frame cube)
+    extract_box_margin: float = 0.02  # candidates uniform in the partial cloud's box +- this [m]; <0: cube
+    extract_link_radius: float = 0.05  # level-set points closer than this are one component
     eval_points: int = 128  # every scored set has this many points for CD / EMD (<= N_p)
     eval_dense_factor: int = 4  # reconstruction extracted at this x eval_points, then FPS-reduced
     eval_samples: int = 32  # held-out shapes evaluated per band type (0: all)
     eval_extract_attempts: int = 3  # surface extraction tries, 4x extract_candidates each retry
     loo_dir: str = "runs/loo"  # leave-one-out folds go to <this>/stage1-<hash of the Stage I config>
-    # --- Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A) ---------------------------
+
+
+@dataclass
+class StageII:  # Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A)
     sac_hidden: tuple[int, ...] = (256, 128, 64)  # actor and critic MLP widths, ReLU (Sec. IV-A)
     sac_critic_layer_norm: bool = True  # LayerNorm in the Q heads (RLPD: bounds Q off the data)
     sac_bc_weight: float = 0.4  # BC on demo rows x mean |Q| (TD3+BC: 1 / alpha, alpha 2.5); 0 = off
@@ -225,25 +261,44 @@ class Config:
     replay_capacity_episodes: int = 200  # whole episodes kept; the oldest is dropped
     replay_points_dtype: str = "float32"  # storage dtype of point clouds ("float16" halves memory)
     rlpd_demo_fraction: float = 0.5  # share of each batch drawn from demonstrations (RLPD)
-    ft_steps: int = 8_000  # environment steps of Stage II fine-tuning (CPU budget: README, Deviations)
     ft_warmup: int = 1_000  # random-action steps before the first update
     ft_demos: int = 20  # scripted-expert demonstrations mixed into batches (RLPD; 0 = pure SAC)
     ft_demo_seed: int = 50_000  # seeds of the demonstration episodes
+
+
+@dataclass
+class StageIIBudget:  # Stage II's budget and reporting: a resumed run may change these
+    ft_steps: int = 8_000  # environment steps of Stage II fine-tuning (CPU budget: README, Deviations)
     ft_eval_episodes: int = 100  # fresh seeded test episodes (paper: 100)
-    eval_seed: int = 90_000  # first seed of the test episodes (disjoint from training seeds)
     checkpoint_every_episodes: int = 10  # Stage II checkpoint period
     log_every_s: float = 10.0  # seconds between progress lines
-    # --- figures (`--experiment figures`) -----------------------------------------------------------
+
+
+@dataclass
+class Figures:  # figures (`--experiment figures`)
     fig_dir: str = "runs/figures"  # where figures.json and the PNGs go
     fig_episodes: int = 16  # held-out expert episodes of the latent map and probe (T = -2, -1, 1, 2 in turn)
     fig_probe_ridge: float = 100.0  # ridge penalty of the probe's read-outs (standardised z)
     fig_band: tuple = (0.08, 0.015)  # (d_ID, d_CSD) [m] of the reconstruction panel: no training type
-    # --- runtime: where and how wide the work runs; threads and workers change no number -------
+
+
+@dataclass
+class Runtime:  # where and how wide the work runs: threads and workers change no number
     threads: int = 0  # torch CPU threads; 0 = the cores this process may use
     workers: int = 0  # processes for independent work (test episodes, data set, table1 cells); 0 = cores
     device: str = "auto"  # the networks' device: "auto" = cuda if available, else cpu (GPU numbers differ)
-    # ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Seeds:  # seeds (eval_seed is part of the Stage I key: its cached checkpoints are named so)
+    eval_seed: int = 90_000  # first seed of the test episodes (disjoint from training seeds)
     seed: int = 0  # master seed
+
+
+@dataclass
+class Config(Seeds, Runtime, Figures, StageIIBudget, StageII, Reporting, Pretrain, Data, Decoder, Encoder,
+             Tasks, Frame, Camera, RealRobot, Gripper, Simulator):  # fields: the last base's first
+    """Every default of the reference, one flat namespace (`cfg.dt`) built from the sections above."""
 
     @classmethod
     def paper(cls, **overrides) -> Config:
@@ -262,6 +317,17 @@ class Config:
         if unknown:
             raise ValueError(f"unknown config field(s) {unknown}; valid: {sorted(names)}")
         return Config(**{**{n: getattr(self, n) for n in names}, **changes})
+
+
+def section_fields(*sections) -> frozenset:
+    return frozenset(f.name for section in sections for f in fields(section))
+
+
+# What each cache and checkpoint depends on, by Config section: the keys follow the sections.
+DATA_FIELDS = section_fields(Simulator, Gripper, Camera, Frame, Data)  # a band type's data set
+STAGE1_FIELDS = DATA_FIELDS | section_fields(RealRobot, Encoder, Decoder, Pretrain, Seeds)  # a Stage I model
+STAGE2_RESUME_FREE = section_fields(Reporting, StageIIBudget, Runtime) | {"eval_seed"}  # a resume may change
+STAGE1_ONLY = section_fields(Decoder, Data, Pretrain)  # read by Stage I alone: a -p run ignores them
 
 
 def available_cores() -> int:
@@ -2743,20 +2809,10 @@ def extract_surface_points(model: INR, partial, cfg: Config, n_points: int,
 #   6. Observation: p, bar-p with normals, bar-p's FPS subset of N_p points (L_cns compares the views
 #      at equal N_p: PointNet's max-pool depends on the count), the medial nodes and a query set.
 # Arrays are in metres; the model's frame is applied per batch. One Generator per (data_seed, band
-# type): the same seed and config give the same arrays bit for bit. The cache key hashes every Config
-# field not in `_NOT_DATA_FIELD_PREFIXES`, so a new field regenerates the data, never reuses a stale set.
+# type): the same seed and config give the same arrays bit for bit. The cache key hashes the Config
+# sections in DATA_FIELDS (section 1).
 
 DATA_FORMAT_VERSION = 1  # bump when the generator below changes what it produces
-# Config fields of the tasks, of Stage II and of the figures: they change neither the data set nor Stage I.
-TASK_AND_STAGE2_PREFIXES = ("max_episode_steps", "task_", "delta_", "reward_", "random_band_prob", "seal_",
-                            "groove_", "install_", "cylinder_", "pole_", "loop_stretch", "sac_",
-                            "cl_", "replay_", "rlpd_", "ft_", "checkpoint_every", "log_every", "fig_",
-                            "table1_")
-# Config fields that cannot change the data set; every other field is part of the cache key.
-_NOT_DATA_FIELD_PREFIXES = ("n_z", "encoder_", "hyper_", "siren_", "sdf_", "skel_",
-                            "lambda_", "stage1_", "extract_", "pretrain_", "eval_", "loo_",
-                            "data_cache_dir", "seed", "control_hz", "watchdog_s", "threads", "workers",
-                            "device", *TASK_AND_STAGE2_PREFIXES)
 
 
 # ------------------------------------------------------------------------------ one random state
@@ -2993,8 +3049,7 @@ def generate_pairs(band: BandType, cfg: Config, n_pairs: int, seed: int, log=Non
 
 def data_config_dict(cfg: Config) -> dict:
     """The Config fields that can change the data set (the cache key's config part)."""
-    return {f.name: getattr(cfg, f.name) for f in fields(cfg)
-            if not f.name.startswith(_NOT_DATA_FIELD_PREFIXES)}
+    return {k: v for k, v in asdict(cfg).items() if k in DATA_FIELDS}
 
 
 def dataset_cache_key(band: BandType, cfg: Config, n_pairs: int, seed: int) -> tuple[str, str]:
@@ -3056,22 +3111,13 @@ def load_or_generate_dataset(band: BandType, cfg: Config, n_pairs: int | None = 
 #   saved; a second Ctrl-C stops at once.
 STAGE1_KIND = "inr-dom-stage1-checkpoint-v1"
 CHECKPOINT_NAME, METRICS_NAME = "stage1.pt", "stage1_metrics.jsonl"
-# fields that do not change the trajectory: they may differ when a run is resumed
-_RESUME_FREE_FIELDS = frozenset({"pretrain_steps", "pretrain_log_every", "pretrain_ckpt_every",
-                                 "threads", "workers", "device",
-                                 "data_cache_dir", "eval_points", "eval_samples", "eval_dense_factor",
-                                 "eval_extract_attempts", "loo_dir",
-                                 "extract_candidates", "extract_iters", "extract_tol",
-                                 "extract_bound", "extract_link_radius", "extract_box_margin"})
-STAGE1_REPORTING_FIELDS = _RESUME_FREE_FIELDS - {"pretrain_steps"}  # how a run reports and is scored
 _TRAIN_KEYS = ("partial", "complete", "normals", "complete_np", "medial", "near", "uniform",
                "box_lo", "box_hi")
 
 
 def stage1_dir(cfg: Config, root: str = "runs") -> str:
     """Directory of this config's Stage I checkpoint, keyed by Stage I fields only (`--task` reuses it)."""
-    keep = {k: v for k, v in asdict(cfg).items()
-            if not k.startswith(TASK_AND_STAGE2_PREFIXES) and k not in STAGE1_REPORTING_FIELDS}
+    keep = {k: v for k, v in asdict(cfg).items() if k in STAGE1_FIELDS}
     digest = hashlib.sha1(json.dumps(keep, sort_keys=True, default=str).encode()).hexdigest()[:10]
     return os.path.join(root, f"stage1-{digest}")
 
@@ -4185,11 +4231,11 @@ def load_checkpoint(path: str, cfg: Config, kind: str, run: dict | None = None) 
                          f"{type(error).__name__}: {error}") from None
     if not isinstance(state, dict) or state.get("kind", state.get("format")) != kind or "config" not in state:
         raise ValueError(f"checkpoint {path} is not an {kind} checkpoint")
-    if kind == STAGE1_KIND:  # Stage I reads none of the task and Stage II fields
-        free = lambda k: k in _RESUME_FREE_FIELDS or k.startswith(TASK_AND_STAGE2_PREFIXES)
+    if kind == STAGE1_KIND:  # a resumed Stage I may run longer; it reads no task or Stage II field
+        free = lambda k: k not in STAGE1_FIELDS or k == "pretrain_steps"
     else:  # -p trains no Stage I: a -p run ignores the Stage I fields
-        unread = STAGE1_ONLY_PREFIXES if kind.endswith("-no-pretrain") else ()
-        free = lambda k: k in STAGE2_RESUME_FREE_FIELDS or k.startswith(unread)
+        unread = STAGE1_ONLY if kind.endswith("-no-pretrain") else frozenset()
+        free = lambda k: k in STAGE2_RESUME_FREE or k in unread
     theirs, ours = state["config"], asdict(cfg)
     diffs = [f"{k}: checkpoint {theirs.get(k, '<absent>')!r}, now {ours[k]!r}"
              for k in sorted(ours) if not free(k) and theirs.get(k, "<absent>") != ours[k]]  # a removed field is read by no one
@@ -4198,14 +4244,6 @@ def load_checkpoint(path: str, cfg: Config, kind: str, run: dict | None = None) 
         raise ValueError(f"checkpoint {path} belongs to a different run, another config ({'; '.join(diffs[:6])}); "
                          "use another out_dir or resume=False")
     return state
-
-
-# A resumed run may change its budget and reporting only (Stage I's reporting leaves its encoder as is).
-STAGE2_RESUME_FREE_FIELDS = frozenset({"ft_steps", "ft_eval_episodes", "eval_seed", "log_every_s",
-                                       "checkpoint_every_episodes"}) | STAGE1_REPORTING_FIELDS
-# Fields only Stage I reads (Sec. 8-11): a -p checkpoint ignores them; the encoder's own fields still count.
-STAGE1_ONLY_PREFIXES = ("data_", "hyper_", "siren_", "sdf_", "skel_", "lambda_", "stage1_",
-                        "pretrain_", "extract_", "loo_")
 
 
 def agent_state(agent: SACAgent) -> dict:

@@ -5118,7 +5118,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--random", type=int, metavar="N", help="the same for a uniform random policy")
     p.add_argument("--do-nothing", type=int, metavar="N", help="the same for a policy that keeps "
                    "the jaws open and does not move")
-    p.add_argument("--render", action="store_true", help="with --expert/--random: print the first "
+    p.add_argument("--render", action="store_true", help="with a baseline flag: print the first "
                    "episode's start as text and write a picture strip of it under runs/")
     p.add_argument("--bench", choices=["sim", "profile"], help="sim: simulator, observation, SAC-update and "
                    "Stage I rates; profile: the top costs of an env step, a Stage I step and a SAC update")

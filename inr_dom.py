@@ -468,6 +468,8 @@ def resample_closed_polyline(centres, m):
 
 def medial_axis(centres, n_nodes: int):
     """The band's medial axis: its centre line at n_nodes equally spaced nodes (Sec. IV-A)."""
+    if int(n_nodes) < 1:
+        raise ValueError(f"n_nodes must be >= 1, got {n_nodes}")
     return resample_closed_polyline(centres, n_nodes)
 
 
@@ -517,6 +519,8 @@ def complete_cloud(centres, r, n_points, rng):
     c = _as_points("centres", centres, min_rows=3)
     r = _as_radius(r)
     n_points = int(n_points)
+    if n_points < 1:
+        raise ValueError(f"n_points must be >= 1, got {n_points}")
     a, ab, l2 = _segments(c)
     s = len(c)
     u, v = _segment_normals(ab, l2)
@@ -3204,6 +3208,18 @@ def _truncate_metrics(path: Path, step: int) -> None:
     path.write_text("".join(line + "\n" for line in keep))
 
 
+def check_stage1_config(cfg: Config) -> None:
+    """ValueError naming a Stage I training field out of its range."""
+    if cfg.pretrain_batch < 1 or cfg.pretrain_log_every < 1 or cfg.pretrain_ckpt_every < 1:
+        raise ValueError("pretrain_batch, pretrain_log_every and pretrain_ckpt_every must be >= 1")
+    if cfg.stage1_lr_schedule not in STAGE1_LR_SCHEDULES:
+        raise ValueError(f"stage1_lr_schedule must be one of {STAGE1_LR_SCHEDULES}, "
+                         f"got {cfg.stage1_lr_schedule!r}")
+    if min(cfg.n_z, cfg.n_medial, cfg.n_complete, *cfg.encoder_widths, cfg.siren_width, cfg.hyper_hidden) < 1 \
+            or not cfg.encoder_widths:
+        raise ValueError("n_z, n_medial, n_complete, encoder_widths (non-empty), siren_width and hyper_hidden must be >= 1")
+
+
 def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: int | None = None,
              seed: int | None = None, resume: bool = True, log=print):
     """Stage I pre-training (Sec. III-B) on the data sets of `band_types`.
@@ -3216,11 +3232,7 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
     band_types = list(band_types)
     if steps < 0:
         raise ValueError(f"steps must be >= 0, got {steps}")
-    if cfg.pretrain_batch < 1 or cfg.pretrain_log_every < 1 or cfg.pretrain_ckpt_every < 1:
-        raise ValueError("pretrain_batch, pretrain_log_every and pretrain_ckpt_every must be >= 1")
-    if cfg.stage1_lr_schedule not in STAGE1_LR_SCHEDULES:
-        raise ValueError(f"stage1_lr_schedule must be one of {STAGE1_LR_SCHEDULES}, "
-                         f"got {cfg.stage1_lr_schedule!r}")
+    check_stage1_config(cfg)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path, metrics_path = out / CHECKPOINT_NAME, out / METRICS_NAME
@@ -3634,9 +3646,11 @@ def info_nce(q: torch.Tensor, k_pos: torch.Tensor, k_neg: torch.Tensor, tau: flo
 
     q, k_pos: (B, D); k_neg: (B, K, D). Returns -mean_b log softmax of the positive logit.
     """
-    if k_pos.shape != q.shape or k_neg.ndim != 3 or k_neg.shape[::2] != q.shape:  # else keys may broadcast
-        raise ValueError(f"q must be (B, D), k_pos (B, D) and k_neg (B, K, D), got {tuple(q.shape)}, "
-                         f"{tuple(k_pos.shape)}, {tuple(k_neg.shape)}")
+    if k_pos.shape != q.shape or k_neg.ndim != 3 or k_neg.shape[::2] != q.shape or k_neg.shape[1] < 1:
+        raise ValueError(f"q must be (B, D), k_pos (B, D) and k_neg (B, K >= 1, D), got {tuple(q.shape)}, "
+                         f"{tuple(k_pos.shape)}, {tuple(k_neg.shape)}")  # else the keys may broadcast
+    if not tau > 0:
+        raise ValueError(f"tau must be > 0, got {tau}")
     q, k_pos, k_neg = (F.normalize(x, dim=-1) for x in (q, k_pos, k_neg))
     pos = (q * k_pos).sum(-1, keepdim=True)  # (B, 1)
     neg = torch.einsum("bd,bkd->bk", q, k_neg)  # (B, K)
@@ -3648,6 +3662,8 @@ def info_nce(q: torch.Tensor, k_pos: torch.Tensor, k_neg: torch.Tensor, tau: flo
 @torch.no_grad()
 def ema_update(key_net: nn.Module, net: nn.Module, m: float) -> None:
     """phi_key <- m phi_key + (1 - m) phi for parameters; buffers are copied (MoCo)."""
+    if not 0.0 <= m <= 1.0:
+        raise ValueError(f"momentum m must be in [0, 1], got {m}")
     key_params, params = dict(key_net.named_parameters()), dict(net.named_parameters())
     key_bufs, bufs = dict(key_net.named_buffers()), dict(net.named_buffers())
     for name, p in params.items():
@@ -3700,6 +3716,9 @@ class EpisodeReplay:
 
     def __init__(self, capacity_episodes: int, proprio_dim: int, action_dim: int,
                  n_points: int | None, points_dtype: str):
+        if capacity_episodes < 1 or points_dtype not in ("float32", "float16"):
+            raise ValueError(f"capacity_episodes must be >= 1 and points_dtype float32 or float16, "
+                             f"got {capacity_episodes}, {points_dtype!r}")
         self.capacity = capacity_episodes
         self.proprio_dim, self.action_dim, self.n_points = proprio_dim, action_dim, n_points
         self.points_dtype = np.dtype(points_dtype)
@@ -4227,8 +4246,9 @@ def load_checkpoint(path: str, cfg: Config, kind: str, run: dict | None = None) 
     try:  # Stage I holds tensors and plain data only; Stage II also numpy generator states
         state = torch.load(path, map_location="cpu", weights_only=kind == STAGE1_KIND)
     except Exception as error:  # noqa: BLE001  (any unreadable file is the same user error)
-        raise ValueError(f"checkpoint {path} is unreadable (corrupt or not a checkpoint): "
-                         f"{type(error).__name__}: {error}") from None
+        first = str(error).strip().split("\n")[0][:120]
+        raise ValueError(f"checkpoint {path} is unreadable as an {kind} checkpoint (corrupt, or of another "
+                         f"kind): {type(error).__name__}: {first}") from None
     if not isinstance(state, dict) or state.get("kind", state.get("format")) != kind or "config" not in state:
         raise ValueError(f"checkpoint {path} is not an {kind} checkpoint")
     if kind == STAGE1_KIND:  # a resumed Stage I may run longer; it reads no task or Stage II field
@@ -4304,14 +4324,12 @@ def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
     return out
 
 
-def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "runs",
-              encoder_state: dict | None = None, resume: bool = False, log: Callable = print) -> dict:
-    """Stage II: SAC + InfoNCE fine-tuning on `task` for cfg.ft_steps environment steps, then the
-    evaluation. Returns the metrics; writes metrics.jsonl and checkpoint.pt under out_dir."""
-    if ablation not in ABLATIONS:
-        raise ValueError(f"unknown ablation {ablation!r}; valid: {', '.join(ABLATIONS)}")
+def check_stage2_config(cfg: Config) -> None:
+    """ValueError naming a Stage II field out of its range."""
     if cfg.ft_steps < 1 or cfg.ft_eval_episodes < 1 or cfg.ft_demos < 0 or cfg.sac_utd_ratio < 1:
         raise ValueError("ft_steps, ft_eval_episodes and sac_utd_ratio must be >= 1, ft_demos >= 0")
+    if cfg.checkpoint_every_episodes < 1 or cfg.max_episode_steps < 1 or not cfg.sac_hidden or min(cfg.sac_hidden) < 1:
+        raise ValueError("checkpoint_every_episodes and max_episode_steps must be >= 1, sac_hidden non-empty and >= 1")
     if min(cfg.cl_batch, cfg.cl_negatives, cfg.cl_top_m, cfg.cl_episodes) < 1 or cfg.cl_frames < 2 \
             or cfg.cl_pool < 3:
         raise ValueError("cl_batch, cl_negatives, cl_top_m and cl_episodes must be >= 1, cl_frames >= 2 "
@@ -4321,6 +4339,15 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
             and cfg.replay_points_dtype in ("float32", "float16")):
         raise ValueError("sac_tau, cl_momentum and rlpd_demo_fraction must be in [0, 1], cl_tau > 0, sac_batch_size "
                          "and replay_capacity_episodes >= 1, replay_points_dtype 'float32' or 'float16'")
+
+
+def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "runs",
+              encoder_state: dict | None = None, resume: bool = False, log: Callable = print) -> dict:
+    """Stage II: SAC + InfoNCE fine-tuning on `task` for cfg.ft_steps environment steps, then the
+    evaluation. Returns the metrics; writes metrics.jsonl and checkpoint.pt under out_dir."""
+    if ablation not in ABLATIONS:
+        raise ValueError(f"unknown ablation {ablation!r}; valid: {', '.join(ABLATIONS)}")
+    check_stage2_config(cfg)
     if ablation != "no-pretrain" and encoder_state is None:
         raise ValueError("fine-tuning with pre-training needs the Stage I encoder state")
     torch.manual_seed(cfg.seed)
@@ -5157,11 +5184,20 @@ CLI_LEAST = {"ft_steps": 1, "ft_eval_episodes": 1, "sac_utd_ratio": 1, "ft_demos
              "data_pairs_per_type": 1, "n_points": 1, "threads": 0, "workers": 0}
 
 
-def check_counts(cfg: Config) -> None:
-    """The CLI's budget fields in range before any stage starts (each stage checks the rest)."""
+def check_config(cfg: Config, task: str | None) -> None:
+    """Every range a run depends on, before any stage starts (the CLI's check; each stage checks its own too)."""
     for name, least in CLI_LEAST.items():
         if getattr(cfg, name) < least:
             raise ValueError(f"{name} must be >= {least}, got {getattr(cfg, name)}")
+    if cfg.dt <= 0 or cfg.substeps < 1:
+        raise ValueError(f"dt must be > 0 and substeps >= 1, got {cfg.dt}, {cfg.substeps}")
+    if cfg.eval_points > cfg.n_points:
+        raise ValueError(f"eval_points ({cfg.eval_points}) exceeds n_points ({cfg.n_points})")
+    check_data_config(cfg)
+    check_stage1_config(cfg)
+    check_stage2_config(cfg)
+    if task is not None:
+        make_env(task, cfg).close()  # the task's own fields (e.g. seal_arc)
 
 
 def main(argv=None) -> int:
@@ -5172,7 +5208,9 @@ def main(argv=None) -> int:
     cfg = Config(seed=args.seed).replace(**(SMOKE if args.smoke else {}))
     try:
         cfg = cfg.replace(**parse_overrides(args.set))
-        check_counts(cfg)
+        if any(item.partition("=")[0] == "seed" for item in args.set):
+            raise ValueError("set the seed with --seed N (it also names the run's directory)")
+        check_config(cfg, args.task)
         configure_runtime(cfg)
         resolve_device(cfg)
     except ValueError as error:
@@ -5195,12 +5233,13 @@ def main(argv=None) -> int:
             return 0
         if args.experiment == "recon":
             result = leave_one_out(cfg, BAND_TYPES, workers=resolve_workers(cfg))
+            name = "runs/smoke-recon" if args.smoke else "runs/recon"  # a smoke run keeps the real table
             os.makedirs("runs", exist_ok=True)
-            with open("runs/recon.md", "w") as f:
+            with open(f"{name}.md", "w") as f:
                 f.write(result["table"] + "\n")
-            with open("runs/recon.json", "w") as f:
+            with open(f"{name}.json", "w") as f:
                 json.dump(result["rows"], f, indent=1)
-            print("wrote runs/recon.md and runs/recon.json")
+            print(f"wrote {name}.md and {name}.json")
             return 0
         if args.experiment == "probe":
             experiment_probe(args.task or "disentanglement", cfg, "runs/smoke" if args.smoke else "runs")

@@ -1581,6 +1581,11 @@ def test_info_nce_rejects_bad_shapes():
         m.info_nce(q, torch.zeros(4, 8), torch.zeros(3, 2, 8), 0.1)
     with pytest.raises(ValueError, match="q must be"):
         m.info_nce(torch.zeros(8), torch.zeros(8), torch.zeros(1, 2, 8), 0.1)
+    with pytest.raises(ValueError, match="K >= 1"):  # no negatives: a loss of 0, silently
+        m.info_nce(q, torch.zeros(4, 8), torch.zeros(4, 0, 8), 0.1)
+    for tau in (0.0, -1.0):  # nan, or a loss with its sign flipped
+        with pytest.raises(ValueError, match="tau must be > 0"):
+            m.info_nce(q, torch.zeros(4, 8), torch.zeros(4, 3, 8), tau)
 
 
 def test_ema_moves_key_by_exactly_one_minus_m_of_gap():
@@ -1598,6 +1603,8 @@ def test_ema_moves_key_by_exactly_one_minus_m_of_gap():
     for name, p in net.named_parameters():
         moved = dict(key.named_parameters())[name] - old[name]
         torch.testing.assert_close(moved, (1 - momentum) * (p - old[name]), rtol=0, atol=1e-14)
+    with pytest.raises(ValueError, match="momentum m must be in"):  # m > 1 extrapolates silently
+        m.ema_update(key, net, 2.0)
     assert torch.equal(key[1].running_mean, net[1].running_mean)
     assert int(key[1].num_batches_tracked) == 9
 
@@ -2506,6 +2513,8 @@ def test_checkpoint_from_another_config_or_corrupt_is_a_clear_error(tmp_path):
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="corrupt"):
         m.load_checkpoint(str(tmp_path / "bad.pt"), cfg, kind="stage2-sealing-no-pretrain")
+    with pytest.raises(ValueError, match=r"unreadable as an inr-dom-stage1-checkpoint-v1 checkpoint \(corrupt, or of another kind\): UnpicklingError: [^\n]*$"):
+        m.load_checkpoint(path, cfg, m.STAGE1_KIND)  # a Stage II file: one line, not torch's weights_only essay
 
 
 def test_resume_continues_from_the_checkpoint(tmp_path):
@@ -3259,6 +3268,23 @@ def test_evaluation_gives_the_same_results_with_one_and_two_workers():
     state_only = m.SACAgent(2, 2, cfg, None, seed=0)  # any agent: its own sizes and encoder
     obs = {"proprio": np.array([0.3, -0.2], dtype=np.float32)}
     assert np.array_equal(m.GreedyPolicy(state_only)(None)(obs), state_only.act(obs, deterministic=True))
+
+
+def test_cli_checks_every_range_before_any_stage_starts(tmp_path, monkeypatch, capsys):
+    """A bad --set value is one line and exit code 2 before the data set or Stage I, not after."""
+    monkeypatch.chdir(tmp_path)
+    for item, message in (("checkpoint_every_episodes=0", "checkpoint_every_episodes"), ("seal_arc=0.5", "seal_arc"),
+                          ("sac_batch_size=0", "sac_batch_size"), ("cl_pool=2", "cl_pool"), ("n_medial=0", "n_medial"),
+                          ("n_z=0", "n_z"), ("eval_points=256", "exceeds n_points"), ("dt=0", "dt must be"),
+                          ("seed=3", "--seed N")):
+        assert m.main(["--task", "sealing", "--set", item]) == 2, item
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, (item, err)
+    assert not (tmp_path / "runs").exists()  # nothing was generated or trained
+    with pytest.raises(ValueError, match="n_nodes must be >= 1"):
+        m.medial_axis(np.random.default_rng(0).normal(size=(8, 3)), 0)
+    with pytest.raises(ValueError, match="points_dtype"):
+        m.EpisodeReplay(10, 14, 4, 32, "int8")  # would store every cloud as zeros
 
 
 def test_device_setting_resolves_or_says_why_not():

@@ -5160,6 +5160,7 @@ def build_parser() -> argparse.ArgumentParser:
 def parse_overrides(items: list[str]) -> dict:
     """`FIELD=VALUE` strings -> {field: value}, each value parsed as its Config field's type."""
     defaults, out = asdict(Config()), {}
+    annotations = {f.name: str(f.type) for f in fields(Config)}
     for item in items:
         name, sep, text = item.partition("=")
         if not sep or name not in defaults:
@@ -5170,12 +5171,18 @@ def parse_overrides(items: list[str]) -> dict:
                 if text.lower() not in ("true", "false"):
                     raise ValueError
                 value = text.lower() == "true"
-            elif kind is tuple:
+            elif kind is tuple:  # numbers; as many as the default's unless annotated tuple[int, ...]
                 value = tuple(ast.literal_eval(text))
+                fixed = "..." not in annotations[name]
+                if not value or (fixed and len(value) != len(defaults[name])) \
+                        or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+                    raise ValueError
             else:
                 value = kind(text)
         except (ValueError, TypeError, SyntaxError):
-            raise ValueError(f"{name} takes a {kind.__name__}, got {text!r}") from None
+            what = (f"tuple of {len(defaults[name])} numbers" if kind is tuple and "..." not in annotations[name]
+                    else "non-empty tuple of numbers" if kind is tuple else kind.__name__)
+            raise ValueError(f"{name} takes a {what}, got {text!r}") from None
         out[name] = value
     return out
 

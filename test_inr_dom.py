@@ -3192,7 +3192,9 @@ def test_set_overrides_are_parsed_by_field_type_and_checked():
     got = m.parse_overrides(["sac_critic_layer_norm=false", "sac_hidden=(64, 32)", "cl_lr=1e-3", "cl_pool=7"])
     assert got == {"sac_critic_layer_norm": False, "sac_hidden": (64, 32), "cl_lr": 1e-3, "cl_pool": 7}
     for bad, match in (("nofield=1", "not FIELD=VALUE"), ("cl_pool", "not FIELD=VALUE"),
-                       ("cl_pool=1.5", "takes a int"), ("sac_critic_layer_norm=yes", "takes a bool")):
+                       ("cl_pool=1.5", "takes a int"), ("sac_critic_layer_norm=yes", "takes a bool"),
+                       ("cam_position=(1, 2)", "tuple of 3 numbers"), ("encoder_widths=()", "non-empty tuple"),
+                       ("data_pole_radius={1: 2}", "tuple of 2 numbers")):
         with pytest.raises(ValueError, match=match):
             m.parse_overrides([bad])
     assert m.main(["--set", "cl_pool=x", "--task", "sealing"]) == 2

@@ -4694,15 +4694,21 @@ def mean_pairwise_distance(x: np.ndarray) -> float:
 
 def expert_states(task: str, cfg: Config, episodes: int) -> dict:
     """Every state of scripted-expert episodes on the test seeds: points (S, N_p, 3), twist, episode,
-    t, progress (S,); disentanglement starts with T = -2, -1, 1, 2 in turn."""
+    band, t, progress (S,); disentanglement starts with T = -2, -1, 1, 2 in turn; no start repeats."""
     env = make_env(task, cfg)
-    out = {"points": [], "twist": [], "episode": [], "t": []}
+    out, starts, seed = {"points": [], "twist": [], "episode": [], "band": [], "t": []}, set(), cfg.eval_seed
     for e in range(episodes):
         options = {"half_twists": START_TWISTS[e % 4]} if task == "disentanglement" else None
-        obs, info = env.reset(seed=cfg.eval_seed + e, options=options)
+        while True:  # an exact repeat (same band and twist) would be its own twin across the probe's folds
+            obs, info = env.reset(seed=seed, options=options)
+            seed += 1
+            if obs["points"].tobytes() not in starts:
+                break
+        starts.add(obs["points"].tobytes())
         policy, t, done = expert_policy(env), 0, False
         while True:
-            for k, v in (("points", obs["points"]), ("twist", info.get("twist", 0)), ("episode", e), ("t", t)):
+            for k, v in (("points", obs["points"]), ("twist", info.get("twist", 0)), ("episode", e),
+                         ("band", repr(env.sim.band)), ("t", t)):
                 out[k].append(v)
             if done:
                 break
@@ -4825,41 +4831,49 @@ def ridge_predict(w: np.ndarray, x: np.ndarray) -> np.ndarray:
     return np.column_stack([x, np.ones(len(x))]) @ w
 
 
-def probe_scores(z: np.ndarray, states: dict, penalty: float, top_m: int = 5) -> dict:
-    """Twist-sign accuracy, progress R^2 and alignment error of embeddings z (S, D), and what key
-    assignment (match_episode) makes of them: the query-positive progress gap, and how often the
-    positive starts with the query's twist sign (InfoNCE pulls a query towards its positive)."""
-    fit = states["episode"] // 4 % 2 == 0  # blocks of four episodes: each split has every start T
-    score = ~fit
-    mean, std = z[fit].mean(0), z[fit].std(0) + 1e-8
-    zs = (z - mean) / std  # standardised by the fitting episodes
-    progress, twist = states["progress"], states["twist"]
-    out = {"sign_accuracy": float("nan")}
-    signed = twist != 0
-    if len(np.unique(np.sign(twist[fit & signed]))) == 2:
-        w = ridge_fit(zs[fit & signed], np.sign(twist[fit & signed]), penalty)
-        guess = np.sign(ridge_predict(w, zs[score & signed]))
-        out["sign_accuracy"] = float(np.mean(guess == np.sign(twist[score & signed])))
-    w = ridge_fit(zs[fit], progress[fit], penalty)
-    residual = progress[score] - ridge_predict(w, zs[score])
-    out["progress_r2"] = float(1 - (residual ** 2).sum() / ((progress[score] - progress[score].mean()) ** 2).sum())
-    zn = z[score] / (np.linalg.norm(z[score], axis=1, keepdims=True) + 1e-12)
-    ep, prog = states["episode"][score], progress[score]
-    other = ep[:, None] != ep[None, :]  # (S', S'): pairs from different episodes
+def probe_scores(z: np.ndarray, states: dict, penalty: float, top_m: int = 5, n_frames: int = 8,
+                 seed: int = 0) -> dict:
+    """What z (S, D) tells of the true state: twist-sign and progress read-outs fitted on all blocks
+    of four episodes but one and scored on it (mean and sd over the blocks); the progress gap to the
+    z-nearest state of another band's episode (a same-band mirror start would be a free match); and
+    how often key assignment's DTW positive (n_frames per episode) starts with the query's twist sign."""
+    ep, progress, twist, band = states["episode"], states["progress"], states["twist"], states["band"]
+    block, signed = ep // 4, twist != 0  # each block of four episodes starts with T = -2, -1, 1, 2
+    sign, r2 = [], []
+    for b in np.unique(block):
+        fit, score = block != b, block == b
+        zs = (z - z[fit].mean(0)) / (z[fit].std(0) + 1e-8)  # standardised by the fitting episodes
+        residual = progress[score] - ridge_predict(ridge_fit(zs[fit], progress[fit], penalty), zs[score])
+        r2.append(1 - (residual ** 2).sum() / ((progress[score] - progress[score].mean()) ** 2).sum())
+        if len(np.unique(np.sign(twist[fit & signed]))) == 2 and (score & signed).any():
+            w = ridge_fit(zs[fit & signed], np.sign(twist[fit & signed]), penalty)
+            sign.append(np.mean(np.sign(ridge_predict(w, zs[score & signed])) == np.sign(twist[score & signed])))
+    nan = float("nan")
+    out = {"sign_accuracy": float(np.mean(sign)) if sign else nan, "sign_sd": float(np.std(sign)) if sign else nan,
+           "progress_r2": float(np.mean(r2)), "progress_r2_sd": float(np.std(r2))}
+    zn = z / np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-12)
+    other = band[:, None] != band[None, :]  # (S, S): state pairs from episodes of different bands
+    has = other.any(1)
     nearest = np.argmax(np.where(other, zn @ zn.T, -np.inf), axis=1)
-    out["alignment_error"] = float(np.abs(prog - prog[nearest]).mean())
-    gaps = np.abs(prog[:, None] - prog[None, :])
-    out["alignment_chance"] = float((gaps * other).sum() / other.sum())
-    episodes = np.unique(ep)  # states are in time order within an episode
-    seqs, progs = [zn[ep == e] for e in episodes], [prog[ep == e] for e in episodes]
-    start_sign = np.array([np.sign(states["twist"][score][ep == e][0]) for e in episodes])
-    key_gap, same_sign = [], []
-    for i in range(len(episodes)):
-        j, t_map = match_episode(seqs, i, top_m)
-        key_gap.append(np.abs(progs[i] - progs[j][t_map]).mean())
-        same_sign.append(start_sign[i] == start_sign[j])
-    out["key_gap"], out["key_same_sign"] = float(np.mean(key_gap)), float(np.mean(same_sign))
+    gaps = np.abs(progress[:, None] - progress[None, :])
+    out["alignment_error"] = float(gaps[has, nearest[has]].mean()) if has.any() else nan
+    out["alignment_chance"] = float((gaps * other).sum() / other.sum()) if has.any() else nan
+    episodes, rng = np.unique(ep), np.random.default_rng(seed)
+    start = np.array([np.sign(twist[ep == e][0]) for e in episodes])
+    out["key_same_sign"] = out["key_same_sign_chance"] = nan
+    if (start != 0).all():  # tasks with a twist
+        index = [np.flatnonzero(ep == e) for e in episodes]
+        seqs = [zn[i[key_frames(len(i), n_frames, rng)]] for i in index]
+        positive = np.array([match_episode(seqs, i, top_m)[0] for i in range(len(episodes))])
+        same = start[:, None] == start[None, :]
+        out["key_same_sign"] = float(np.mean(start == start[positive]))
+        out["key_same_sign_chance"] = float(((same.sum(1) - 1) / (len(episodes) - 1)).mean())
     return out
+
+
+def cloud_statistics(points: np.ndarray) -> np.ndarray:
+    """A hand-made reference embedding (S, 12): each cloud's centroid, bounding box and spread."""
+    return np.concatenate([points.mean(1), points.min(1), points.max(1), points.std(1)], axis=1)
 
 
 def probe_encoders(task: str, cfg: Config, root: str = "runs") -> dict:
@@ -4903,27 +4917,38 @@ def stage2_diagnostics(metrics_path: Path, warmup: int) -> dict:
 
 
 def experiment_probe(task: str, cfg: Config, root: str = "runs", log: Callable = print) -> dict:
-    """`--experiment probe`: probe_scores of each encoder on held-out expert episodes of `task`;
-    prints one table, writes root/probe-<task>.json."""
+    """`--experiment probe`: probe_scores of each encoder on held-out expert episodes of `task`, beside
+    two references (i.i.d. noise, cloud_statistics); prints one table, writes root/probe-<task>.json."""
     log(f"[probe] {cfg.fig_episodes} scripted {task} episodes (test seeds {cfg.eval_seed}..)")
     states = expert_states(task, cfg, cfg.fig_episodes)
+    points = states["points"].astype(np.float64)  # (S, N_p, 3)
+    found = {"noise (reference)": np.random.default_rng(cfg.seed).normal(size=(len(points), cfg.n_z)),
+             "cloud statistics (reference)": cloud_statistics(points), **probe_encoders(task, cfg, root)}
     rows = {}
-    for name, encoder in probe_encoders(task, cfg, root).items():
+    for name, encoder in found.items():
         if isinstance(encoder, str):
             rows[name] = {"missing": encoder}
             continue
-        with torch.no_grad():
-            z = embed_mean(encoder.eval(), torch.as_tensor(states["points"], dtype=torch.float32)).numpy()
-        rows[name] = probe_scores(z, states, cfg.fig_probe_ridge, cfg.cl_top_m)
-    header = "| encoder | twist-sign accuracy | progress R^2 | alignment error (chance) | DTW positive: gap, same sign |"
+        if isinstance(encoder, nn.Module):
+            with torch.no_grad():
+                encoder = embed_mean(encoder.eval(), torch.as_tensor(states["points"], dtype=torch.float32)).numpy()
+        rows[name] = probe_scores(encoder, states, cfg.fig_probe_ridge, cfg.cl_top_m, cfg.cl_frames, cfg.seed)
+    first = rows["noise (reference)"]
+
+    def cell(x: float, sd: float | None = None, d: int = 2) -> str:
+        return "n/a" if not np.isfinite(x) else f"{x:.{d}f}" + (f" +- {sd:.{d}f}" if sd is not None else "")
+
+    header = (f"| encoder | twist sign (chance 0.50) | progress R^2 | alignment error, other bands "
+              f"(chance {cell(first['alignment_chance'], d=3)}) | DTW positive's start sign the query's "
+              f"(chance {cell(first['key_same_sign_chance'])}) |")
     lines = [header, "|---|---|---|---|---|"]
     for name, r in rows.items():
         if "missing" in r:
             lines.append(f"| {name} | {r['missing']} | | | |")
         else:
-            lines.append(f"| {name} | {r['sign_accuracy']:.2f} | {r['progress_r2']:.2f} | "
-                         f"{r['alignment_error']:.3f} ({r['alignment_chance']:.3f}) | "
-                         f"{r['key_gap']:.3f}, {r['key_same_sign']:.2f} |")
+            lines.append(f"| {name} | {cell(r['sign_accuracy'], r['sign_sd'])} | "
+                         f"{cell(r['progress_r2'], r['progress_r2_sd'])} | {cell(r['alignment_error'], d=3)} | "
+                         f"{cell(r['key_same_sign'])} |")
     table = "\n".join(lines)
     log(table)
     diagnostics = {}
@@ -5200,6 +5225,9 @@ def check_config(cfg: Config, task: str | None) -> None:
         raise ValueError(f"dt must be > 0 and substeps >= 1, got {cfg.dt}, {cfg.substeps}")
     if cfg.eval_points > cfg.n_points:
         raise ValueError(f"eval_points ({cfg.eval_points}) exceeds n_points ({cfg.n_points})")
+    if cfg.fig_episodes < 8 or cfg.fig_episodes % 4:
+        raise ValueError(f"fig_episodes must be a multiple of 4, >= 8 (the probe holds out blocks of four "
+                         f"episodes, one per start twist), got {cfg.fig_episodes}")
     check_data_config(cfg)
     check_stage1_config(cfg)
     check_stage2_config(cfg)

@@ -3121,7 +3121,7 @@ def synthetic_states(episodes=8, length=10):
     ep = np.repeat(np.arange(episodes), length + 1)
     t = np.tile(np.arange(length + 1), episodes)
     twist = np.where(ep % 2 == 0, 1, -1) * np.where(t < length, 1, 0)
-    return {"episode": ep, "t": t, "progress": t / length, "twist": twist}
+    return {"episode": ep, "t": t, "progress": t / length, "twist": twist, "band": ep.copy()}
 
 
 def test_probe_scores_on_embeddings_that_hold_the_answer_or_nothing():
@@ -3130,24 +3130,48 @@ def test_probe_scores_on_embeddings_that_hold_the_answer_or_nothing():
     angle = states["progress"] * np.pi / 2  # z turns with progress: cosine nearest = same progress
     told = np.column_stack([np.cos(angle), np.sin(angle), np.sign(states["twist"]), rng.normal(size=(len(angle), 2)) * 1e-3])
     good = m.probe_scores(told, states, penalty=1e-3)
-    assert good["sign_accuracy"] == 1.0 and good["progress_r2"] > 0.9 and good["alignment_error"] < 0.05
-    assert good["key_gap"] < 0.05 and good["key_same_sign"] == 1.0  # DTW pairs same progress, same sign
+    assert good["sign_accuracy"] == 1.0 and good["sign_sd"] == 0.0 and good["progress_r2"] > 0.9
+    assert good["alignment_error"] < 0.05 and good["key_same_sign"] == 1.0  # DTW pairs same progress, same sign
+    assert good["key_same_sign_chance"] == pytest.approx(3 / 7)  # of the 7 other episodes, 3 share the sign
     pairs = np.column_stack([told[:, :2], np.eye(4)[states["episode"] // 2] * 5.0])  # 2k and 2k + 1 alike
     assert m.probe_scores(pairs, states, penalty=1e-3)["key_same_sign"] == 0.0  # they differ in sign
     noise = m.probe_scores(rng.normal(size=(len(angle), 5)), states, penalty=1e-3)
     assert noise["alignment_error"] > 0.5 * noise["alignment_chance"] and noise["progress_r2"] < 0.5
+    assert abs(noise["sign_accuracy"] - 0.5) < 0.2 and np.isfinite(noise["sign_sd"])
     assert good["alignment_chance"] == pytest.approx(noise["alignment_chance"])
 
 
-def test_probe_experiment_lists_every_encoder_and_says_what_is_missing(tmp_path):
+def test_probe_alignment_ignores_the_same_bands_twin():
+    """A mirror start (same band, other twist) matches its twin state for state; it must not count."""
+    states = synthetic_states()
+    twin_code = np.random.default_rng(0).normal(size=(4, 11, 5))[states["episode"] // 2, states["t"]]  # (S, 5)
+    assert m.probe_scores(twin_code, states, penalty=1e-3)["alignment_error"] == 0.0  # bands all differ
+    states["band"] = states["episode"] // 2  # 2k and 2k + 1: one band
+    paired = m.probe_scores(twin_code, states, penalty=1e-3)
+    assert paired["alignment_error"] > 0.5 * paired["alignment_chance"]
+
+
+def test_cloud_statistics_are_centroid_box_and_spread():
+    cloud = np.array([[[0.0, 0, 0], [2, 0, 0], [0, 4, 0], [2, 4, 2]]])  # (1, 4, 3)
+    np.testing.assert_allclose(m.cloud_statistics(cloud)[0], [1, 2, 0.5, 0, 0, 0, 2, 4, 2, 1, 2, np.sqrt(0.75)])
+
+
+def test_probe_experiment_lists_every_encoder_and_says_what_is_missing(tmp_path, monkeypatch):
     cfg = smoke_cfg(fig_episodes=8)
+    seen = []
+    expert_states = m.expert_states
+    monkeypatch.setattr(m, "expert_states", lambda *a: seen.append(expert_states(*a)) or seen[-1])
     result = m.experiment_probe("disentanglement", cfg, root=str(tmp_path), log=lambda s: None)
     rows = result["rows"]
-    assert list(rows) == ["random init", "Stage I", "INR-DOM", "INR-DOM -cl", "INR-DOM -p"]
+    assert list(rows) == ["noise (reference)", "cloud statistics (reference)", "random init", "Stage I",
+                          "INR-DOM", "INR-DOM -cl", "INR-DOM -p"]
     assert 0.0 <= rows["random init"]["sign_accuracy"] <= 1.0
     assert "--stage pretrain" in rows["Stage I"]["missing"] and "--ablation none" in rows["INR-DOM"]["missing"]
     saved = json.loads((tmp_path / "probe-disentanglement.json").read_text())
     assert saved["rows"]["random init"] == pytest.approx(rows["random init"], nan_ok=True)
+    states = seen[0]
+    starts = [states["points"][states["episode"] == e][0].tobytes() for e in range(8)]
+    assert len(set(starts)) == 8 and len(states["band"]) == len(states["t"])  # no episode repeats another
 
 
 # --- found by a sceptical review of the predicates ------------------------------------------------
@@ -3278,7 +3302,7 @@ def test_cli_checks_every_range_before_any_stage_starts(tmp_path, monkeypatch, c
     for item, message in (("checkpoint_every_episodes=0", "checkpoint_every_episodes"), ("seal_arc=0.5", "seal_arc"),
                           ("sac_batch_size=0", "sac_batch_size"), ("cl_pool=2", "cl_pool"), ("n_medial=0", "n_medial"),
                           ("n_z=0", "n_z"), ("eval_points=256", "exceeds n_points"), ("dt=0", "dt must be"),
-                          ("seed=3", "--seed N")):
+                          ("fig_episodes=6", "fig_episodes"), ("seed=3", "--seed N")):
         assert m.main(["--task", "sealing", "--set", item]) == 2, item
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1, (item, err)

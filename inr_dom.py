@@ -237,7 +237,7 @@ class Reporting:  # how Stage I reports and is scored: no trained weight depends
 @dataclass
 class StageII:  # Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A)
     sac_hidden: tuple[int, ...] = (256, 128, 64)  # actor and critic MLP widths, ReLU (Sec. IV-A)
-    sac_critic_layer_norm: bool = True  # LayerNorm in the Q heads (RLPD: bounds Q off the data)
+    sac_critic_layer_norm: bool = False  # RLPD's LayerNorm in the Q heads; off: no gain measured (README)
     sac_bc_weight: float = 0.4  # BC on demo rows x mean |Q| (TD3+BC: 1 / alpha, alpha 2.5); 0 = off
     sac_gamma: float = 0.99  # discount factor
     sac_tau: float = 0.005  # Polyak rate of the target Q heads
@@ -3582,7 +3582,8 @@ def leave_one_out(cfg: Config, band_types=BAND_TYPES, held_out=None, steps: int 
 # - Keys are searched in a sample of B embedded fresh by the key encoder (README, Deviations), drawn from
 #   their own generator so the -cl ablation sees the same RL batches; InfoNCE steps after SAC (CURL).
 # - Sec. IV-B's RLPD option: half of each batch from demonstrations (`sample_mixed`; `--set ft_demos=0` off).
-#   Two additions, LayerNorm in the Q heads and a TD3+BC term (README, Deviations; each off by `--set`).
+#   One addition, a TD3+BC term on the demo rows (README, Deviations); RLPD's LayerNorm in the Q heads is
+#   an option (`--set sac_critic_layer_norm=true`).
 
 # ----------------------------------------------------------------------------
 # Dynamic time warping and InfoNCE
@@ -5178,7 +5179,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="set any Config field, parsed by its type (repeatable; after --smoke), e.g. "
                    "ft_steps=2000, ft_demos=0, n_points=256, seal_arc=1, workers=1, threads=1, device=cuda, "
-                   "sac_critic_layer_norm=false")
+                   "sac_critic_layer_norm=true")
     return p
 
 

@@ -1660,11 +1660,11 @@ def test_sample_mixed_takes_half_from_demonstrations():
     np.testing.assert_array_equal(batch["demo"], batch["rewards"] == 1000.0)  # rows marked
 
 
-def test_critic_has_layer_norm_and_actor_has_none():
-    agent = m.SACAgent(3, 2, CFG, seed=0)
+def test_critic_layer_norm_is_an_option_and_the_actor_has_none():
+    agent = m.SACAgent(3, 2, CFG.replace(sac_critic_layer_norm=True), seed=0)
     assert sum(isinstance(x, nn.LayerNorm) for x in agent.critic.modules()) == 2 * len(CFG.sac_hidden)
     assert not any(isinstance(x, nn.LayerNorm) for x in agent.actor.modules())
-    plain = m.SACAgent(3, 2, CFG.replace(sac_critic_layer_norm=False), seed=0)
+    plain = m.SACAgent(3, 2, CFG, seed=0)  # the default: the paper's SAC critic
     assert not any(isinstance(x, nn.LayerNorm) for x in plain.critic.modules())
 
 
@@ -3246,7 +3246,7 @@ def test_stage2_diagnostics_summarise_the_episodes_after_warm_up(tmp_path):
 def test_sac_and_stage1_steps_give_the_same_bits_on_one_and_two_torch_threads():
     """configure_runtime's strict MKL mode and the critic's LayerNorm keep every parameter bit
     equal across thread counts, at the default sizes (where MKL would split the sums)."""
-    cfg = CFG
+    cfg = CFG.replace(sac_critic_layer_norm=True)
 
     def after_updates(threads):
         torch.set_num_threads(threads)

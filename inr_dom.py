@@ -56,7 +56,7 @@ from scipy.spatial.distance import cdist
 from scipy.spatial.transform import Rotation
 from torch import nn
 
-# MKL's strict reproducibility mode, read at its first call: no number depends on threads (README, Setup).
+# MKL's strict reproducibility mode, read at its first call: no number depends on threads (README, Quick start).
 os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
 
 # ==================================================================================================
@@ -303,7 +303,8 @@ class Config(Seeds, Runtime, Figures, StageIIBudget, StageII, Reporting, Pretrai
     @classmethod
     def paper(cls, **overrides) -> Config:
         """The paper's numbers (Sec. III, IV-A) where they differ from the CPU default: N_p = 1024
-        (a 384 x 384 image shows that many band pixels), PointNet 64-64-64-128-1024, SIREN width 128
+        (a 384 x 384 image shows that many band pixels), PointNet's own widths 64-64-64-128-1024 (the paper's
+        is a modified PointNet), SIREN width 128
         (N_theta = 41,857), 10,000 pairs per band type, and sealing with the whole band on the top."""
         values = {"n_points": 1024, "cam_width": 384, "cam_height": 384, "seal_arc": 1.0,
                   "encoder_widths": (64, 64, 64, 128, 1024), "siren_width": 128,
@@ -1643,7 +1644,7 @@ class DepthCamera:
 # ==================================================================================================
 # 6. Tasks: sealing, installation, disentanglement as gymnasium environments (Sec. IV-A)
 # ==================================================================================================
-# Small-scale versions of the paper's three simulated tasks (README, "The tasks"). The policy sees
+# Small-scale versions of the paper's three simulated tasks (README, "The simulator and the tasks"). The policy sees
 # s = (s^p, p): the 14-D proprioception and the partial cloud of N_p points. Actions are the paper's
 # subspace of a_t = (v, w, gripper), scaled to [-1, 1]; grip > 0 closes the jaws:
 #   sealing          (v_x, v_y, v_z, grip)            in R^4
@@ -3326,7 +3327,7 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
 # - Reconstruction: `extract_surface_points` (Newton projection, in place of marching cubes) of the SDF
 #   decoded from z = mu(p), in metres. CD is PCN's L1 Chamfer distance, EMD the exact assignment.
 # - The target is a uniform random eval_points subset of p-bar; every set scored against it is
-#   FPS-reduced to eval_points, the camera's rule (README, Deviations "Reconstruction scores").
+#   FPS-reduced to eval_points, the camera's rule (README, Deviations "Scores").
 # - Floors: "copy-input" scores p itself (it lies on the surface, so it measures only what is missing);
 #   "perfect" scores the rest of p-bar, the metric's resolution.
 # - An extraction short of zero-level points after eval_extract_attempts tries (4x the candidates each:
@@ -4297,7 +4298,7 @@ def mean_logs(logs: list[dict]) -> dict:
 
 class DemoWatch:
     """Per-episode diagnostics on fixed demo transitions: online Q beside the Monte-Carlo return, and
-    the key encoder's drift since the last call, 1 - cos (README, Deviations: key assignment)."""
+    the key encoder's drift since the last call, 1 - cos (README, Deviations "Keys")."""
 
     def __init__(self, demos: EpisodeReplay, cfg: Config, n: int = 64):
         idx = np.random.default_rng([cfg.seed, 2]).integers(demos.n_transitions, size=n)

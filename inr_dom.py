@@ -303,9 +303,9 @@ class Config(Seeds, Runtime, Figures, StageIIBudget, StageII, Reporting, Pretrai
     @classmethod
     def paper(cls, **overrides) -> Config:
         """The paper's numbers (Sec. III, IV-A) where they differ from the CPU default: N_p = 1024
-        (a 384 x 384 image shows that many band pixels), PointNet's own widths 64-64-64-128-1024 (the paper's
-        is a modified PointNet), SIREN width 128
-        (N_theta = 41,857), 10,000 pairs per band type, and sealing with the whole band on the top."""
+        (a 384 x 384 image shows that many band pixels), PointNet's own widths 64-64-64-128-1024 (the
+        paper's is "modified"), SIREN width 128 (N_theta = 41,857), 10,000 pairs per band type, and
+        sealing with the whole band on the top."""
         values = {"n_points": 1024, "cam_width": 384, "cam_height": 384, "seal_arc": 1.0,
                   "encoder_widths": (64, 64, 64, 128, 1024), "siren_width": 128,
                   "data_pairs_per_type": 10_000, "data_n_surface": 1024, "data_n_near": 1024,

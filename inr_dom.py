@@ -4941,7 +4941,7 @@ def experiment_probe(task: str, cfg: Config, root: str = "runs", log: Callable =
         return "n/a" if not np.isfinite(x) else f"{x:.{d}f}" + (f" +- {sd:.{d}f}" if sd is not None else "")
 
     header = (f"| encoder | twist sign (chance 0.50) | progress R^2 | alignment error, other bands "
-              f"(chance {cell(first['alignment_chance'], d=3)}) | DTW positive's start sign the query's "
+              f"(chance {cell(first['alignment_chance'], d=3)}) | DTW positive starts with the query's twist sign "
               f"(chance {cell(first['key_same_sign_chance'])}) |")
     lines = [header, "|---|---|---|---|---|"]
     for name, r in rows.items():

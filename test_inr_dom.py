@@ -1872,7 +1872,7 @@ def test_sac_solves_point_mass():
     env, rng = PointMass(0), np.random.default_rng(0)
     buf = m.EpisodeReplay(1000, 2, 2, None, "float32")
     steps, warmup, first_logs, logs = 0, 200, None, None
-    while steps < 1500:  # the paper's critic (no LayerNorm) needs ~1,500 steps here
+    while steps < 1500:  # long enough for the default critic (the paper's, no LayerNorm)
         obs, done = env.reset(), False
         rec = m.EpisodeRecorder(obs)
         while not done:

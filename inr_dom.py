@@ -4921,6 +4921,9 @@ def stage2_diagnostics(metrics_path: Path, warmup: int) -> dict:
 def experiment_probe(task: str, cfg: Config, root: str = "runs", log: Callable = print) -> dict:
     """`--experiment probe`: probe_scores of each encoder on held-out expert episodes of `task`, beside
     two references (i.i.d. noise, cloud_statistics); prints one table, writes root/probe-<task>.json."""
+    if cfg.fig_episodes < 8 or cfg.fig_episodes % 4:
+        raise ValueError(f"fig_episodes must be a multiple of 4, >= 8 (the probe holds out blocks of four "
+                         f"episodes, one per start twist), got {cfg.fig_episodes}")
     log(f"[probe] {cfg.fig_episodes} scripted {task} episodes (test seeds {cfg.eval_seed}..)")
     states = expert_states(task, cfg, cfg.fig_episodes)
     points = states["points"].astype(np.float64)  # (S, N_p, 3)
@@ -5227,9 +5230,6 @@ def check_config(cfg: Config, task: str | None) -> None:
         raise ValueError(f"dt must be > 0 and substeps >= 1, got {cfg.dt}, {cfg.substeps}")
     if cfg.eval_points > cfg.n_points:
         raise ValueError(f"eval_points ({cfg.eval_points}) exceeds n_points ({cfg.n_points})")
-    if cfg.fig_episodes < 8 or cfg.fig_episodes % 4:
-        raise ValueError(f"fig_episodes must be a multiple of 4, >= 8 (the probe holds out blocks of four "
-                         f"episodes, one per start twist), got {cfg.fig_episodes}")
     check_data_config(cfg)
     check_stage1_config(cfg)
     check_stage2_config(cfg)
@@ -5237,7 +5237,28 @@ def check_config(cfg: Config, task: str | None) -> None:
         make_env(task, cfg).close()  # the task's own fields (e.g. seal_arc)
 
 
+def _terminate_as_interrupt(signum, frame):
+    """`kill PID` (SIGTERM) stops a run as Ctrl-C does: pool workers get SIGINT, and every stage saves."""
+    import multiprocessing
+
+    for child in multiprocessing.active_children():
+        os.kill(child.pid, signal.SIGINT)
+    on_interrupt = signal.getsignal(signal.SIGINT)  # Stage I defers it to the end of the step
+    if callable(on_interrupt):
+        on_interrupt(signal.SIGINT, frame)
+    else:  # SIGINT ignored (a job started in the background) or default
+        raise KeyboardInterrupt
+
+
 def main(argv=None) -> int:
+    previous = signal.signal(signal.SIGTERM, _terminate_as_interrupt)
+    try:
+        return run_cli(argv)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def run_cli(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if args.seeds < 1:
         print(f"error: --seeds must be >= 1, got {args.seeds}", file=sys.stderr)

@@ -2474,6 +2474,31 @@ def test_ablations_and_bad_budgets_give_clear_errors(tmp_path, capsys):
         m.main(["--task", "sealing", "--ablation", "no-skill"])
 
 
+def test_kill_stops_a_run_as_ctrl_c_does(monkeypatch, capsys):
+    """SIGTERM in a run is the KeyboardInterrupt every stage saves its checkpoint on; Stage I defers it."""
+    def killed_run(*args, **kw):
+        signal.raise_signal(signal.SIGTERM)
+        raise AssertionError("SIGTERM did not stop the run")
+
+    def unmapped(signum, frame):  # stands in for the default, which would end the test process
+        raise RuntimeError("main did not map SIGTERM")
+
+    monkeypatch.setattr(m, "run_pipeline", killed_run)
+    before = signal.signal(signal.SIGTERM, unmapped)
+    try:
+        assert m.main(["--task", "sealing"]) == 130
+        assert "interrupted" in capsys.readouterr().err
+        assert signal.getsignal(signal.SIGTERM) is unmapped  # restored
+    finally:
+        signal.signal(signal.SIGTERM, before)
+    with m._DeferredInterrupt() as interrupt:  # as in pretrain: the step ends, then it saves
+        m._terminate_as_interrupt(signal.SIGTERM, None)
+        assert interrupt.pending
+    monkeypatch.setattr(signal, "getsignal", lambda s: signal.SIG_IGN)  # a job started in the background
+    with pytest.raises(KeyboardInterrupt):
+        m._terminate_as_interrupt(signal.SIGTERM, None)
+
+
 def test_fine_tune_checks_the_fields_its_helpers_take_as_given(tmp_path):
     """ema_update, info_nce, EpisodeReplay and sample_mixed do not check these: fine_tune does, before it starts."""
     for field, value in (("sac_tau", -0.1), ("cl_momentum", 1.5), ("rlpd_demo_fraction", 2.0), ("cl_tau", 0.0),
@@ -3303,7 +3328,8 @@ def test_cli_checks_every_range_before_any_stage_starts(tmp_path, monkeypatch, c
                           ("sac_batch_size=0", "sac_batch_size"), ("cl_pool=2", "cl_pool"), ("n_medial=0", "n_medial"),
                           ("n_z=0", "n_z"), ("eval_points=256", "exceeds n_points"), ("dt=0", "dt must be"),
                           ("fig_episodes=6", "fig_episodes"), ("seed=3", "--seed N")):
-        assert m.main(["--task", "sealing", "--set", item]) == 2, item
+        run = ["--experiment", "probe"] if item.startswith("fig_") else []
+        assert m.main([*run, "--task", "sealing", "--set", item]) == 2, item
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1, (item, err)
     assert not (tmp_path / "runs").exists()  # nothing was generated or trained

@@ -4918,6 +4918,15 @@ def stage2_diagnostics(metrics_path: Path, warmup: int) -> dict:
     return out
 
 
+def untouched_episodes(reference: dict, run: dict) -> tuple[int, int]:
+    """(K, N) for two runs' online buffers (EpisodeReplay.state_dict, one seed, so the same starts): of the
+    N episodes in which the two policies acted differently, K left the same clouds step for step."""
+    ref, other = (dict(zip(b["episode_ids"], b["episodes"])) for b in (reference, run))
+    same = lambda i, k: ref[i][k].shape == other[i][k].shape and np.array_equal(ref[i][k], other[i][k])
+    acted = [i for i in sorted(ref.keys() & other.keys()) if not same(i, "actions")]
+    return sum(same(i, "points") for i in acted), len(acted)
+
+
 def experiment_probe(task: str, cfg: Config, root: str = "runs", log: Callable = print) -> dict:
     """`--experiment probe`: probe_scores of each encoder on held-out expert episodes of `task`, beside
     two references (i.i.d. noise, cloud_statistics); prints one table, writes root/probe-<task>.json."""
@@ -4956,16 +4965,24 @@ def experiment_probe(task: str, cfg: Config, root: str = "runs", log: Callable =
                          f"{cell(r['key_same_sign'])} |")
     table = "\n".join(lines)
     log(table)
-    diagnostics = {}
+    diagnostics, online = {}, {}
     for ablation, name in VARIANTS.items():
-        path = Path(root) / f"{task}-{ablation}-s{cfg.seed}" / "metrics.jsonl"
-        if path.exists():
-            d = diagnostics[name] = stage2_diagnostics(path, cfg.ft_warmup)
+        path = Path(root) / f"{task}-{ablation}-s{cfg.seed}"
+        if (path / "checkpoint.pt").exists():
+            state = load_checkpoint(str(path / "checkpoint.pt"), cfg, f"stage2-{task}-{ablation}")
+            online[ablation] = state["online"]
+        if (path / "metrics.jsonl").exists():
+            d = diagnostics[name] = stage2_diagnostics(path / "metrics.jsonl", cfg.ft_warmup)
             ratio = (f"grad ratio {d['ratio_median']:.1f} ({d['ratio_p10']:.1f}-{d['ratio_p90']:.1f})"
                      if "ratio_median" in d else "no InfoNCE")
+            untouched = ""
+            if ablation != "none" and {"none", ablation} <= online.keys():  # the encoder's effect on behaviour
+                d["untouched"], d["acted_otherwise"] = untouched_episodes(online["none"], online[ablation])
+                untouched = (f"; of {d['acted_otherwise']} training episodes it acted otherwise than INR-DOM in, "
+                             f"{d['untouched']} left INR-DOM's clouds bit for bit (the band untouched)")
             log(f"[probe] {name} run: key drift per episode {d.get('drift_median', float('nan')):.3f} "
                 f"(max {d.get('drift_max', float('nan')):.2f}), {ratio}, Q on demos {d['q_demo']:.1f} "
-                f"vs MC return {d['mc_demo']:.1f}")
+                f"vs MC return {d['mc_demo']:.1f}{untouched}")
     Path(root).mkdir(parents=True, exist_ok=True)
     (Path(root) / f"probe-{task}.json").write_text(json.dumps({"task": task, "states": len(states["t"]),
                                                                 "rows": rows, "runs": diagnostics}, indent=1))

@@ -3176,6 +3176,18 @@ def test_probe_alignment_ignores_the_same_bands_twin():
     assert paired["alignment_error"] > 0.5 * paired["alignment_chance"]
 
 
+def test_untouched_episodes_count_other_actions_that_left_the_same_clouds():
+    """Episode 0 acted alike (warm-up), 1 otherwise with the same clouds, 2 otherwise and moved the band."""
+    def replay(actions, points):
+        buffer = m.EpisodeReplay(10, 2, 1, 4, "float32")
+        for a, p in zip(actions, points):
+            buffer.add_episode(proprio=np.zeros((3, 2)), points=np.full((3, 4, 3), p), actions=np.full((2, 1), a),
+                               rewards=np.zeros(2), terminated=np.zeros(2, dtype=bool))
+        return buffer.state_dict()
+
+    assert m.untouched_episodes(replay([0, 1, 2], [0, 0, 0]), replay([0, 5, 5], [0, 0, 7])) == (1, 2)
+
+
 def test_cloud_statistics_are_centroid_box_and_spread():
     cloud = np.array([[[0.0, 0, 0], [2, 0, 0], [0, 4, 0], [2, 4, 2]]])  # (1, 4, 3)
     np.testing.assert_allclose(m.cloud_statistics(cloud)[0], [1, 2, 0.5, 0, 0, 0, 2, 4, 2, 1, 2, np.sqrt(0.75)])

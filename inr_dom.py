@@ -3445,6 +3445,7 @@ def _pool_init(stop) -> None:
     global _POOL_STOP
     _POOL_STOP = stop
     torch.set_num_threads(1)  # a worker's share of the cores
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # `kill PID` reaches a background job's workers
 
 
 def _pool_call(fn_and_job):
@@ -4780,8 +4781,16 @@ def reconstruction_example(model: INR, cfg: Config, band: BandType) -> dict:
             "reconstruction": None if rec is None else rec.tolist(), "complete": ev["targets"][0].tolist()}
 
 
+def check_fig_episodes(cfg: Config) -> None:
+    """The latent map and the probe cycle T = -2, -1, 1, 2 and hold out blocks of four episodes."""
+    if cfg.fig_episodes < 8 or cfg.fig_episodes % 4:
+        raise ValueError(f"fig_episodes must be a multiple of 4, >= 8 (the probe holds out blocks of four "
+                         f"episodes, one per start twist), got {cfg.fig_episodes}")
+
+
 def experiment_figures(cfg: Config, table1_root: str = "runs/table1", log: Callable = print) -> dict:
     """`--experiment figures`: the data of the three figures to cfg.fig_dir/figures.json, and PNGs."""
+    check_fig_episodes(cfg)  # before Stage I, which may train for minutes
     log("[figures] Stage I model (the cached checkpoint, or pre-trained now)")
     model, _ = pretrain(cfg, BAND_TYPES, stage1_dir(cfg), resume=True, log=log)
     result: dict = {"reward_curves": reward_curves(table1_root)}
@@ -4930,9 +4939,7 @@ def untouched_episodes(reference: dict, run: dict) -> tuple[int, int]:
 def experiment_probe(task: str, cfg: Config, root: str = "runs", log: Callable = print) -> dict:
     """`--experiment probe`: probe_scores of each encoder on held-out expert episodes of `task`, beside
     two references (i.i.d. noise, cloud_statistics); prints one table, writes root/probe-<task>.json."""
-    if cfg.fig_episodes < 8 or cfg.fig_episodes % 4:
-        raise ValueError(f"fig_episodes must be a multiple of 4, >= 8 (the probe holds out blocks of four "
-                         f"episodes, one per start twist), got {cfg.fig_episodes}")
+    check_fig_episodes(cfg)
     log(f"[probe] {cfg.fig_episodes} scripted {task} episodes (test seeds {cfg.eval_seed}..)")
     states = expert_states(task, cfg, cfg.fig_episodes)
     points = states["points"].astype(np.float64)  # (S, N_p, 3)

@@ -2494,6 +2494,13 @@ def test_kill_stops_a_run_as_ctrl_c_does(monkeypatch, capsys):
     with m._DeferredInterrupt() as interrupt:  # as in pretrain: the step ends, then it saves
         m._terminate_as_interrupt(signal.SIGTERM, None)
         assert interrupt.pending
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)  # a job started in the background: its workers
+    try:  # still stop on the SIGINT the parent forwards
+        m._pool_init(None)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, before)
+        m._POOL_STOP = None
     monkeypatch.setattr(signal, "getsignal", lambda s: signal.SIG_IGN)  # a job started in the background
     with pytest.raises(KeyboardInterrupt):
         m._terminate_as_interrupt(signal.SIGTERM, None)
@@ -3344,6 +3351,8 @@ def test_cli_checks_every_range_before_any_stage_starts(tmp_path, monkeypatch, c
         assert m.main([*run, "--task", "sealing", "--set", item]) == 2, item
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1, (item, err)
+    assert m.main(["--experiment", "figures", "--set", "fig_episodes=6"]) == 2  # before its Stage I
+    assert "fig_episodes" in capsys.readouterr().err
     assert not (tmp_path / "runs").exists()  # nothing was generated or trained
     with pytest.raises(ValueError, match="n_nodes must be >= 1"):
         m.medial_axis(np.random.default_rng(0).normal(size=(8, 3)), 0)

@@ -4782,7 +4782,7 @@ def reconstruction_example(model: INR, cfg: Config, band: BandType) -> dict:
 
 
 def check_fig_episodes(cfg: Config) -> None:
-    """The latent map and the probe cycle T = -2, -1, 1, 2 and hold out blocks of four episodes."""
+    """ValueError unless fig_episodes is a multiple of 4, >= 8: the probe holds out blocks of four, one per start twist."""
     if cfg.fig_episodes < 8 or cfg.fig_episodes % 4:
         raise ValueError(f"fig_episodes must be a multiple of 4, >= 8 (the probe holds out blocks of four "
                          f"episodes, one per start twist), got {cfg.fig_episodes}")

@@ -5067,6 +5067,7 @@ SMOKE = {  # `--smoke`: every stage at a tiny size, end to end
     "eval_samples": 2, "ft_steps": 60, "ft_warmup": 20, "ft_demos": 1, "ft_eval_episodes": 2,
     "max_episode_steps": 20, "sac_batch_size": 16, "cl_batch": 4, "cl_negatives": 2, "cl_top_m": 2,
     "cl_pool": 4, "cl_frames": 4, "replay_capacity_episodes": 10, "log_every_s": 1.0, "data_cache_dir": "runs/smoke/data",
+    "loo_dir": "runs/smoke/loo", "fig_dir": "runs/smoke/figures",  # a smoke run leaves the real runs alone
     "workers": 1}  # two episodes do not pay for starting worker processes
 
 

@@ -2657,6 +2657,14 @@ def test_cache_keys_of_the_default_paper_and_smoke_configs_stay_put():
         assert m.dataset_path(m.BAND_TYPES[4], cfg).name == f"ID10-CSD2-{id10}.npz"
 
 
+def test_smoke_config_writes_only_under_runs_smoke():
+    """`--smoke` must never overwrite a real run's data, folds or figures."""
+    default, smoke = dataclasses.asdict(m.Config()), dataclasses.asdict(m.Config().replace(**m.SMOKE))
+    dirs = {k: smoke[k] for k, v in default.items() if isinstance(v, str) and v.startswith("runs/")}
+    assert set(dirs) >= {"data_cache_dir", "loo_dir", "fig_dir"}
+    assert all(d.startswith("runs/smoke/") for d in dirs.values()), dirs
+
+
 def test_stage1_checkpoint_is_reused_when_only_stage2_fields_differ(tmp_path):
     cfg = smoke_cfg()
     out = str(tmp_path / "s1")

@@ -1,4 +1,11 @@
-"""Tests of the INR-DOM reference: each asserts a real property against independent truth."""
+"""Tests of the INR-DOM reference: each asserts a real property against independent truth.
+
+Habits (wiring bugs survive tests that feed one constant input):
+- wherever a function takes a network, encoder, buffer or generator, a test passes distinguishable ones
+  (perturbed weights, different contents) and checks the right one was used;
+- every term of a success predicate has a state that differs from a success state only in that term;
+- a rule that composes (rotations, EMA, mixing) is tested where the order matters.
+"""
 
 import copy
 import dataclasses
@@ -781,6 +788,24 @@ def test_constant_twist_integrates_to_expected_pose():
     np.testing.assert_allclose(p[10:13], w, atol=1e-7)
 
 
+def test_rotation_increments_compose_in_the_world_frame():
+    """w is a world-frame angular velocity, so each increment multiplies from the left: a turn about
+    x, then one about z, ends at Rz Rx (a body-frame increment would end at Rx Rz; about one constant
+    axis the two agree)."""
+    sim = m.BandSim(m.BAND_TYPES[0], cfg=CFG)
+    g = sim.gripper
+    for w in ([1.5, 0.0, 0.0], [0.0, 0.0, 1.5]):
+        g.command(np.zeros(3), np.array(w), False)
+        for _ in range(5):  # 0.5 s: 0.75 rad each
+            sim.step()
+    rx, rz = m.Rotation.from_rotvec([0.75, 0.0, 0.0]), m.Rotation.from_rotvec([0.0, 0.0, 0.75])
+    assert ((rz * rx) * g.rotation.inv()).magnitude() < 1e-9
+    assert ((rx * rz) * g.rotation.inv()).magnitude() > 0.1  # the orders are told apart here
+    tool_z = g.rotation.apply([0.0, 0.0, 1.0])  # by hand: Rx tips z to (0, -sin, cos), Rz turns that
+    s, c = math.sin(0.75), math.cos(0.75)
+    np.testing.assert_allclose(tool_z, [s * s, -c * s, c], atol=1e-9)
+
+
 def test_speed_and_workspace_clamps():
     sim = m.BandSim(m.BAND_TYPES[0], cfg=CFG)
     g = sim.gripper
@@ -1039,6 +1064,64 @@ def test_rollout_summary_means_by_hand():
     assert "final CD 7.0 mm" in line and "abs_twist 1.50" in line
     bare = m.summarise_rollouts([{k: v for k, v in r.items() if k not in ("twist", "around_poles")} for r in results])
     assert m.rollout_summary_line(bare).endswith("final CD 7.0 mm")  # no task state: no dangling comma
+
+
+# --- each success term has a state that differs from a goal state only in that term -------------------
+def moved_onto_the_top(centres, i, obstacle, r, depth):
+    """centres (n, 3) with particle i pulled in toward `obstacle`'s axis until `depth` m inside its
+    rim, resting on its top (so HIGH for it at the start)."""
+    out = centres.copy()
+    c = np.asarray(obstacle.center)
+    d = out[i, :2] - c
+    out[i, :2] = c + d / np.linalg.norm(d) * (obstacle.radius - depth)
+    out[i, 2] = obstacle.z_top + r
+    return out
+
+
+def test_installation_needs_every_particle_below_the_rim():
+    """`encircles` needs all particles LOW: one particle on the cylinder's top, the rest seated
+    around it, is no goal (a check on any particle below the rim passes it)."""
+    env, band, obstacles, goal = goal_scene("installation")  # the geometric goal, clear of the obstacles
+    cyl = obstacles[0]
+    env.sim = m.BandSim(band, obstacles, CFG, centres=goal)
+    state = env.task_state()
+    assert state["encircles"] and env.goal_reached(state)  # the goal itself
+    env.sim = m.BandSim(band, obstacles, CFG, centres=moved_onto_the_top(goal, 0, cyl, band.r, 0.004))
+    high = env.sim.high[:, 0]
+    assert high[0] and high.sum() == 1  # exactly one particle above the rim ...
+    assert abs(m.winding_number(env.sim.xy(), cyl.center)) == 1  # ... and the ring still around it
+    state = env.task_state()
+    assert not state["encircles"] and not env.goal_reached(state)
+
+
+def test_disentanglement_needs_no_particle_on_a_pole_top():
+    """Untwisted and once around each pole, with one particle resting on a pole's top: no goal."""
+    env, band, obstacles, goal = goal_scene("disentanglement")  # the geometric goal, clear of the obstacles
+    env.sim = m.BandSim(band, obstacles, CFG, centres=goal)
+    assert env.goal_reached(env.task_state())  # the goal itself
+    pole = max(obstacles, key=lambda o: o.center[0])
+    i = int(np.argmax(goal[:, 0]))  # the right lobe's outermost particle, pulled onto that pole's top
+    env.sim = m.BandSim(band, obstacles, CFG, centres=moved_onto_the_top(goal, i, pole, band.r, pole.radius / 2))
+    state = env.task_state()
+    assert state["twist"] == 0 and state["around_poles"]  # every other term holds
+    assert np.flatnonzero(env.sim.on_obstacle_top()).tolist() == [i]
+    assert not env.goal_reached(state)
+
+
+def test_a_kick_that_dies_out_within_the_step_is_not_at_rest():
+    """The rest term reads the step's peak speed: a particle kicked along the ring in the settled goal
+    is slower than task_rest_speed by the step's end but was faster within it, so no success; the
+    next step, quiet throughout, is a success again (nothing else changed)."""
+    env = goal_state_env("installation")
+    sim, rest = env.sim, CFG.task_rest_speed
+    xy = sim.xy()
+    radial = xy[0] - np.asarray(sim.obstacles[0].center)
+    sim.bodies[0].velocity = tuple(10 * rest * np.array([-radial[1], radial[0]]) / np.linalg.norm(radial))
+    assert sim.step() is None
+    assert sim.max_speed() < rest / 2 and sim.peak_speed > 1.5 * rest  # died out within the step
+    assert not info_now(env)["success"]
+    assert sim.step() is None and sim.peak_speed < rest
+    assert info_now(env)["success"]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -1957,6 +2040,65 @@ def test_agent_rejects_bad_input():
         agent.update({**batch, "rewards": batch["rewards"][:, None]})
 
 
+def perturbed(net, seed, scale=0.3):
+    """`net` with every parameter moved by seeded noise: told apart from the net it was copied from."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(scale * torch.randn(p.shape, generator=g))
+    return net
+
+
+def test_critic_target_reads_q_prime_on_the_target_encoder_and_a_prime_on_the_online_one():
+    """CURL's target with distinguishable encoders: a' ~ pi(. | s'^p, Phi(p')) of the online encoder,
+    min Q'(s'^p, Phi_target(p'), a') of the target encoder; the online encoder embeds p for Q."""
+    rng = np.random.default_rng(18)
+    buf, _ = filled_buffer(rng, 3)
+    agent, cfg = encoder_agent()
+    perturbed(agent.encoder_target, 1)
+    perturbed(agent.critic_target, 2)
+    t = agent._tensors(buf.sample_transitions(8, rng))
+    state = agent.generator.get_state()
+    loss, _ = agent.critic_loss(t)
+    agent.generator.set_state(state)
+    with torch.no_grad():
+        z2, z2_target = agent.encoder(t["next_points"]), agent.encoder_target(t["next_points"])
+        assert (z2 - z2_target).abs().max() > 0.1  # the two encoders disagree
+        a2, logp2 = agent.actor.sample(torch.cat([t["next_proprio"], z2], -1), agent.generator)
+        q2 = torch.min(*agent.critic_target(torch.cat([t["next_proprio"], z2_target], -1), a2))
+        y = t["rewards"] + cfg.sac_gamma * (1 - t["terminated"]) * (q2 - agent.alpha * logp2)
+        q1, q2_online = agent.critic(torch.cat([t["proprio"], agent.encoder(t["points"])], -1), t["actions"])
+        expected = ((q1 - y) ** 2).mean() + ((q2_online - y) ** 2).mean()
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
+
+
+def test_target_critic_moves_by_tau_toward_the_critic_after_an_update():
+    """Polyak: Q' <- (1 - tau) Q' + tau Q, checked by hand after one update, from a target critic
+    perturbed away from the critic (the two start equal, where the order cannot show)."""
+    cfg = CFG.replace(sac_hidden=(16,), sac_tau=0.1)
+    agent = m.SACAgent(3, 2, cfg, encoder_factory=None, seed=0)
+    perturbed(agent.critic_target, 3)
+    rng = np.random.default_rng(1)
+    batch = {"proprio": rng.normal(size=(6, 3)), "actions": rng.uniform(-1, 1, (6, 2)), "rewards": rng.normal(size=6),
+             "terminated": np.zeros(6), "next_proprio": rng.normal(size=(6, 3))}
+    old = [p.detach().clone() for p in agent.critic_target.parameters()]
+    agent.update(batch)
+    for new, before, p in zip(agent.critic_target.parameters(), old, agent.critic.parameters()):
+        assert (before - p).abs().max() > 0.05  # far apart: the two orders give different targets
+        torch.testing.assert_close(new, 0.9 * before + 0.1 * p.detach(), rtol=0, atol=1e-6)
+
+
+def test_key_embeddings_are_the_ema_key_encoders_not_the_online_ones():
+    rng = np.random.default_rng(19)
+    agent, _ = encoder_agent()
+    perturbed(agent.encoder_target, 4)  # as after training: the key encoder lags the online one
+    points = rng.normal(size=(5, 16, 3)).astype(np.float32)
+    with torch.no_grad():
+        key, online = (net(torch.as_tensor(points)).numpy() for net in (agent.encoder_target, agent.encoder))
+    assert np.abs(key - online).max() > 0.1
+    np.testing.assert_allclose(agent.key_embeddings(points, chunk=2), key, rtol=1e-6, atol=1e-6)
+
+
 # --------------------------------------------------------------------------------------------------
 # 9. Stage I data, pre-training, reconstruction evaluation
 # --------------------------------------------------------------------------------------------------
@@ -2427,6 +2569,36 @@ def test_smoke_pipeline_end_to_end(task, tmp_path, monkeypatch):
     assert lines and all(np.isfinite(json.loads(line)["return"]) for line in lines)
     assert "infonce_loss" in json.loads(lines[-1])  # the contrastive term ran
     assert (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+class _FirstUpdate(Exception):
+    """Raised by the recording update below: the batch is seen, the run need go no further."""
+
+
+def test_fine_tuning_batches_take_their_demo_rows_from_the_demonstrations(tmp_path, monkeypatch):
+    """fine_tune's RLPD batch with buffers of different contents: the rows marked demo (the BC term's)
+    hold the scripted expert's actions, the others the warm-up's uniform draws (rng seeded by cfg.seed)."""
+    cfg = smoke_cfg(max_episode_steps=4, ft_steps=5, ft_warmup=4, ft_demos=1, sac_batch_size=16)
+    seen = []
+
+    def recording(agent, batch, keys=None):
+        seen.append(batch)
+        raise _FirstUpdate
+    monkeypatch.setattr(m.SACAgent, "update", recording)
+    with pytest.raises(_FirstUpdate):  # the first update: after the one warm-up episode
+        m.fine_tune("installation", cfg, "no-contrastive", str(tmp_path), log=lambda s: None,
+                    encoder_state=m.PointNetVAE(cfg).state_dict())
+    rng = np.random.default_rng(cfg.seed)
+    warm_up = {tuple(rng.uniform(-1, 1, 4).astype(np.float32)) for _ in range(4)}
+    env = m.make_env("installation", cfg)
+    rec, _, _ = m.record_episode(env, m.expert_policy(env), seed=cfg.ft_demo_seed)
+    expert = {tuple(a) for a in rec.arrays()["actions"]}
+    batch = seen[0]
+    demo = batch["demo"] == 1
+    assert demo.sum() == round(cfg.rlpd_demo_fraction * 16) and 0 < demo.sum() < 16
+    demo_rows, online_rows = ({tuple(a) for a in batch["actions"][rows]} for rows in (demo, ~demo))
+    assert demo_rows <= expert and not demo_rows & warm_up  # the BC term clones the expert ...
+    assert online_rows <= warm_up  # ... and the other rows are the online episode's
 
 
 def test_progress_lines_rate_eta_and_final_average(monkeypatch):
@@ -3155,6 +3327,19 @@ def test_ridge_fit_is_least_squares_at_zero_penalty_and_shrinks_with_it():
     lstsq = np.linalg.lstsq(np.column_stack([x, np.ones(50)]), noisy, rcond=None)[0]
     np.testing.assert_allclose(m.ridge_fit(x, noisy, 0.0), lstsq, atol=1e-10)
     assert np.linalg.norm(m.ridge_fit(x, y, 1e4)[:3]) < 0.1 * np.linalg.norm(w_true)
+
+
+def test_ridge_fit_leaves_the_bias_unpenalised():
+    """With a large offset in x and y, the penalised fit equals the closed form on centred data:
+    w = (Xc'Xc + lambda I)^-1 Xc'yc, bias = mean(y) - mean(x) w (a penalised bias would shrink to 0)."""
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(40, 3)) + [5.0, -3.0, 2.0]
+    y = x @ np.array([1.0, -2.0, 0.5]) + 200.0 + rng.normal(size=40)
+    penalty = 30.0
+    xc, yc = x - x.mean(0), y - y.mean()
+    w = np.linalg.solve(xc.T @ xc + penalty * np.eye(3), xc.T @ yc)
+    np.testing.assert_allclose(m.ridge_fit(x, y, penalty), [*w, y.mean() - x.mean(0) @ w], rtol=1e-9)
+    assert np.linalg.norm(w) < 0.9 * np.linalg.norm([1.0, -2.0, 0.5])  # the penalty does shrink w
 
 
 def synthetic_states(episodes=8, length=10):

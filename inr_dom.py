@@ -153,6 +153,7 @@ class Tasks:  # tasks (Sec. IV-A)
     pole_radius: float = 0.01  # disentanglement poles [m]
     pole_height: float = 0.03  # [m]
     loop_stretch: float = 1.15  # band length around the poles / rest length
+    tear_height: float = 0.08  # the tear baseline drags the band at this height [m]
 
 
 @dataclass
@@ -667,18 +668,6 @@ class Obstacle:
     def footprint_distance(self, xy: np.ndarray) -> np.ndarray:
         """Signed x-y distance (n,) from points xy (n, 2) to the footprint (negative inside)."""
         return footprint_distances(xy, Footprints.of([self]))[:, 0]
-
-    def push_out(self, xy: np.ndarray, clearance: float) -> np.ndarray:
-        """The point xy (2,) moved to the nearest place at least `clearance` outside the footprint."""
-        d = self.footprint_distance(xy[None])[0]
-        if d >= clearance:
-            return xy
-        eps = 1e-6
-        grad = np.array([(self.footprint_distance((xy + e)[None])[0] - d) / eps
-                         for e in (np.array([eps, 0.0]), np.array([0.0, eps]))])
-        norm = np.linalg.norm(grad)
-        grad = grad / norm if norm > 0 else np.array([1.0, 0.0])
-        return xy + (clearance - d) * grad
 
 
 @dataclass(frozen=True)
@@ -1307,12 +1296,7 @@ class SimGripper(VelocityInterface):
     def integrate(self, dt: float):
         """Advance the pose by the clamped twist for one physics step."""
         lo, hi = np.array(self.cfg.workspace_lo), np.array(self.cfg.workspace_hi)
-        target = np.clip(self.position + self.v * dt, lo, hi)
-        clearance = self.cfg.gripper_radius + (self.sim.r if self.closed else 0.0)
-        if (footprint_distances(target[None, :2], self.sim.footprints) < clearance).any():
-            for o in self.sim.obstacles:  # the jaws never enter an obstacle below its top
-                if target[2] - (self.sim.r if self.closed else 0.0) < o.z_top:
-                    target[:2] = o.push_out(target[:2], clearance)
+        target = self.stop_at_obstacles(np.clip(self.position + self.v * dt, lo, hi))
         self.body.velocity = tuple((target[:2] - self.position[:2]) / dt)
         self.position = target
         if self.w.any():
@@ -1332,6 +1316,29 @@ class SimGripper(VelocityInterface):
         mask = BAND if (low and not self.closed) else 0
         if self.shape.filter.mask != mask:
             self.shape.filter = pymunk.ShapeFilter(categories=self.GRIPPER_BIT, mask=mask)
+
+    def obstacle_depths(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """How deep the jaws at tip p (3,) are in each obstacle: (into its footprint, below its top),
+        each (k,) and positive only inside; the closed jaws reach r beyond the tip."""
+        reach = self.sim.r if self.closed else 0.0
+        into = self.cfg.gripper_radius + reach - footprint_distances(p[None, :2], self.sim.footprints)[0]
+        return into, self.sim._tops - (p[2] - reach)
+
+    def stop_at_obstacles(self, target: np.ndarray) -> np.ndarray:
+        """The jaws stop on an obstacle's top or at its side, never move into it below its top: the
+        commanded move, else it stopped in z, else in x-y, else none (so never faster than v_max)."""
+        here, eps = self.position, 1e-12
+        into, below = self.obstacle_depths(target)
+        if not ((into > eps) & (below > eps)).any():
+            return target
+        into_now, below_now = self.obstacle_depths(here)
+        z_top = np.max(self.sim._tops[into > eps]) + (self.sim.r if self.closed else 0.0)
+        for p in (np.r_[target[:2], max(target[2], min(z_top, here[2]))], np.r_[here[:2], target[2]]):
+            into, below = self.obstacle_depths(p)
+            clear = (into <= eps) | (below <= eps)  # outside the footprint or above the top
+            if (clear | ((into <= into_now + eps) & (below <= below_now + eps))).all():
+                return p  # clear of every obstacle, or (stuck in one) no deeper in any
+        return here.copy()
 
     def after_physics_step(self):
         """Run one pending jaw event, if the held particles clear every obstacle; else say why not."""
@@ -1653,7 +1660,8 @@ class DepthCamera:
 # Success is one predicate per task read from the simulator's state, not CD <= delta (a cloud cannot
 # tell a +k from a -k twist: README, Deviations); it also needs the jaws open, nothing held and the
 # band at rest, so that a success lasts. The reward is Eq. (5) with that indicator; success ends the
-# episode. Sealing's start (`seal_arc`) and installation's rounded rim deviate: README, Deviations.
+# episode; a guard (NaN, over-stretch, topology) ends it as a failure that charges its CD for every
+# step left, so that breaking the band never pays (README, "The simulator and the tasks"). Sealing's start (`seal_arc`) and installation's rounded rim deviate: README, Deviations.
 
 import gymnasium
 from gymnasium import spaces
@@ -1692,6 +1700,7 @@ class BandTaskEnv(gymnasium.Env):
             "points": spaces.Box(-bound, bound, (cfg.n_points, 3), np.float32)})
         self.action_space = spaces.Box(-1.0, 1.0, (len(self.action_names),), np.float32)
         self.sim: BandSim | None = None
+        self.ended: str | None = None  # why the episode ended (success, a guard, the time limit)
         self.delta = getattr(cfg, f"delta_{self.task}")  # the paper's CD check (reported only)
         self._goal_cache: dict = {}  # (band, obstacles) -> settled goal centres
 
@@ -1753,9 +1762,11 @@ class BandTaskEnv(gymnasium.Env):
         self.sim.gripper.body.position = tuple(start[:2])
         self.goal_centres = self.settled_goal(band, obstacles, goal)
         self.p_des = self._cloud(self.goal_centres)
-        self.t = 0
+        self.t, self.ended = 0, None
         obs = self._observation()
-        return obs, self._info(obs)
+        info = self._info(obs)
+        self.cd_start = info["cd"]  # what a guard charges at least (reward_guard)
+        return obs, info
 
     def step(self, action):
         a = np.asarray(action, dtype=np.float64)
@@ -1766,17 +1777,34 @@ class BandTaskEnv(gymnasium.Env):
             raise ValueError(f"the action contains NaN or inf: {a}")
         if self.sim is None:
             raise RuntimeError("call reset() before step()")
+        if self.ended:
+            raise RuntimeError(f"the episode has ended ({self.ended}): call reset() before step()")
         a = np.clip(a, -1.0, 1.0)
         v, w = self._to_command(a)
         self.sim.gripper.command(v, w, bool(a[-1] > 0))
-        reason = self.sim.step()
+        guard = self.sim.step()
         self.t += 1
         obs = self._observation()
         info = self._info(obs)
         reward = reward_eq5(info["success"], info["cd"], self.cfg.reward_alpha)
-        terminated = info["success"]
-        truncated = self.t >= self.cfg.max_episode_steps or reason is not None
+        if guard:  # an absorbing failure, stored as terminal: the critic does not bootstrap past it
+            reward = reward_guard(info["cd"], self.cd_start, self.cfg.reward_alpha,
+                                  self.cfg.max_episode_steps - self.t + 1)
+        terminated = info["success"] or guard is not None
+        truncated = not terminated and self.t >= self.cfg.max_episode_steps
+        self.ended = ("success" if info["success"] else guard.split(":")[0] if guard
+                      else "time limit" if truncated else None)
         return obs, reward, terminated, truncated, info
+
+    def success_holds(self, steps: int) -> bool:
+        """After a success: whether it still holds through `steps` control steps of the band left alone
+        (jaws open and still); no reward, so the episode's return is untouched."""
+        self.sim.gripper.command(np.zeros(3), np.zeros(3), False)
+        for _ in range(steps):
+            self.sim.step()
+            if not self.success(self.task_state()):
+                return False
+        return True
 
     def _cloud(self, centres: np.ndarray) -> np.ndarray:
         return self.camera.observe(centres, self.sim.r, self.sim.obstacles,
@@ -1803,6 +1831,13 @@ class BandTaskEnv(gymnasium.Env):
 def reward_eq5(success: bool, cd: float, alpha: float) -> float:
     """Eq. (5), R = 100 1[success] - alpha CD, with the task's success predicate as the indicator."""
     return 100.0 * float(success) - alpha * cd
+
+
+def reward_guard(cd: float, cd_start: float, alpha: float, steps_left: int) -> float:
+    """A guard's ending (NaN, over-stretch, topology): Eq. (5)'s indicator at -1 and, for this step and
+    every one left, the worse of the broken band's CD and the start's, so that a break never returns
+    more than leaving the band where it broke, nor than a band put back as it began (README)."""
+    return -100.0 - alpha * max(cd, cd_start) * steps_left
 
 
 VIEW_HALF = 0.2  # pictures show the table this many metres either side of the origin
@@ -2232,10 +2267,7 @@ def run_episode(env, policy_factory: Callable, cfg: Config, seed: int, frames: b
             pictures.append(env.render())
         if terminated or truncated:
             break
-    held = info["success"]
-    idle = do_nothing_policy(env)
-    for _ in range(cfg.task_hold_steps if held else 0):
-        held = held and env.step(idle(obs))[4]["success"]
+    held = info["success"] and env.unwrapped.success_holds(cfg.task_hold_steps)
     return {"steps": steps, "return": ret, **info, "held": bool(held)}, pictures
 
 
@@ -2311,12 +2343,32 @@ def random_policy(env) -> Callable:
     return lambda obs: env.action_space.sample()
 
 
-BASELINES = {"expert": expert_policy, "random": random_policy, "do-nothing": do_nothing_policy}
+class TearPolicy(ScriptedExpert):
+    """A breaker, to show that a guard's ending never pays: grasp the particle nearest the band's
+    centroid, lift it and drag it outward at full speed until the band overstretches."""
+
+    def action(self, v, close, yaw):
+        return EXPERTS[self.env.task].action(self, v, close, yaw)  # the task's own action layout
+
+    def replan(self, sim):
+        here, xy = sim.gripper.position, sim.xy()
+        centroid, lift = xy.mean(axis=0), self.env.cfg.tear_height
+        if sim.gripper.closed:  # to the workspace's edge, straight away from the centroid
+            away = here[:2] - centroid
+            far = centroid + 2 * self.env.cfg.workspace_hi[0] * away / max(np.linalg.norm(away), 1e-9)
+            return [move([far[0], far[1], lift], True)]
+        i = int(np.argmin(np.linalg.norm(xy - centroid, axis=1)))
+        return [move([here[0], here[1], lift], False), move([xy[i, 0], xy[i, 1], lift], False),
+                move([xy[i, 0], xy[i, 1], sim.z[i]], False), move([xy[i, 0], xy[i, 1], sim.z[i]], True)]
+
+
+BASELINES = {"expert": expert_policy, "random": random_policy, "do-nothing": do_nothing_policy,
+             "tear": TearPolicy}
 
 
 def report_rollouts(task: str, policy: str, episodes: int, cfg: Config, out_dir: str = "runs",
                     render: bool = False) -> dict:
-    """`--task T --expert N` / `--random N` / `--do-nothing N`: the baseline's summary, printed."""
+    """`--task T --expert N` / `--random N` / `--do-nothing N` / `--tear N`: the summary, printed."""
     t0 = time.perf_counter()
     results, frames = run_episodes(task, BASELINES[policy], episodes, cfg, seed=cfg.seed,
                                    frames_of_first=render, log=print)
@@ -2327,7 +2379,7 @@ def report_rollouts(task: str, policy: str, episodes: int, cfg: Config, out_dir:
     truncations = [r["truncation"].split(":")[0] for r in results if r["truncation"]]
     if truncations:
         counts = {k: truncations.count(k) for k in sorted(set(truncations))}
-        print(f"  simulator truncations (episodes ended early by the simulator's guards): {counts}")
+        print(f"  guards (episodes ended early, as failures, by the simulator's guards): {counts}")
     if render and frames:
         env = make_env(task, cfg, render_mode="ansi")
         env.reset(seed=cfg.seed)
@@ -5200,6 +5252,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--random", type=int, metavar="N", help="the same for a uniform random policy")
     p.add_argument("--do-nothing", type=int, metavar="N", help="the same for a policy that keeps "
                    "the jaws open and does not move")
+    p.add_argument("--tear", type=int, metavar="N", help="the same for a policy that drags the band "
+                   "until it overstretches (a guard's ending never pays)")
     p.add_argument("--render", action="store_true", help="with a baseline flag: print the first "
                    "episode's start as text and write a picture strip of it under runs/")
     p.add_argument("--bench", choices=["sim", "profile"], help="sim: simulator, observation, SAC-update and "

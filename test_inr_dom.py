@@ -821,6 +821,21 @@ def test_speed_and_workspace_clamps():
     assert g.position[2] == pytest.approx(CFG.workspace_lo[2])
 
 
+def tip_path(sim, v, close, physics_steps):
+    """The tip after each physics step (physics_steps, 3) under the constant command v, jaws `close`."""
+    sim.gripper.command(np.asarray(v, dtype=float), np.zeros(3), close)
+    path = []
+    for _ in range(physics_steps):
+        sim.physics_step()
+        path.append(sim.gripper.position.copy())
+    return np.array(path)
+
+
+def assert_never_faster_than_v_max(start, path):
+    jumps = np.linalg.norm(np.diff(np.vstack([start, path]), axis=0), axis=1)
+    assert jumps.max() <= CFG.v_max * CFG.dt + 1e-12
+
+
 def test_gripper_is_kept_out_of_obstacles():
     pole = m.Obstacle("cylinder", (0.1, 0.0), radius=0.02, z_top=0.05)
     sim = m.BandSim(m.BAND_TYPES[0], [pole], CFG)
@@ -829,6 +844,48 @@ def test_gripper_is_kept_out_of_obstacles():
     for _ in range(20):
         sim.step()
         assert pole.footprint_distance(sim.gripper.position[None, :2])[0] >= CFG.gripper_radius - 1e-9
+
+
+def test_jaws_lowered_onto_an_obstacle_top_stop_on_it_without_a_jump():
+    """Closed jaws over a pole's edge, lowered at full speed, stop with their reach r on the top and
+    never move sideways: pushing them out of the footprint moved the tip up to 82 mm in 5 ms."""
+    pole = m.Obstacle("cylinder", (0.0, 0.0), radius=0.02, z_top=0.03)
+    sim = m.BandSim(m.BAND_TYPES[0], [pole], CFG)
+    start = np.array([0.015, 0.0, 0.05])  # over the top, 5 mm inside its edge
+    sim.gripper.position[:] = start
+    path = tip_path(sim, [0.0, 0.0, -CFG.v_max], True, 60)
+    assert_never_faster_than_v_max(start, path)
+    np.testing.assert_allclose(path[-1], [0.015, 0.0, pole.z_top + sim.r], atol=1e-12)
+
+
+def test_jaws_driven_into_an_obstacle_side_stop_there_and_climb_over_it():
+    """Open jaws driven diagonally into a box's side below its top: x-y stops within a step of the
+    jaws' clearance while z goes on, and once above the top the tip crosses over it; never faster than v_max."""
+    box = m.Obstacle("box", (0.1, 0.0), half_size=(0.02, 0.02), z_top=0.02)
+    sim = m.BandSim(m.BAND_TYPES[0], [box], CFG)
+    start = np.array([0.07, 0.0, 0.0])
+    sim.gripper.position[:] = start
+    v = CFG.v_max * np.array([1.0, 0.0, 1.0]) / math.sqrt(2)
+    path = tip_path(sim, v, False, 60)
+    assert_never_faster_than_v_max(start, path)
+    gap = box.footprint_distance(path[:, :2])
+    below = path[:, 2] < box.z_top
+    assert (gap[below] >= CFG.gripper_radius - 1e-12).all()  # never inside while below the top
+    assert (gap[below] < CFG.gripper_radius + CFG.v_max * CFG.dt).sum() > 10  # it stopped at the side
+    assert gap[-1] < 0 and path[-1, 2] > box.z_top  # and then went over it
+
+
+def test_jaws_closed_against_a_wall_back_out_but_never_press_deeper():
+    """Closing next to a wall puts the jaws' reach inside it: the tip then moves only away from the
+    wall or up (no deeper, no jump); toward the wall it stays where it is."""
+    box = m.Obstacle("box", (0.1, 0.0), half_size=(0.02, 0.02), z_top=0.02)
+    sim = m.BandSim(m.BAND_TYPES[0], [box], CFG)
+    start = np.array([0.075, 0.0, 0.0])  # 5 mm from the side: clear open, inside by r - 1 mm closed
+    sim.gripper.position[:] = start
+    np.testing.assert_array_equal(tip_path(sim, [CFG.v_max, 0.0, 0.0], True, 5)[-1], start)
+    path = tip_path(sim, [-CFG.v_max, 0.0, 0.0], True, 10)
+    assert_never_faster_than_v_max(start, path)
+    assert path[-1, 0] == pytest.approx(start[0] - 10 * CFG.v_max * CFG.dt)
 
 
 class FakeRobot:
@@ -3213,7 +3270,7 @@ def test_yaw_one_way_and_back_leaves_no_crossing():
 # --------------------------------------------------------------------------------------------------
 # Six bugs the suite once let through, each planted by hand against its test
 # --------------------------------------------------------------------------------------------------
-def test_time_limit_and_guards_truncate_and_only_success_terminates():
+def test_the_time_limit_truncates_and_a_guard_or_a_success_terminates():
     env = m.make_env("sealing", CFG.replace(max_episode_steps=2))
     env.reset(seed=0)
     idle = m.do_nothing_policy(env)(None)
@@ -3221,10 +3278,56 @@ def test_time_limit_and_guards_truncate_and_only_success_terminates():
     assert env.step(idle)[2:4] == (False, True)  # the time limit: truncated, not terminated
     env.reset(seed=0)
     env.sim.truncation = "overstretch: planted"
-    assert env.step(idle)[2:4] == (False, True)  # a guard: truncated, not terminated
+    assert env.step(idle)[2:4] == (True, False)  # a guard: an absorbing failure, terminated
     env = goal_state_env("sealing")
     env.t = 0
     assert env.step(idle)[2:4] == (True, False)  # success: terminated
+
+
+def test_a_guard_charges_the_worse_of_its_cd_and_the_starts_for_every_step_left():
+    """R = -100 - alpha max(CD, CD_0) (T - t + 1) at a guard, by hand, at the 4th step of 10."""
+    cfg = CFG.replace(max_episode_steps=10)
+    env = m.make_env("disentanglement", cfg)
+    _, info0 = env.reset(seed=0)
+    idle = m.do_nothing_policy(env)(None)
+    for _ in range(3):
+        env.step(idle)
+    env.sim.truncation = "overstretch: planted"
+    _, reward, terminated, truncated, info = env.step(idle)
+    assert (terminated, truncated) and not info["success"]
+    worse = max(info["cd"], info0["cd"])
+    assert info["cd"] != info0["cd"]
+    assert reward == pytest.approx(-100.0 - cfg.reward_alpha * worse * (10 - 4 + 1), rel=1e-12)
+    assert m.reward_guard(0.002, 0.001, 100.0, 7) == pytest.approx(-100 - 100 * 0.002 * 7)
+    assert m.reward_guard(0.001, 0.002, 100.0, 7) == pytest.approx(-100 - 100 * 0.002 * 7)
+
+
+@pytest.mark.parametrize("task", m.TASKS)
+def test_tearing_the_band_returns_less_than_doing_nothing(task):
+    """The tear baseline drags the band until it overstretches: its return is below doing nothing's on
+    the same seed (a guard that only stopped the per-step CD paid it to break the band)."""
+    seed = {"sealing": 90_004, "installation": 90_004, "disentanglement": 90_001}[task]
+    (tear,), _ = m.run_episodes(task, m.TearPolicy, 1, CFG, seed=seed)
+    assert tear["truncation"].startswith("overstretch") and tear["steps"] < 60
+    (idle,), _ = m.run_episodes(task, m.do_nothing_policy, 1, CFG, seed=seed)
+    assert tear["return"] < idle["return"]
+
+
+@pytest.mark.parametrize("ending", ["success", "guard", "time limit"])
+def test_a_step_after_the_episode_ended_raises_until_reset(ending):
+    env = goal_state_env("sealing") if ending == "success" else m.make_env("sealing", CFG)
+    if ending != "success":
+        env.reset(seed=0)
+    env.t = CFG.max_episode_steps - 1 if ending == "time limit" else 0
+    if ending == "guard":
+        env.sim.truncation = "overstretch: planted"
+    idle = m.do_nothing_policy(env)(None)
+    env.step(idle)
+    reason = "overstretch" if ending == "guard" else ending
+    with pytest.raises(RuntimeError, match=f"ended \\({reason}\\).*reset"):
+        env.step(idle)
+    env.reset(seed=0)
+    assert env.step(idle)[2:4] == (False, False)
 
 
 def test_eikonal_term_is_the_mean_over_all_queries():

@@ -41,6 +41,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
+from functools import partial
 from pathlib import Path
 from typing import ClassVar
 
@@ -222,6 +223,7 @@ class Reporting:  # how Stage I reports and is scored: no trained weight depends
     pretrain_log_every: int = 100  # progress line + metrics record every this many steps
     pretrain_ckpt_every: int = 250  # checkpoint every this many steps (and at the end / Ctrl-C)
     data_cache_dir: str = "runs/data"  # one .npz per band type, keyed by the config
+    demo_cache_dir: str = "runs/demos"  # one .npz per task's demonstrations, keyed by the config
     extract_candidates: int = 32  # candidate points per requested surface point (extraction)
     extract_iters: int = 10  # Newton projections x <- x - f grad f / |grad f|^2
     extract_tol: float = 2e-3  # keep projected points with |f| below this (normalised units)
@@ -262,9 +264,11 @@ class StageII:  # Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A)
     replay_capacity_episodes: int = 200  # whole episodes kept; the oldest is dropped
     replay_points_dtype: str = "float32"  # storage dtype of point clouds ("float16" halves memory)
     rlpd_demo_fraction: float = 0.5  # share of each batch drawn from demonstrations (RLPD)
-    ft_warmup: int = 1_000  # random-action steps before the first update
-    ft_demos: int = 20  # scripted-expert demonstrations mixed into batches (RLPD; 0 = pure SAC)
-    ft_demo_seed: int = 50_000  # seeds of the demonstration episodes
+    ft_warmup: int = 1_000  # random-action steps before the first update, without a cloned start
+    ft_demos: int = 200  # successful expert demonstrations (RLPD; README, Deviations; 0 = pure SAC)
+    ft_demo_seed: int = 50_000  # first seed of the demonstration episodes
+    ft_bc_steps: int = 2_000  # behaviour-cloned start: updates on the demos before acting (0: warm-up)
+    privileged_nodes: int = 16  # the privileged row's state: centres resampled along the band
 
 
 @dataclass
@@ -280,6 +284,7 @@ class Figures:  # figures (`--experiment figures`)
     fig_dir: str = "runs/figures"  # where figures.json and the PNGs go
     fig_episodes: int = 16  # held-out expert episodes of the latent map and probe (T = -2, -1, 1, 2 in turn)
     fig_probe_ridge: float = 100.0  # ridge penalty of the probe's read-outs (standardised z)
+    probe_pairs: int = 100  # mirror pairs of disentanglement starts (+k, -k) for the twist-sign read-out
     fig_band: tuple = (0.08, 0.015)  # (d_ID, d_CSD) [m] of the reconstruction panel: no training type
 
 
@@ -1813,6 +1818,12 @@ class BandTaskEnv(gymnasium.Env):
     def _observation(self) -> dict:
         return {"proprio": self.sim.gripper.proprio(), "points": self._cloud(self.sim.centres())}
 
+    def true_state(self) -> np.ndarray:
+        """What no camera sees, for the `privileged` reference row: `privileged_nodes` centres resampled
+        along the band from particle 0, the twist count T and whether a particle is held. (3 nodes + 2,)"""
+        nodes = resample_closed_polyline(self.sim.centres(), self.cfg.privileged_nodes)  # (nodes, 3)
+        return np.r_[nodes.ravel(), self.sim.twist_count, float(self.sim.held.any())].astype(np.float32)
+
     def _info(self, obs) -> dict:
         cd = float(chamfer_distance(obs["points"], self.p_des))
         state = self.task_state()
@@ -2254,8 +2265,8 @@ def do_nothing_policy(env) -> Callable:
     return lambda obs: idle
 
 
-def run_episode(env, policy_factory: Callable, cfg: Config, seed: int, frames: bool = False):
-    """One seeded episode -> (result, a picture every 10th step if `frames`). After a success the
+def run_episode(env, policy_factory: Callable, cfg: Config, seed: int, frames: int = 0):
+    """One seeded episode -> (result, a picture every `frames`-th step, from the first). After a success the
     band is left alone `task_hold_steps` idle steps; `held` says whether success held throughout."""
     obs, info = env.reset(seed=seed)
     policy = policy_factory(env)
@@ -2263,7 +2274,7 @@ def run_episode(env, policy_factory: Callable, cfg: Config, seed: int, frames: b
     while True:
         obs, r, terminated, truncated, info = env.step(policy(obs))
         ret, steps = ret + r, steps + 1
-        if frames and steps % 10 == 1:
+        if frames and steps % frames == 1 % frames:
             pictures.append(env.render())
         if terminated or truncated:
             break
@@ -2282,7 +2293,7 @@ def run_episodes(task: str, policy_factory: Callable, episodes: int, cfg: Config
     """Roll out episodes seed, seed + 1, ... (each in a fresh env) across `resolve_workers(cfg)`
     processes (a picklable policy_factory then); returns per-episode results (and frames of the
     first). Each episode depends on its seed only, so the results do not depend on the workers."""
-    jobs = [(task, policy_factory, cfg, seed + e, frames_of_first and e == 0) for e in range(episodes)]
+    jobs = [(task, policy_factory, cfg, seed + e, 10 if frames_of_first and e == 0 else 0) for e in range(episodes)]
     results, frames = [], []
     progress = Progress(episodes, cfg.log_every_s, log, unit="episode") if log else None
     for result, pictures in parallel_map(_episode_job, jobs, min(resolve_workers(cfg), episodes)):
@@ -2320,21 +2331,46 @@ def rollout_summary_line(summary: dict) -> str:
     return f"{line}, {state}" if state else line
 
 
-def write_png(path, img: np.ndarray) -> None:
-    """Write an RGB uint8 image (H, W, 3) as a PNG with the standard library only."""
+def write_png(path, img, fps: int = 10) -> None:
+    """Write an RGB uint8 image (H, W, 3) as a PNG, or a list of them as an animated PNG (APNG, `fps`
+    frames a second, looping), with the standard library only."""
     import struct
     import zlib
 
-    h, w, _ = img.shape
-    raw = b"".join(b"\x00" + img[y].tobytes() for y in range(h))  # filter byte 0 per row
+    frames = img if isinstance(img, list) else [img]
+    h, w, _ = frames[0].shape
 
     def chunk(kind, data):
         body = kind + data
         return struct.pack(">I", len(data)) + body + struct.pack(">I", zlib.crc32(body) & 0xFFFFFFFF)
 
+    def pixels(frame):  # filter byte 0 per row
+        return zlib.compress(b"".join(b"\x00" + frame[y].tobytes() for y in range(h)), 6)
+
+    out, seq = [b"\x89PNG\r\n\x1a\n", chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))], 0
+    animated = len(frames) > 1
+    if animated:
+        out.append(chunk(b"acTL", struct.pack(">II", len(frames), 0)))  # 0 plays: loop forever
+    for k, frame in enumerate(frames):
+        if animated:  # frame control: the whole picture, shown 1 / fps s
+            out.append(chunk(b"fcTL", struct.pack(">IIIIIHHBB", seq, w, h, 0, 0, 1, fps, 0, 0)))
+            seq += 1
+        if k == 0:
+            out.append(chunk(b"IDAT", pixels(frame)))
+        else:
+            out.append(chunk(b"fdAT", struct.pack(">I", seq) + pixels(frame)))
+            seq += 1
     with open(path, "wb") as f:
-        f.write(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
-                + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+        f.write(b"".join(out) + chunk(b"IEND", b""))
+
+
+def write_episode_animation(task: str, policy_factory: Callable, cfg: Config, out_dir: str) -> str:
+    """One test episode (seed cfg.eval_seed), every other step seen from above, as an animated PNG."""
+    env = make_env(task, cfg, render_mode="rgb_array")
+    _, pictures = run_episode(env, policy_factory, cfg, cfg.eval_seed, frames=2)
+    path = os.path.join(out_dir, "test_episode.png")
+    write_png(path, pictures, fps=5)
+    return path
 
 
 def random_policy(env) -> Callable:
@@ -3734,9 +3770,8 @@ class EpisodeRecorder:
     """Collects one episode step by step; `arrays()` gives EpisodeReplay.add_episode's arguments."""
 
     def __init__(self, obs0: dict):
-        self._has_points = "points" in obs0
-        self.proprio = [np.asarray(obs0["proprio"], dtype=np.float32)]
-        self.points = [np.asarray(obs0["points"], dtype=np.float32)] if self._has_points else []
+        self.observed = {k: [np.asarray(obs0[k], dtype=np.float32)] for k in ("proprio", "points", "state")
+                         if k in obs0}  # "state": the privileged row's (BandTaskEnv.true_state)
         self.actions: list[np.ndarray] = []
         self.rewards: list[float] = []
         self.terminated: list[bool] = []
@@ -3745,21 +3780,20 @@ class EpisodeRecorder:
         self.actions.append(np.asarray(action, dtype=np.float32))
         self.rewards.append(float(reward))
         self.terminated.append(bool(terminated))
-        self.proprio.append(np.asarray(next_obs["proprio"], dtype=np.float32))
-        if self._has_points:
-            self.points.append(np.asarray(next_obs["points"], dtype=np.float32))
+        for k, seq in self.observed.items():
+            seq.append(np.asarray(next_obs[k], dtype=np.float32))
 
     def __len__(self) -> int:
         return len(self.actions)
 
-    def arrays(self) -> dict:
-        return {
-            "proprio": np.stack(self.proprio),  # (T + 1, P)
-            "points": np.stack(self.points) if self._has_points else None,  # (T + 1, N_p, 3)
-            "actions": np.stack(self.actions),  # (T, A)
-            "rewards": np.asarray(self.rewards, dtype=np.float32),  # (T,)
-            "terminated": np.asarray(self.terminated, dtype=bool),  # (T,)
-        }
+    def arrays(self, state: bool = False) -> dict:
+        """EpisodeReplay.add_episode's arguments; with `state`, the privileged state too."""
+        out = {"proprio": np.stack(self.observed["proprio"]),  # (T + 1, P)
+               "points": np.stack(self.observed["points"]) if "points" in self.observed else None,  # (T + 1, N_p, 3)
+               "actions": np.stack(self.actions),  # (T, A)
+               "rewards": np.asarray(self.rewards, dtype=np.float32),  # (T,)
+               "terminated": np.asarray(self.terminated, dtype=bool)}  # (T,)
+        return {**out, "state": np.stack(self.observed["state"])} if state else out  # (T + 1, S)
 
 
 class EpisodeReplay:
@@ -4069,6 +4103,7 @@ class SACAgent:
             self.cl_opt = torch.optim.Adam(self.encoder.parameters(), lr=cfg.cl_lr) if self.has_encoder else None
             self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.sac_lr_actor)
             self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.sac_lr_alpha)
+        self.bc_opt = None  # the `bc` row's optimiser, made at its first clone_step
         self.target_entropy = -float(action_dim)  # -|A|
         self.generator = torch.Generator().manual_seed(seed)  # on the CPU: a checkpoint loads on any device
         self.n_updates = 0
@@ -4149,6 +4184,37 @@ class SACAgent:
             loss = loss + self.cfg.sac_bc_weight * q.abs().mean().detach() * bc
         return loss, logp
 
+    def clone_step(self, batch: dict, through_encoder: bool = False) -> dict:
+        """One step of the behaviour-cloned start on demonstration rows: the actor's tanh(mean) regresses
+        the demo actions, mean_A (tanh(mean) - a)^2, on a detached z, while the critic (owning the encoder,
+        Sec. III-C) learns the demos by offline TD, so its first online targets agree with the actor.
+        through_encoder (the `bc` row): no critic, and the BC loss trains the encoder too."""
+        t = self._tensors(batch)
+        logs = {}
+        if through_encoder:
+            z = self._z(self.encoder, t["points"]) if self.has_encoder else None
+        else:
+            critic_loss, z = self.critic_loss(t)
+            self.critic_opt.zero_grad()
+            critic_loss.backward()
+            self.critic_opt.step()
+            ema_update(self.critic_target, self.critic, 1.0 - self.cfg.sac_tau)
+            if self.has_encoder:
+                ema_update(self.encoder_target, self.encoder, self.cfg.cl_momentum)
+                z = z.detach()
+            logs["critic_loss"] = critic_loss.item()
+        x = t["proprio"] if z is None else torch.cat([t["proprio"], z], dim=-1)
+        bc = (torch.tanh(self.actor(x)[0]) - t["actions"]).pow(2).mean()
+        if through_encoder and self.bc_opt is None:  # the `bc` row's: actor and encoder together
+            self.bc_opt = torch.optim.Adam([*self.actor.parameters(),
+                                            *(self.encoder.parameters() if self.has_encoder else [])],
+                                           lr=self.cfg.sac_lr_actor)
+        opt = self.bc_opt if through_encoder else self.actor_opt
+        opt.zero_grad()
+        bc.backward()
+        opt.step()
+        return {**logs, "bc_loss": bc.item()}
+
     def contrastive_loss(self, cb: dict) -> torch.Tensor:
         """InfoNCE (Eq. 6): queries by the online encoder; the keys came from the key encoder."""
         query, z_pos, z_neg = self.tensor(cb["query"]), self.tensor(cb["positive_z"]), self.tensor(cb["negative_z"])
@@ -4208,7 +4274,13 @@ class SACAgent:
 # A checkpoint is the whole state at an episode boundary; Ctrl-C saves the last one, and `--resume`
 # continues from it bit for bit (episodes are seeded by index).
 
-ABLATIONS = ("none", "no-pretrain", "no-contrastive")
+ABLATIONS = ("none", "no-pretrain", "no-contrastive", "bc", "privileged")
+PRETRAINED = ("none", "no-contrastive", "bc")  # the variants whose encoder starts from Stage I
+
+
+def cell_steps(ablation: str, cfg: Config) -> int:
+    """The online steps of a Stage II run: none for the `bc` row."""
+    return 0 if ablation == "bc" else cfg.ft_steps
 
 
 class FramedEncoder(nn.Module):
@@ -4223,17 +4295,74 @@ class FramedEncoder(nn.Module):
         return self.phi(normalise_frame(points, self.center, self.half_size))
 
 
-def record_episode(env, policy: Callable, seed: int):
-    """Roll out one seeded episode; returns (EpisodeRecorder, final info, return)."""
+def record_episode(env, policy: Callable, seed: int, state: bool = False):
+    """Roll out one seeded episode; returns (EpisodeRecorder, final info, return). With `state`, the
+    recorder also keeps the privileged state (the policy sees the observation only)."""
+    see = (lambda o: {**o, "state": env.unwrapped.true_state()}) if state else (lambda o: o)
     obs, info = env.reset(seed=seed)
-    rec, ret = EpisodeRecorder(obs), 0.0
+    rec, ret = EpisodeRecorder(see(obs)), 0.0
     while True:
         action = policy(obs)
         obs, reward, terminated, truncated, info = env.step(action)
-        rec.add(action, reward, terminated, obs)
+        rec.add(action, reward, terminated, see(obs))
         ret += reward
         if terminated or truncated:
             return rec, info, ret
+
+
+# --- demonstrations: the scripted expert's successful episodes, collected in workers and cached ----
+DEMO_FIELDS = section_fields(Simulator, Gripper, Camera, Tasks) | {"ft_demo_seed", "privileged_nodes"}
+DEMO_FORMAT_VERSION = 1  # bump when an episode's recording changes
+DEMO_KEYS = ("proprio", "points", "state", "actions", "rewards", "terminated")
+
+
+def _demo_job(job) -> tuple[dict, bool]:
+    task, cfg, seed = job
+    env = make_env(task, cfg)
+    rec, info, _ = record_episode(env, expert_policy(env), seed, state=True)
+    return rec.arrays(state=True), bool(info["success"])
+
+
+def demo_path(task: str, cfg: Config) -> Path:
+    """The cache file of `task`'s first cfg.ft_demos demonstrations, keyed by what they depend on."""
+    key = json.dumps({"version": DEMO_FORMAT_VERSION, "task": task, "n": cfg.ft_demos,
+                      "config": {k: v for k, v in asdict(cfg).items() if k in DEMO_FIELDS}},
+                     sort_keys=True, default=list)
+    return Path(cfg.demo_cache_dir) / f"{task}-{cfg.ft_demos}-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
+
+
+def load_or_collect_demos(task: str, cfg: Config, log: Callable = print) -> list[dict]:
+    """cfg.ft_demos successful expert episodes of `task` from seeds ft_demo_seed, +1, ... (a failed
+    one is skipped and counted), in `resolve_workers(cfg)` processes; cached under demo_cache_dir."""
+    path = demo_path(task, cfg)
+    if cfg.ft_demos == 0:
+        return []
+    if path.exists():
+        with np.load(path) as f:
+            lengths = f["lengths"]
+            cut = lambda k, extra: np.split(f[k], np.cumsum(lengths + extra)[:-1])
+            parts = {k: cut(k, 0 if k in ("actions", "rewards", "terminated") else 1) for k in DEMO_KEYS}
+        return [{k: parts[k][e] for k in DEMO_KEYS} for e in range(len(lengths))]
+    demos, failed, seed = [], 0, cfg.ft_demo_seed
+    progress = Progress(cfg.ft_demos, cfg.log_every_s, log, unit="demo")
+    while len(demos) < cfg.ft_demos:
+        if failed > cfg.ft_demos // 2 + 10:
+            raise ValueError(f"the {task} expert failed {failed} of its first {seed - cfg.ft_demo_seed} episodes "
+                             f"(max_episode_steps {cfg.max_episode_steps}): too few demonstrations")
+        jobs = [(task, cfg, seed + k) for k in range(cfg.ft_demos - len(demos))]
+        seed += len(jobs)
+        for episode, success in parallel_map(_demo_job, jobs, min(resolve_workers(cfg), len(jobs))):
+            demos += [episode] if success else []
+            failed += not success
+            progress(len(demos), failed=failed)
+    log(f"[demos] {len(demos)} successful expert episodes of {task} (seeds {cfg.ft_demo_seed}..{seed - 1}, "
+        f"{failed} failed and skipped) -> {path}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".tmp{os.getpid()}.npz")
+    np.savez_compressed(tmp, lengths=np.array([len(d["actions"]) for d in demos]),
+                        **{k: np.concatenate([d[k] for d in demos]) for k in DEMO_KEYS})
+    os.replace(tmp, path)
+    return demos
 
 
 class GreedyPolicy:
@@ -4241,11 +4370,11 @@ class GreedyPolicy:
     Holds CPU copies of actor and encoder, so it pickles into evaluation workers; it rebuilds an
     acting agent where it first runs."""
 
-    def __init__(self, agent: SACAgent):
+    def __init__(self, agent: SACAgent, privileged: bool = False):
         self.cfg, self.dims, self.embed = agent.cfg.replace(device="cpu"), (agent.proprio_dim, agent.action_dim), agent.embed
         self.actor = {k: v.detach().cpu().clone() for k, v in agent.actor.state_dict().items()}
         self.encoder = copy.deepcopy(agent.encoder).cpu() if agent.has_encoder else None
-        self._agent = None
+        self.privileged, self._agent = privileged, None
 
     def __getstate__(self):
         return {**self.__dict__, "_agent": None}
@@ -4255,7 +4384,8 @@ class GreedyPolicy:
             factory = None if self.encoder is None else (lambda: self.encoder)
             self._agent = SACAgent(*self.dims, self.cfg, factory, self.embed, seed=0, optimisers=False)
             self._agent.actor.load_state_dict(self.actor)
-        return lambda obs: self._agent.act(obs, deterministic=True)
+        view = privileged_view(env) if self.privileged else (lambda obs: obs)
+        return lambda obs: self._agent.act(view(obs), deterministic=True)
 
 
 def evaluate_policy(task: str, policy_factory: Callable, cfg: Config, episodes: int, seed: int,
@@ -4309,7 +4439,7 @@ def load_checkpoint(path: str, cfg: Config, kind: str, run: dict | None = None) 
     if kind == STAGE1_KIND:  # a resumed Stage I may run longer; it reads no task or Stage II field
         free = lambda k: k not in STAGE1_FIELDS or k == "pretrain_steps"
     else:  # -p trains no Stage I: a -p run ignores the Stage I fields
-        unread = STAGE1_ONLY if kind.endswith("-no-pretrain") else frozenset()
+        unread = STAGE1_ONLY if kind.split("-", 2)[2] not in PRETRAINED else frozenset()
         free = lambda k: k in STAGE2_RESUME_FREE or k in unread
     theirs, ours = state["config"], asdict(cfg)
     diffs = [f"{k}: checkpoint {theirs.get(k, '<absent>')!r}, now {ours[k]!r}"
@@ -4396,37 +4526,67 @@ def check_stage2_config(cfg: Config) -> None:
                          "and replay_capacity_episodes >= 1, replay_points_dtype 'float32' or 'float16'")
 
 
+def privileged_view(env) -> Callable:
+    """The `privileged` row's observation: s^p and the simulator's true state, no camera."""
+    return lambda obs: {"proprio": np.r_[obs["proprio"], env.unwrapped.true_state()].astype(np.float32)}
+
+
+def demo_replay(demos: list[dict], cfg: Config, privileged: bool, action_dim: int) -> EpisodeReplay:
+    """The demonstrations as a replay buffer of the agent's observations (all of them kept)."""
+    proprio_dim = PROPRIO_DIM + (3 * cfg.privileged_nodes + 2 if privileged else 0)
+    buf = EpisodeReplay(max(len(demos), 1), proprio_dim, action_dim, None if privileged else cfg.n_points,
+                        cfg.replay_points_dtype)
+    for d in demos:
+        seen = ({"proprio": np.concatenate([d["proprio"], d["state"]], 1)} if privileged
+                else {"proprio": d["proprio"], "points": d["points"]})
+        buf.add_episode(**seen, actions=d["actions"], rewards=d["rewards"], terminated=d["terminated"])
+    return buf
+
+
+def clone_demos(agent: SACAgent, demos: EpisodeReplay, cfg: Config, rng: np.random.Generator,
+                through_encoder: bool, log: Callable) -> dict:
+    """The behaviour-cloned start (README, Deviations): cfg.ft_bc_steps clone steps on demo batches."""
+    progress, logs = Progress(cfg.ft_bc_steps, cfg.log_every_s, log, unit="clone step"), {}
+    for k in range(1, cfg.ft_bc_steps + 1):
+        logs = agent.clone_step(demos.sample_transitions(cfg.sac_batch_size, rng), through_encoder)
+        progress(k, **logs)
+    progress(cfg.ft_bc_steps, force=True, **logs)
+    return logs
+
+
 def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "runs",
               encoder_state: dict | None = None, resume: bool = False, log: Callable = print) -> dict:
-    """Stage II: SAC + InfoNCE fine-tuning on `task` for cfg.ft_steps environment steps, then the
-    evaluation. Returns the metrics; writes metrics.jsonl and checkpoint.pt under out_dir."""
+    """Stage II: the behaviour-cloned start, then SAC + InfoNCE fine-tuning on `task` for cfg.ft_steps
+    environment steps (none for the `bc` row), then the evaluation. Returns the metrics; writes
+    metrics.jsonl, checkpoint.pt, result.json and a test episode's animation under out_dir."""
     if ablation not in ABLATIONS:
         raise ValueError(f"unknown ablation {ablation!r}; valid: {', '.join(ABLATIONS)}")
     check_stage2_config(cfg)
-    if ablation != "no-pretrain" and encoder_state is None:
+    if ablation in PRETRAINED and encoder_state is None:
         raise ValueError("fine-tuning with pre-training needs the Stage I encoder state")
     torch.manual_seed(cfg.seed)
     env = make_env(task, cfg)
-    action_dim = env.action_space.shape[0]
+    action_dim, privileged = env.action_space.shape[0], ablation == "privileged"
+    view = privileged_view(env) if privileged else (lambda obs: obs)
 
     def encoder_factory():
         encoder = FramedEncoder(cfg)
-        if ablation != "no-pretrain":
+        if ablation in PRETRAINED:
             encoder.phi.load_state_dict(encoder_state)
         return encoder.eval()  # embeddings are the posterior means (Sec. III-B)
 
-    agent = SACAgent(PROPRIO_DIM, action_dim, cfg, encoder_factory, seed=cfg.seed)
-    online = EpisodeReplay.from_config(cfg, PROPRIO_DIM, action_dim, cfg.n_points)
-    demos = EpisodeReplay.from_config(cfg, PROPRIO_DIM, action_dim, cfg.n_points)
-    for d in range(cfg.ft_demos):  # RLPD prior data from the scripted expert
-        demo_env = make_env(task, cfg)
-        rec, _, _ = record_episode(demo_env, expert_policy(demo_env), seed=cfg.ft_demo_seed + d)
-        demos.add_episode(**rec.arrays())
-    rng = np.random.default_rng(cfg.seed)  # warm-up actions and RL batches
+    demos = demo_replay(load_or_collect_demos(task, cfg, log), cfg, privileged, action_dim)
+    agent = SACAgent(demos.proprio_dim, action_dim, cfg, None if privileged else encoder_factory, seed=cfg.seed)
+    online = EpisodeReplay.from_config(cfg, demos.proprio_dim, action_dim, demos.n_points)
+    if not cfg.ft_demos:
+        demos = EpisodeReplay.from_config(cfg, demos.proprio_dim, action_dim, demos.n_points)
+    rng = np.random.default_rng(cfg.seed)  # clone batches, warm-up actions and RL batches
     key_rng = np.random.default_rng([cfg.seed, 1])  # key assignment only: -cl sees the same RL batches
-    watch = DemoWatch(demos, cfg) if len(demos) else None
+    watch = DemoWatch(demos, cfg) if len(demos) and not privileged else None
+    cloned = bool(cfg.ft_bc_steps and len(demos))
+    steps = cell_steps(ablation, cfg)
     step, episode = 0, 0
-    logs, recent = {}, []  # recent: (success, return) of each finished training episode
+    logs, recent = {}, []  # recent: (success, return, grasped) of each finished training episode
     kind = f"stage2-{task}-{ablation}"
     os.makedirs(out_dir, exist_ok=True)
     ckpt_path, metrics_path = os.path.join(out_dir, "checkpoint.pt"), os.path.join(out_dir, "metrics.jsonl")
@@ -4441,8 +4601,13 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
             watch(agent)  # its reference: the key encoder at the checkpoint's boundary
         _truncate_metrics(Path(metrics_path), step)  # lines of episodes after the checkpoint go
         log(f"resumed from {ckpt_path} at step {step}, episode {episode}")
-    elif os.path.exists(metrics_path):
-        os.remove(metrics_path)
+    else:
+        if os.path.exists(metrics_path):
+            os.remove(metrics_path)
+        if cloned:
+            log(f"[stage II] behaviour-cloned start: {cfg.ft_bc_steps} steps on {len(demos)} demonstrations "
+                f"({demos.n_transitions} transitions){', encoder included, no RL' if ablation == 'bc' else ''}")
+            logs = clone_demos(agent, demos, cfg, rng, ablation == "bc", log)
 
     def boundary_state() -> dict:
         """Everything a resume needs, copied at an episode boundary (what a checkpoint holds)."""
@@ -4451,28 +4616,33 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
                 "key_rng": key_rng.bit_generator.state, "step": step, "episode": episode,
                 "logs": dict(logs), "recent": list(recent)}
 
-    progress = Progress(cfg.ft_steps, cfg.log_every_s, log, start=step)
-    use_cl = ablation != "no-contrastive"
+    progress = Progress(steps, cfg.log_every_s, log, start=step)
+    use_cl = ablation in ("none", "no-pretrain")
+    warmup = 0 if cloned else cfg.ft_warmup  # a cloned actor acts from the first step
 
     def recent_metrics():  # shown in the progress lines: the last 10 training episodes
-        last = np.array(recent[-10:]).reshape(-1, 2)
+        last = np.array(recent[-10:]).reshape(-1, 3)
         return {"success": float(last[:, 0].mean()) if len(last) else 0.0,
-                "return": float(last[:, 1].mean()) if len(last) else float("nan")}
+                "return": float(last[:, 1].mean()) if len(last) else float("nan"),
+                "grasped": float(last[:, 2].mean()) if len(last) else 0.0}
 
     boundary = boundary_state()
+    save_checkpoint(ckpt_path, boundary)
     try:
-        while step < cfg.ft_steps:
+        while step < steps:
             obs, info = env.reset(seed=cfg.seed * 100_000 + episode)
-            rec, ret, update_logs = EpisodeRecorder(obs), 0.0, []
+            obs = view(obs)
+            rec, ret, grasped, update_logs = EpisodeRecorder(obs), 0.0, False, []
             while True:
-                if step < cfg.ft_warmup:
+                if step < warmup:
                     action = rng.uniform(-1, 1, action_dim).astype(np.float32)
                 else:
                     action = agent.act(obs, deterministic=False)
                 obs, reward, terminated, truncated, info = env.step(action)
+                obs = view(obs)
                 rec.add(action, reward, terminated, obs)
-                ret, step = ret + reward, step + 1
-                if step >= cfg.ft_warmup and len(online) >= 1:
+                ret, step, grasped = ret + reward, step + 1, grasped or bool(env.sim.held.any())
+                if step >= warmup and len(online) >= 1:
                     for _ in range(cfg.sac_utd_ratio):
                         batch = (sample_mixed(online, demos, cfg.sac_batch_size, rng, cfg.rlpd_demo_fraction)
                                  if len(demos) else online.sample_transitions(cfg.sac_batch_size, rng))
@@ -4481,15 +4651,15 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
                         logs = agent.update(batch, keys)
                         update_logs.append(logs)
                 progress(step, **recent_metrics(), **logs)
-                if terminated or truncated or step >= cfg.ft_steps:
+                if terminated or truncated or step >= steps:
                     break
             online.add_episode(**rec.arrays())
-            recent.append((float(info["success"]), ret))
+            recent.append((float(info["success"]), ret, float(grasped)))
             episode += 1
             with open(metrics_path, "a") as f:
                 f.write(json.dumps({"step": step, "episode": episode, "return": ret,
                                     "success": bool(info["success"]), "cd_check": bool(info["cd_check"]),
-                                    "cd": info["cd"], **mean_logs(update_logs),
+                                    "cd": info["cd"], "grasped": grasped, **mean_logs(update_logs),
                                     **(watch(agent) if watch else {})}) + "\n")
             boundary = boundary_state()
             if episode % cfg.checkpoint_every_episodes == 0:
@@ -4502,12 +4672,15 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
     save_checkpoint(ckpt_path, boundary)
     progress(step, force=True, **recent_metrics(), **logs)
     log(f"[evaluation] the deterministic policy on {cfg.ft_eval_episodes} fresh seeded episodes")
-    result = evaluate_policy(task, GreedyPolicy(agent), cfg, cfg.ft_eval_episodes, seed=cfg.eval_seed, log=log)
-    result.update(task=task, ablation=ablation, steps=step, updates=agent.n_updates)
+    policy = GreedyPolicy(agent, privileged)
+    result = evaluate_policy(task, policy, cfg, cfg.ft_eval_episodes, seed=cfg.eval_seed, log=log)
+    result.update(task=task, ablation=ablation, steps=step, updates=agent.n_updates,
+                  grasped=float(np.mean([r[2] for r in recent])) if recent else 0.0)
     with open(os.path.join(out_dir, "result.json"), "w") as f:
         json.dump(result, f, indent=1)
     log(f"{task} [{ablation}]: over {cfg.ft_eval_episodes} fresh seeded episodes (seeds "
         f"{cfg.eval_seed}..): {rollout_summary_line(result)}")
+    log(f"a test episode (seed {cfg.eval_seed}), animated: {write_episode_animation(task, policy, cfg, out_dir)}")
     return result
 
 
@@ -4934,6 +5107,43 @@ def probe_scores(z: np.ndarray, states: dict, penalty: float, top_m: int = 5, n_
     return out
 
 
+def paired_starts(cfg: Config, pairs: int) -> dict:
+    """The start clouds of `pairs` disentanglement scenes (test seeds), each twisted +k and -k half
+    twists (k = 1, 2 in turn): a start and its mirror differ in T's sign only (the same seed draws the
+    same band and poles). points (2P, N_p, 3), sign (2P,) +-1, pair (2P,)."""
+    env = make_env("disentanglement", cfg)
+    points, sign = [], []
+    for p in range(pairs):
+        for k in (1 + p % 2, -1 - p % 2):
+            obs, _ = env.reset(seed=cfg.eval_seed + p, options={"half_twists": k})
+            points.append(obs["points"])
+            sign.append(np.sign(k))
+    return {"points": np.stack(points), "sign": np.array(sign, dtype=float), "pair": np.repeat(np.arange(pairs), 2)}
+
+
+def paired_sign_accuracy(z: np.ndarray, sign: np.ndarray, pair: np.ndarray, penalty: float,
+                         folds: int = 10) -> dict:
+    """The twist sign read out of z (2P, D) by a ridge fit on the other folds of pairs (a start and its
+    mirror are never split), scored on the held-out fold; the accuracy with a 95 % interval from the
+    spread of the pairs' scores (each pair 0, 1/2 or 1)."""
+    fold, hit = pair % folds, np.zeros(len(sign))
+    for f in range(folds):
+        fit, score = fold != f, fold == f
+        mu, sd = z[fit].mean(0), z[fit].std(0) + 1e-8  # standardised by the fitting pairs
+        w = ridge_fit((z[fit] - mu) / sd, sign[fit], penalty)
+        hit[score] = np.sign(ridge_predict(w, (z[score] - mu) / sd)) == sign[score]
+    per_pair = np.bincount(pair, weights=hit) / np.bincount(pair)  # (P,)
+    half = 1.96 * per_pair.std(ddof=1) / math.sqrt(len(per_pair))
+    return {"accuracy": float(per_pair.mean()), "low": float(per_pair.mean() - half),
+            "high": float(per_pair.mean() + half)}
+
+
+@torch.no_grad()
+def embed_numpy(encoder: nn.Module, points: np.ndarray) -> np.ndarray:
+    """z (S, N_z) of clouds (S, N_p, 3) as numpy."""
+    return embed_mean(encoder, torch.as_tensor(points, dtype=torch.float32)).numpy()
+
+
 def cloud_statistics(points: np.ndarray) -> np.ndarray:
     """A hand-made reference embedding (S, 12): each cloud's centroid, bounding box and spread."""
     return np.concatenate([points.mean(1), points.min(1), points.max(1), points.std(1)], axis=1)
@@ -4953,6 +5163,8 @@ def probe_encoders(task: str, cfg: Config, root: str = "runs") -> dict:
     else:
         found["Stage I"] = f"no Stage I checkpoint at {path} (python inr_dom.py --stage pretrain)"
     for ablation, name in VARIANTS.items():
+        if ablation == "privileged":  # no encoder
+            continue
         run = Path(root) / f"{task}-{ablation}-s{cfg.seed}" / "checkpoint.pt"
         if not run.exists():
             found[name] = f"no run at {run} (python inr_dom.py --task {task} --ablation {ablation})"
@@ -4994,34 +5206,44 @@ def experiment_probe(task: str, cfg: Config, root: str = "runs", log: Callable =
     check_fig_episodes(cfg)
     log(f"[probe] {cfg.fig_episodes} scripted {task} episodes (test seeds {cfg.eval_seed}..)")
     states = expert_states(task, cfg, cfg.fig_episodes)
-    points = states["points"].astype(np.float64)  # (S, N_p, 3)
-    found = {"noise (reference)": np.random.default_rng(cfg.seed).normal(size=(len(points), cfg.n_z)),
-             "cloud statistics (reference)": cloud_statistics(points), **probe_encoders(task, cfg, root)}
+    twisted = task == "disentanglement"
+    if twisted:
+        log(f"[probe] {cfg.probe_pairs} pairs of mirror starts (+k and -k half twists, test seeds {cfg.eval_seed}..)")
+        pairs = paired_starts(cfg, cfg.probe_pairs)
+    noise = np.random.default_rng(cfg.seed)
+    references = {"noise (reference)": lambda pts: noise.normal(size=(len(pts), cfg.n_z)),
+                  "cloud statistics (reference)": lambda pts: cloud_statistics(pts.astype(np.float64))}
     rows = {}
-    for name, encoder in found.items():
+    for name, encoder in {**references, **probe_encoders(task, cfg, root)}.items():
         if isinstance(encoder, str):
             rows[name] = {"missing": encoder}
             continue
         if isinstance(encoder, nn.Module):
-            with torch.no_grad():
-                encoder = embed_mean(encoder.eval(), torch.as_tensor(states["points"], dtype=torch.float32)).numpy()
-        rows[name] = probe_scores(encoder, states, cfg.fig_probe_ridge, cfg.cl_top_m, cfg.cl_frames, cfg.seed)
+            encoder = partial(embed_numpy, encoder.eval())
+        rows[name] = probe_scores(encoder(states["points"]), states, cfg.fig_probe_ridge, cfg.cl_top_m,
+                                  cfg.cl_frames, cfg.seed)
+        if twisted:
+            paired = paired_sign_accuracy(encoder(pairs["points"]), pairs["sign"], pairs["pair"], cfg.fig_probe_ridge)
+            rows[name].update({f"paired_sign_{k}": v for k, v in paired.items()})
     first = rows["noise (reference)"]
 
     def cell(x: float, sd: float | None = None, d: int = 2) -> str:
         return "n/a" if not np.isfinite(x) else f"{x:.{d}f}" + (f" +- {sd:.{d}f}" if sd is not None else "")
 
-    header = (f"| encoder | twist sign (chance 0.50) | progress R^2 | alignment error, other bands "
-              f"(chance {cell(first['alignment_chance'], d=3)}) | DTW positive starts with the query's twist sign "
-              f"(chance {cell(first['key_same_sign_chance'])}) |")
+    def sign(r: dict) -> str:  # the paired read-out with its 95 % interval
+        return (f"{r['paired_sign_accuracy']:.2f} ({r['paired_sign_low']:.2f}-{r['paired_sign_high']:.2f})"
+                if twisted else "n/a")
+
+    header = (f"| encoder | twist sign of {cfg.probe_pairs} mirror pairs (chance 0.50; 95 % interval) | progress "
+              f"R^2 | alignment error, other bands (chance {cell(first['alignment_chance'], d=3)}) | DTW positive "
+              f"starts with the query's twist sign (chance {cell(first['key_same_sign_chance'])}) |")
     lines = [header, "|---|---|---|---|---|"]
     for name, r in rows.items():
         if "missing" in r:
             lines.append(f"| {name} | {r['missing']} | | | |")
         else:
-            lines.append(f"| {name} | {cell(r['sign_accuracy'], r['sign_sd'])} | "
-                         f"{cell(r['progress_r2'], r['progress_r2_sd'])} | {cell(r['alignment_error'], d=3)} | "
-                         f"{cell(r['key_same_sign'])} |")
+            lines.append(f"| {name} | {sign(r)} | {cell(r['progress_r2'], r['progress_r2_sd'])} | "
+                         f"{cell(r['alignment_error'], d=3)} | {cell(r['key_same_sign'])} |")
     table = "\n".join(lines)
     log(table)
     diagnostics, online = {}, {}
@@ -5116,9 +5338,10 @@ SMOKE = {  # `--smoke`: every stage at a tiny size, end to end
     "data_pairs_per_type": 2, "data_n_surface": 32, "data_n_near": 32, "data_n_uniform": 32,
     "encoder_widths": (16, 32), "hyper_hidden": 32, "siren_width": 16, "pretrain_steps": 4,
     "pretrain_batch": 2, "pretrain_log_every": 2, "pretrain_ckpt_every": 2, "eval_points": 32,
-    "eval_samples": 2, "ft_steps": 60, "ft_warmup": 20, "ft_demos": 1, "ft_eval_episodes": 2,
-    "max_episode_steps": 20, "sac_batch_size": 16, "cl_batch": 4, "cl_negatives": 2, "cl_top_m": 2,
+    "eval_samples": 2, "probe_pairs": 10, "ft_steps": 100, "ft_warmup": 20, "ft_demos": 2, "ft_bc_steps": 4, "ft_eval_episodes": 2,
+    "max_episode_steps": 80, "sac_batch_size": 16, "cl_batch": 4, "cl_negatives": 2, "cl_top_m": 2,
     "cl_pool": 4, "cl_frames": 4, "replay_capacity_episodes": 10, "log_every_s": 1.0, "data_cache_dir": "runs/smoke/data",
+    "demo_cache_dir": "runs/smoke/demos",
     "loo_dir": "runs/smoke/loo", "fig_dir": "runs/smoke/figures",  # a smoke run leaves the real runs alone
     "workers": 1}  # two episodes do not pay for starting worker processes
 
@@ -5127,7 +5350,7 @@ def run_pipeline(task: str, cfg: Config, ablation: str, out_dir: str, resume: bo
                  log: Callable = print) -> dict:
     """`python inr_dom.py --task TASK`: Stage I (or its cached checkpoint), Stage II, evaluation."""
     encoder_state = None
-    if ablation != "no-pretrain":
+    if ablation in PRETRAINED:
         log(f"[stage I] pre-training on the nine band types ({cfg.pretrain_steps} steps; "
             "reused when cached)")
         model, _ = pretrain(cfg, BAND_TYPES, stage1_dir(cfg), resume=True, log=log)
@@ -5136,7 +5359,8 @@ def run_pipeline(task: str, cfg: Config, ablation: str, out_dir: str, resume: bo
     return fine_tune(task, cfg, ablation, out_dir, encoder_state, resume=resume, log=log)
 
 
-VARIANTS = {"none": "INR-DOM", "no-contrastive": "INR-DOM -cl", "no-pretrain": "INR-DOM -p"}
+VARIANTS = {"none": "INR-DOM", "no-contrastive": "INR-DOM -cl", "no-pretrain": "INR-DOM -p",
+            "bc": "BC only (reference)", "privileged": "SAC on the true state (reference)"}
 
 
 def _finished_cell(out: str, steps: int) -> dict | None:
@@ -5159,7 +5383,7 @@ def _table1_job(job) -> dict:
         except ValueError as error:
             raise ValueError(f"{error}: a Table I of another config is in {os.path.dirname(out)}; "
                              "move it away, or rerun with that config's flags") from None
-    result = _finished_cell(out, cfg.ft_steps)
+    result = _finished_cell(out, cell_steps(ablation, cfg))
     if result is not None:
         return result
     return run_logged(os.path.join(out, "log.txt"), run_pipeline, task, cfg, ablation, out, True)
@@ -5172,18 +5396,18 @@ def _table1_stage1_job(cfg: Config) -> int:
     return cfg.seed
 
 
-def experiment_table1(cfg: Config, seeds=(0, 1, 2), tasks=TASKS, workers: int = 2,
+def experiment_table1(cfg: Config, seeds=(0, 1, 2), tasks=TASKS, variants=tuple(VARIANTS), workers: int = 2,
                       root: str = "runs/table1", log: Callable = print) -> dict:
-    """Table I at CPU scale: the three variants x tasks, the same budget and seeds for all, success
-    over cfg.ft_eval_episodes fresh test episodes, mean and spread over `seeds`. Independent
-    trainings run `workers` at a time; finished cells are kept, so a rerun resumes."""
+    """Table I at CPU scale: the three variants and the two reference rows x tasks, the same budget and
+    seeds for all, success over cfg.ft_eval_episodes fresh test episodes, mean and spread over `seeds`.
+    Independent trainings run `workers` at a time; finished cells are kept, so a rerun resumes."""
     jobs = [(task, ablation, seed, cfg, os.path.join(root, f"{task}-{ablation}-s{seed}"))
-            for task in tasks for ablation in VARIANTS for seed in seeds]
-    to_train = [_finished_cell(out, cfg.ft_steps) is None for *_, out in jobs]  # the rest: loaded
+            for task in tasks for ablation in variants for seed in seeds]
+    to_train = [_finished_cell(out, cell_steps(a, cfg)) is None for _, a, _, _, out in jobs]  # the rest: loaded
     # Seed s's INR-DOM and -cl cells share seed s's Stage I: cfg's seed's trains here, the others'
     # in the workers up front, so no two cells ever train one Stage I at once.
     others = sorted({seed for (_, ablation, seed, *_), train in zip(jobs, to_train)
-                     if train and ablation != "no-pretrain" and seed != cfg.seed})
+                     if train and ablation in PRETRAINED and seed != cfg.seed})
     log(f"[table1] Stage I of seed {cfg.seed}{''.join(f', {s}' for s in others)} "
         f"({cfg.pretrain_steps} steps each; reused when cached)")
     pretrain(cfg, BAND_TYPES, stage1_dir(cfg), resume=True, log=log)
@@ -5210,7 +5434,7 @@ def experiment_table1(cfg: Config, seeds=(0, 1, 2), tasks=TASKS, workers: int = 
         header = "| variant | " + " | ".join(tasks) + " |\n|---|" + "---|" * len(tasks)
         rows = ["| " + name + " | " + " | ".join(
             f"{np.mean(values[(a, t)]):.{digits}f} +- {np.std(values[(a, t)]):.{digits}f}" for t in tasks) + " |"
-            for a, name in VARIANTS.items()]
+            for a, name in VARIANTS.items() if a in variants]
         return header + "\n" + "\n".join(rows)
 
     table, check_table, cd_table = markdown(cells, 0), markdown(cd_check, 0), markdown(final_cd, 1)
@@ -5235,7 +5459,9 @@ def build_parser() -> argparse.ArgumentParser:
         "the whole pipeline: Stage I pre-training (cached), Stage II fine-tuning, evaluation.")
     p.add_argument("--task", choices=TASKS, help="the task to train, or to roll out with --expert")
     p.add_argument("--ablation", choices=ABLATIONS, default="none",
-                   help="none = INR-DOM, no-pretrain = INR-DOM -p, no-contrastive = INR-DOM -cl")
+                   help="none = INR-DOM, no-pretrain = INR-DOM -p, no-contrastive = INR-DOM -cl; reference "
+                   "rows: bc = the demos cloned into encoder and actor, no RL; privileged = the same SAC on "
+                   "the simulator's true state, no camera or encoder")
     p.add_argument("--stage", choices=["pretrain"], help="run only Stage I pre-training")
     p.add_argument("--experiment", choices=["recon", "table1", "figures", "probe"], help="recon: the "
                    "leave-one-out reconstruction table (INR-DOM, -skel, copy-the-input floor); table1: "

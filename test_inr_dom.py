@@ -1055,6 +1055,42 @@ def test_render_draws_the_scene():
     assert grey.sum() > 20  # the poles
 
 
+def png_chunks(path):
+    """[(kind, data)] of a PNG file, every chunk's CRC checked."""
+    import struct
+    import zlib
+    blob, out, at = Path(path).read_bytes(), [], 8
+    assert blob[:8] == b"\x89PNG\r\n\x1a\n"
+    while at < len(blob):
+        (n,), kind = struct.unpack(">I", blob[at:at + 4]), blob[at + 4:at + 8]
+        data = blob[at + 8:at + 8 + n]
+        assert struct.unpack(">I", blob[at + 8 + n:at + 12 + n])[0] == zlib.crc32(kind + data) & 0xFFFFFFFF
+        out.append((kind, data))
+        at += 12 + n
+    return out
+
+
+def test_animated_png_holds_every_frame_losslessly(tmp_path):
+    import struct
+    import zlib
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 256, (3, 5, 3), dtype=np.uint8) for _ in range(4)]
+    m.write_png(tmp_path / "a.png", frames, fps=5)
+    chunks = png_chunks(tmp_path / "a.png")
+    kinds = [k for k, _ in chunks]
+    assert kinds == [b"IHDR", b"acTL", b"fcTL", b"IDAT"] + [b"fcTL", b"fdAT"] * 3 + [b"IEND"]
+    assert struct.unpack(">II", chunks[1][1]) == (4, 0)  # four frames, looping
+    sequence = [struct.unpack(">I", d[:4])[0] for k, d in chunks if k in (b"fcTL", b"fdAT")]
+    assert sequence == list(range(7))  # one sequence over frame controls and frame data
+    assert struct.unpack(">IIIIIHHBB", chunks[2][1])[1:7] == (5, 3, 0, 0, 1, 5)  # whole frame, 1/5 s
+    data = [d for k, d in chunks if k == b"IDAT"] + [d[4:] for k, d in chunks if k == b"fdAT"]
+    for frame, blob in zip(frames, data):
+        rows = zlib.decompress(blob)
+        assert rows == b"".join(b"\x00" + frame[y].tobytes() for y in range(3))
+    m.write_png(tmp_path / "b.png", frames[0])  # one image: a plain PNG
+    assert [k for k, _ in png_chunks(tmp_path / "b.png")] == [b"IHDR", b"IDAT", b"IEND"]
+
+
 @pytest.mark.parametrize("k", [-2, -1, 1, 2])
 def test_disentanglement_expert_untwists_each_start(k):
     env = m.make_env("disentanglement")
@@ -1106,6 +1142,20 @@ def test_sealing_start_has_one_corner_out_of_the_groove(seed):
 def test_random_policy_rarely_untangles():
     results, _ = m.run_episodes("disentanglement", m.random_policy, 1, CFG, seed=0)
     assert not any(r["success"] for r in results)
+
+
+def test_true_state_is_the_resampled_band_its_twist_and_the_grasp():
+    env = m.make_env("disentanglement", CFG)
+    env.reset(seed=0, options={"half_twists": -2})
+    state = env.true_state()
+    assert state.shape == (3 * CFG.privileged_nodes + 2,) and state.dtype == np.float32
+    nodes = m.resample_closed_polyline(env.sim.centres(), CFG.privileged_nodes)
+    np.testing.assert_allclose(state[:-2], nodes.ravel(), atol=1e-7)
+    assert state[-2] == -2 and state[-1] == 0.0
+    env.sim.held[3] = True
+    assert env.true_state()[-1] == 1.0
+    view = m.privileged_view(env)({"proprio": np.arange(m.PROPRIO_DIM, dtype=np.float32), "points": None})
+    assert list(view) == ["proprio"] and view["proprio"][m.PROPRIO_DIM:].tolist() == env.true_state().tolist()
 
 
 def test_rollout_summary_means_by_hand():
@@ -2613,7 +2663,20 @@ def _smoke_data_dir(tmp_path_factory):
 
 
 def smoke_cfg(**kw):
-    return m.Config().replace(**{**m.SMOKE, "data_cache_dir": str(_SMOKE_DATA["dir"]), **kw})
+    return m.Config().replace(**{**m.SMOKE, "data_cache_dir": str(_SMOKE_DATA["dir"]),
+                                 "demo_cache_dir": str(_SMOKE_DATA["dir"] / "demos"), **kw})
+
+
+@pytest.fixture
+def quick_demos(monkeypatch):
+    """For fine-tuning tests whose episodes are too short for an expert's success: the successful expert
+    episodes of the smoke config (80 steps), collected once a session, as fine_tune's demonstrations."""
+    real = m.load_or_collect_demos
+
+    def load(task, cfg, log=print):
+        return real(task, smoke_cfg(ft_demos=2), log)[: cfg.ft_demos]
+    monkeypatch.setattr(m, "load_or_collect_demos", load)
+    return load
 
 
 @pytest.mark.parametrize("task", m.TASKS)
@@ -2628,14 +2691,130 @@ def test_smoke_pipeline_end_to_end(task, tmp_path, monkeypatch):
     assert (tmp_path / "run" / "checkpoint.pt").exists()
 
 
+def fake_demo_job(job):
+    """An 'expert episode' whose arrays carry its seed, failing on every third seed."""
+    seed = job[2]
+    e = {k: np.full((4 if k in ("actions", "rewards", "terminated") else 5, 2), float(seed), np.float32)
+         for k in m.DEMO_KEYS}
+    e["terminated"] = np.zeros(4, dtype=bool)
+    return e, seed % 3 != 0
+
+
+def test_demonstrations_keep_the_successes_count_the_failures_and_are_cached(tmp_path, monkeypatch):
+    cfg = CFG.replace(ft_demos=4, ft_demo_seed=9, demo_cache_dir=str(tmp_path))
+    monkeypatch.setattr(m, "_demo_job", fake_demo_job)
+    logs = []
+    demos = m.load_or_collect_demos("sealing", cfg, logs.append)
+    assert [d["actions"][0, 0] for d in demos] == [10, 11, 13, 14]  # seeds 9 and 12 failed
+    assert "(seeds 9..14, 2 failed and skipped)" in logs[-1]
+    monkeypatch.setattr(m, "_demo_job", None)  # cached: nothing is collected again
+    again = m.load_or_collect_demos("sealing", cfg, logs.append)
+    assert len(again) == 4 and all(np.array_equal(a[k], b[k]) for a, b in zip(demos, again) for k in m.DEMO_KEYS)
+    assert again[0]["terminated"].dtype == bool
+    assert m.demo_path("sealing", cfg) != m.demo_path("sealing", cfg.replace(ft_demo_seed=10))
+    assert m.demo_path("sealing", cfg) != m.demo_path("installation", cfg)
+    assert m.demo_path("sealing", cfg) == m.demo_path("sealing", cfg.replace(sac_lr_actor=1.0, workers=3))
+
+
+def test_real_demonstrations_are_expert_successes_alike_for_any_workers(tmp_path):
+    cfg = smoke_cfg(ft_demos=2, demo_cache_dir=str(tmp_path / "one"), workers=1)
+    one = m.load_or_collect_demos("installation", cfg, lambda s: None)
+    two = m.load_or_collect_demos("installation", cfg.replace(demo_cache_dir=str(tmp_path / "two"), workers=2),
+                                  lambda s: None)
+    for a, b in zip(one, two):
+        assert all(np.array_equal(a[k], b[k]) for k in m.DEMO_KEYS)
+    for d in one:  # a success: it ended terminated with Eq. (5)'s bonus
+        assert d["terminated"][-1] and not d["terminated"][:-1].any() and d["rewards"][-1] > 0
+        assert d["points"].shape == (len(d["actions"]) + 1, cfg.n_points, 3)
+        assert d["state"].shape == (len(d["actions"]) + 1, 3 * cfg.privileged_nodes + 2)
+
+
+def linear_demos(rng, n=8, length=20, proprio_dim=3):
+    """A replay of 'demonstrations' whose actions are a fixed tanh-linear function of s^p."""
+    buf = m.EpisodeReplay(n, proprio_dim, 2, None, "float32")
+    w = np.array([[0.8, -0.4], [0.3, 0.6], [-0.5, 0.2]])
+    for _ in range(n):
+        s = rng.normal(size=(length + 1, proprio_dim)).astype(np.float32)
+        buf.add_episode(proprio=s, actions=np.tanh(s[:-1] @ w), rewards=np.zeros(length),
+                        terminated=np.zeros(length, dtype=bool))
+    return buf
+
+
+def test_cloned_start_learns_the_demo_actions_and_its_critic_learns_them_too():
+    cfg = CFG.replace(sac_hidden=(32, 32))
+    agent = m.SACAgent(3, 2, cfg, None, seed=0)
+    demos, rng = linear_demos(np.random.default_rng(0)), np.random.default_rng(1)
+    critic0 = [p.detach().clone() for p in agent.critic.parameters()]
+    first = agent.clone_step(demos.sample_transitions(64, rng))["bc_loss"]
+    for _ in range(300):
+        logs = agent.clone_step(demos.sample_transitions(64, rng))
+    assert logs["bc_loss"] < 0.05 * first and "critic_loss" in logs
+    assert any(not torch.equal(a, b) for a, b in zip(critic0, agent.critic.parameters()))  # offline TD ran
+
+
+def test_bc_row_trains_encoder_and_actor_by_cloning_and_leaves_the_critic_alone():
+    rng = np.random.default_rng(20)
+    buf, _ = filled_buffer(rng, 3)
+    agent, _ = encoder_agent()
+    before = {name: [p.detach().clone() for p in net.parameters()]
+              for name, net in (("critic", agent.critic), ("encoder", agent.encoder), ("actor", agent.actor))}
+    logs = agent.clone_step(buf.sample_transitions(8, rng), through_encoder=True)
+    changed = {name: any(not torch.equal(a, b) for a, b in zip(old, net.parameters()))
+               for (name, old), net in zip(before.items(), (agent.critic, agent.encoder, agent.actor))}
+    assert changed == {"critic": False, "encoder": True, "actor": True} and list(logs) == ["bc_loss"]
+
+
+def test_bc_and_privileged_rows_run_end_to_end(tmp_path, quick_demos):
+    cfg = smoke_cfg(max_episode_steps=20, ft_steps=30, ft_demos=2, ft_eval_episodes=1)
+    state = m.PointNetVAE(cfg).state_dict()
+    bc = m.fine_tune("installation", cfg, "bc", str(tmp_path / "bc"), encoder_state=state, log=lambda s: None)
+    assert bc["steps"] == 0 and bc["updates"] == 0 and not (tmp_path / "bc" / "metrics.jsonl").exists()
+    ckpt = torch.load(tmp_path / "bc" / "checkpoint.pt", weights_only=False)
+    trained = ckpt["agent"]["modules"]["encoder"]
+    assert any(not torch.equal(trained[f"phi.{k}"], v) for k, v in state.items())  # cloning moved it
+    assert (tmp_path / "bc" / "test_episode.png").exists()
+    logs = []
+    run = m.fine_tune("installation", cfg, "privileged", str(tmp_path / "p"), log=logs.append)
+    ckpt = torch.load(tmp_path / "p" / "checkpoint.pt", weights_only=False)
+    assert "encoder" not in ckpt["agent"]["modules"] and run["steps"] == 30
+    first = ckpt["agent"]["modules"]["actor"]["net.0.weight"]
+    assert first.shape[1] == m.PROPRIO_DIM + 3 * cfg.privileged_nodes + 2  # s^p and the true state
+    assert any("behaviour-cloned start: 4 steps on 2 demonstrations" in line for line in logs)
+
+
+def test_training_episodes_log_whether_they_grasped_the_band(tmp_path, monkeypatch, quick_demos):
+    """By an agent that acts as the expert does (it grasps within 20 steps) and one that closes its jaws
+    on nothing: closed jaws are no grasp."""
+    cfg = smoke_cfg(max_episode_steps=20, ft_steps=40, ft_demos=2, ft_bc_steps=0, ft_warmup=0)
+    made, real = [], m.make_env
+    monkeypatch.setattr(m, "make_env", lambda *a, **k: made.append(real(*a, **k)) or made[-1])
+    for grasps in (True, False):
+        experts = {}
+
+        def act(agent, obs, deterministic, grasps=grasps, experts=experts):
+            env = made[0]  # fine_tune's training env
+            if not grasps:
+                return np.array([0.0, 0.0, 0.0, 1.0], np.float32)
+            if env.t == 0:  # a new episode: a fresh expert
+                experts["now"] = m.expert_policy(env)
+            return experts["now"](obs)
+        monkeypatch.setattr(m.SACAgent, "act", act)
+        made.clear()
+        run = tmp_path / str(grasps)
+        m.fine_tune("installation", cfg, "no-contrastive", str(run), encoder_state=m.PointNetVAE(cfg).state_dict(),
+                    log=lambda s: None)
+        lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+        assert [x["grasped"] for x in lines] == [grasps, grasps]
+
+
 class _FirstUpdate(Exception):
     """Raised by the recording update below: the batch is seen, the run need go no further."""
 
 
-def test_fine_tuning_batches_take_their_demo_rows_from_the_demonstrations(tmp_path, monkeypatch):
+def test_fine_tuning_batches_take_their_demo_rows_from_the_demonstrations(tmp_path, monkeypatch, quick_demos):
     """fine_tune's RLPD batch with buffers of different contents: the rows marked demo (the BC term's)
     hold the scripted expert's actions, the others the warm-up's uniform draws (rng seeded by cfg.seed)."""
-    cfg = smoke_cfg(max_episode_steps=4, ft_steps=5, ft_warmup=4, ft_demos=1, sac_batch_size=16)
+    cfg = smoke_cfg(max_episode_steps=4, ft_steps=5, ft_warmup=4, ft_demos=1, ft_bc_steps=0, sac_batch_size=16)
     seen = []
 
     def recording(agent, batch, keys=None):
@@ -2647,9 +2826,7 @@ def test_fine_tuning_batches_take_their_demo_rows_from_the_demonstrations(tmp_pa
                     encoder_state=m.PointNetVAE(cfg).state_dict())
     rng = np.random.default_rng(cfg.seed)
     warm_up = {tuple(rng.uniform(-1, 1, 4).astype(np.float32)) for _ in range(4)}
-    env = m.make_env("installation", cfg)
-    rec, _, _ = m.record_episode(env, m.expert_policy(env), seed=cfg.ft_demo_seed)
-    expert = {tuple(a) for a in rec.arrays()["actions"]}
+    expert = {tuple(a) for a in quick_demos("installation", cfg)[0]["actions"]}
     batch = seen[0]
     demo = batch["demo"] == 1
     assert demo.sum() == round(cfg.rlpd_demo_fraction * 16) and 0 < demo.sum() < 16
@@ -2819,8 +2996,9 @@ def test_table1_experiment_runs_and_resumes(tmp_path, monkeypatch):
     cfg = smoke_cfg(ft_steps=40, ft_eval_episodes=1)
     root = str(tmp_path / "table1")
     logs = []
-    first = m.experiment_table1(cfg, seeds=(0, 1), tasks=("disentanglement",), workers=2, root=root,
-                                log=logs.append)
+    variants = ("none", "no-contrastive", "no-pretrain")  # the reference rows run as any cell does
+    first = m.experiment_table1(cfg, seeds=(0, 1), tasks=("disentanglement",), variants=variants, workers=2,
+                                root=root, log=logs.append)
     # Stage I of each training seed, seed 1's in a worker before any cell: the cells reuse it
     assert logs[0] == f"[table1] Stage I of seed 0, 1 ({cfg.pretrain_steps} steps each; reused when cached)"
     assert "[table1] Stage I of seed 1 ready" in logs
@@ -2833,12 +3011,12 @@ def test_table1_experiment_runs_and_resumes(tmp_path, monkeypatch):
     assert re.search(r"seed 0: success \d\.\d\d \| 5 cells to train, ETA \d+ min$", cells[0])
     assert cells[1].endswith("0 cells to train, ETA 0 min")
     assert first["table"].count("\n") == 4  # header, rule and the three variants
-    assert set(first["cells"]) == {f"{a}/disentanglement" for a in m.VARIANTS}
+    assert set(first["cells"]) == {f"{a}/disentanglement" for a in variants}
     assert all(0 <= v[0] <= 100 for v in first["cells"].values())
     assert first["cd_table"].count("\n") == 4 and all(v[0] > 0 for v in first["final_cd_mm"].values())
     logs = []
-    again = m.experiment_table1(cfg, seeds=(0, 1), tasks=("disentanglement",), workers=1, root=root,
-                                log=logs.append)
+    again = m.experiment_table1(cfg, seeds=(0, 1), tasks=("disentanglement",), variants=variants, workers=1,
+                                root=root, log=logs.append)
     assert again == first  # finished cells are kept: a rerun resumes, same numbers
     assert logs[0].startswith("[table1] Stage I of seed 0 (")  # no other seed's Stage I is needed
     counts = [line for line in logs if line.startswith("[table1] 6 cells")]
@@ -2849,7 +3027,7 @@ def test_table1_experiment_runs_and_resumes(tmp_path, monkeypatch):
     assert not (tmp_path / "table1" / "table1.md").exists()  # (a full table is never overwritten)
     with pytest.raises(ValueError, match="another config"):  # cells of another Stage I are not reused
         m.experiment_table1(cfg.replace(pretrain_steps=cfg.pretrain_steps + 1), seeds=(0,),
-                            tasks=("disentanglement",), workers=1, root=root, log=lambda s: None)
+                            tasks=("disentanglement",), variants=variants, workers=1, root=root, log=lambda s: None)
 
 
 def test_cli_table1_of_one_task(tmp_path, monkeypatch, capsys):
@@ -3027,10 +3205,10 @@ def test_sac_benchmark_runs_real_updates(tmp_path):
     assert seen == [True, True, True] and result["updates_per_s"] > 0
 
 
-def test_interrupted_and_resumed_fine_tuning_equals_uninterrupted(tmp_path, monkeypatch):
+def test_interrupted_and_resumed_fine_tuning_equals_uninterrupted(tmp_path, monkeypatch, quick_demos):
     """Ctrl-C in the middle of an episode, then --resume: the same policy and numbers as a run
     that was never interrupted (the checkpoint holds the replay and all generators)."""
-    cfg = smoke_cfg(checkpoint_every_episodes=100, ft_steps=100)  # only Ctrl-C saves mid-run
+    cfg = smoke_cfg(checkpoint_every_episodes=100, ft_steps=100, max_episode_steps=20)  # only Ctrl-C saves mid-run
     quiet = lambda s: None
     ref = m.fine_tune("sealing", cfg, "no-pretrain", str(tmp_path / "ref"), log=quiet)
     update, calls = m.SACAgent.update, []
@@ -3201,8 +3379,11 @@ def test_held_particle_never_goes_below_the_table_or_into_the_block():
     env.reset(seed=0)
     sim = env.sim
     i = int(np.flatnonzero(~sim.high[:, 0])[0])  # a particle in the channel, on the table
-    sim.gripper.position[:] = sim.centres()[i]
-    sim.gripper.body.position = tuple(sim.centres()[i, :2])
+    tip = sim.centres()[i]
+    axis = int(np.argmax(np.abs(tip[:2])))
+    tip[axis] += np.sign(tip[axis]) * (CFG.gripper_radius + 5e-4)  # beside it, so the closed jaws clear the block
+    sim.gripper.position[:] = tip
+    sim.gripper.body.position = tuple(tip[:2])
     sim.gripper.command(np.zeros(3), np.zeros(3), True)
     for _ in range(3):  # pressed straight down, into the table
         sim.gripper.command(np.array([0.0, 0.0, -CFG.v_max]), np.zeros(3), True)
@@ -3345,7 +3526,7 @@ def test_dtw_breaks_ties_toward_the_diagonal():
     assert path == [(0, 0), (0, 1), (1, 2)]
 
 
-def test_contrastive_and_no_contrastive_runs_see_the_same_rl_batches(tmp_path, monkeypatch):
+def test_contrastive_and_no_contrastive_runs_see_the_same_rl_batches(tmp_path, monkeypatch, quick_demos):
     """Item 5 of issue 16: key sampling has its own generator, so for one seed INR-DOM and -cl see
     the same demonstrations and RL batches until their buffers differ (their first post-warm-up
     episode ends at step 24: the 9 updates up to it sample the same two warm-up episodes)."""
@@ -3362,7 +3543,7 @@ def test_contrastive_and_no_contrastive_runs_see_the_same_rl_batches(tmp_path, m
     for ablation in ("none", "no-contrastive"):
         seen[ablation] = []
         monkeypatch.setattr(m, "sample_mixed", recording(ablation))
-        cfg = smoke_cfg(max_episode_steps=8, ft_steps=24, ft_warmup=16, ft_demos=2)
+        cfg = smoke_cfg(max_episode_steps=8, ft_steps=24, ft_warmup=16, ft_demos=2, ft_bc_steps=0)
         m.fine_tune("installation", cfg, ablation, str(tmp_path / ablation), log=lambda s: None,
                     encoder_state=m.PointNetVAE(cfg).state_dict())
     lines = [json.loads(x) for x in (tmp_path / "none" / "metrics.jsonl").read_text().splitlines()]
@@ -3372,10 +3553,10 @@ def test_contrastive_and_no_contrastive_runs_see_the_same_rl_batches(tmp_path, m
         assert n1 == n2 and np.array_equal(a1, a2) and np.array_equal(p1, p2)
 
 
-def test_fine_tuning_logs_key_drift_gradient_ratio_and_q_on_demos(tmp_path):
+def test_fine_tuning_logs_key_drift_gradient_ratio_and_q_on_demos(tmp_path, quick_demos):
     """Items 1, 4 and 6 of issue 16: the fields metrics.jsonl carries per episode; the Monte-Carlo
     return of the demos is the discounted sum of their rewards."""
-    cfg = smoke_cfg(max_episode_steps=8, ft_steps=32, ft_warmup=8, ft_demos=2)
+    cfg = smoke_cfg(max_episode_steps=8, ft_steps=32, ft_warmup=8, ft_demos=2, ft_bc_steps=0)
     m.fine_tune("installation", cfg, "none", str(tmp_path / "run"), log=lambda s: None,
                 encoder_state=m.PointNetVAE(cfg).state_dict())
     lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
@@ -3388,7 +3569,7 @@ def test_fine_tuning_logs_key_drift_gradient_ratio_and_q_on_demos(tmp_path):
 
 
 def test_fine_tuning_stores_time_outs_as_not_terminal(tmp_path):
-    cfg = smoke_cfg(max_episode_steps=8, ft_steps=24, ft_warmup=24)
+    cfg = smoke_cfg(max_episode_steps=8, ft_steps=24, ft_warmup=24, ft_demos=0)
     m.fine_tune("sealing", cfg, "no-pretrain", str(tmp_path / "run"), log=lambda s: None)
     state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
     episodes = state["online"]["episodes"]
@@ -3496,6 +3677,30 @@ def test_cloud_statistics_are_centroid_box_and_spread():
     np.testing.assert_allclose(m.cloud_statistics(cloud)[0], [1, 2, 0.5, 0, 0, 0, 2, 4, 2, 1, 2, np.sqrt(0.75)])
 
 
+def test_paired_sign_accuracy_reads_a_sign_that_is_there_and_not_one_that_is_not():
+    pair, sign = np.repeat(np.arange(40), 2), np.tile([1.0, -1.0], 40)
+    rng = np.random.default_rng(0)
+    scene = rng.normal(size=(40, 6))[pair]  # what a start shares with its mirror
+    told = m.paired_sign_accuracy(np.column_stack([scene, 0.3 * sign]), sign, pair, penalty=1.0)
+    assert told == {"accuracy": 1.0, "low": 1.0, "high": 1.0}  # every pair right: no spread
+    blind = m.paired_sign_accuracy(scene + 1e-3 * rng.normal(size=scene.shape), sign, pair, penalty=1.0)
+    assert blind["low"] <= 0.5 <= blind["high"] and blind["high"] - blind["low"] < 0.3  # one of each pair
+    half = m.paired_sign_accuracy(np.column_stack([scene, np.where(pair < 20, 0.3, 0.0) * sign]), sign, pair, 1.0)
+    assert 0.7 < half["accuracy"] < 0.8 and half["low"] < 0.75 < half["high"]  # told in half the pairs
+
+
+def test_paired_starts_are_mirror_twists_of_one_scene():
+    starts = m.paired_starts(CFG.replace(n_points=32), 2)
+    assert starts["points"].shape == (4, 32, 3) and starts["pair"].tolist() == [0, 0, 1, 1]
+    assert starts["sign"].tolist() == [1, -1, 1, -1]
+    env, scenes = m.make_env("disentanglement", CFG), []
+    for k in (2, -2):  # pair 1 twists twice either way: the same band and poles
+        env.reset(seed=CFG.eval_seed + 1, options={"half_twists": k})
+        assert env.sim.twist_count == k
+        scenes.append((env.sim.band, env.sim.obstacles))
+    assert scenes[0] == scenes[1] and not np.array_equal(starts["points"][2], starts["points"][3])
+
+
 def test_probe_experiment_lists_every_encoder_and_says_what_is_missing(tmp_path, monkeypatch):
     cfg = smoke_cfg(fig_episodes=8)
     seen = []
@@ -3504,8 +3709,10 @@ def test_probe_experiment_lists_every_encoder_and_says_what_is_missing(tmp_path,
     result = m.experiment_probe("disentanglement", cfg, root=str(tmp_path), log=lambda s: None)
     rows = result["rows"]
     assert list(rows) == ["noise (reference)", "cloud statistics (reference)", "random init", "Stage I",
-                          "INR-DOM", "INR-DOM -cl", "INR-DOM -p"]
+                          "INR-DOM", "INR-DOM -cl", "INR-DOM -p", "BC only (reference)"]
     assert 0.0 <= rows["random init"]["sign_accuracy"] <= 1.0
+    r = rows["random init"]
+    assert r["paired_sign_low"] <= r["paired_sign_accuracy"] <= r["paired_sign_high"]
     assert "--stage pretrain" in rows["Stage I"]["missing"] and "--ablation none" in rows["INR-DOM"]["missing"]
     saved = json.loads((tmp_path / "probe-disentanglement.json").read_text())
     assert saved["rows"]["random init"] == pytest.approx(rows["random init"], nan_ok=True)

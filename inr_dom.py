@@ -2905,7 +2905,7 @@ def extract_surface_points(model: INR, partial, cfg: Config, n_points: int,
 # type): the same seed and config give the same arrays bit for bit. The cache key hashes the Config
 # sections in DATA_FIELDS (section 1).
 
-DATA_FORMAT_VERSION = 1  # bump when the generator below changes what it produces
+DATA_FORMAT_VERSION = 2  # bump when the generator below (or the physics it runs) changes what it produces
 
 
 # ------------------------------------------------------------------------------ one random state
@@ -3211,6 +3211,7 @@ _TRAIN_KEYS = ("partial", "complete", "normals", "complete_np", "medial", "near"
 def stage1_dir(cfg: Config, root: str = "runs") -> str:
     """Directory of this config's Stage I checkpoint, keyed by Stage I fields only (`--task` reuses it)."""
     keep = {k: v for k, v in asdict(cfg).items() if k in STAGE1_FIELDS}
+    keep["data_version"] = DATA_FORMAT_VERSION  # a new data set trains a new Stage I
     digest = hashlib.sha1(json.dumps(keep, sort_keys=True, default=str).encode()).hexdigest()[:10]
     return os.path.join(root, f"stage1-{digest}")
 

@@ -3052,11 +3052,12 @@ def test_yaw_the_wrong_way_adds_a_half_twist(k):
 
 
 def test_cache_keys_of_the_default_paper_and_smoke_configs_stay_put():
-    """Refactoring Config must not rename the cached Stage I checkpoints and data sets."""
+    """Refactoring Config must not rename the cached Stage I checkpoints and data sets (a new
+    DATA_FORMAT_VERSION does: the data set changed)."""
     configs = {"default": m.Config(), "paper": m.Config.paper(), "smoke": m.Config().replace(**m.SMOKE)}
-    expected = {"default": ("c5ce9421f5", "b42878d27ee4b11a", "f7500daa69bcf6b2"),
-                "paper": ("3ce3ebcd3d", "fd6522e18f9471c9", "3a2a2e3025a2e3c8"),
-                "smoke": ("c8164e1f12", "3fc66f9f307c84c9", "fe8c85f53da061f3")}
+    expected = {"default": ("aa85bf1eb7", "4ee7a9df48f64039", "d3c459bd3fd4a6b3"),
+                "paper": ("a70ad88284", "dd5bdf849e14b635", "682ddd390dfc1eef"),
+                "smoke": ("284a8ae522", "a0a8ae984f6c7897", "348d21783a3616e0")}
     for name, cfg in configs.items():
         stage1, id6, id10 = expected[name]
         assert m.stage1_dir(cfg).endswith(f"stage1-{stage1}")

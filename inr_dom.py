@@ -4325,29 +4325,29 @@ def _demo_job(job) -> tuple[dict, bool]:
 
 
 def demo_path(task: str, cfg: Config) -> Path:
-    """The cache file of `task`'s first cfg.ft_demos demonstrations, keyed by what they depend on."""
-    key = json.dumps({"version": DEMO_FORMAT_VERSION, "task": task, "n": cfg.ft_demos,
+    """The cache of `task`'s demonstrations, keyed by what they depend on (not their number: a larger
+    ft_demos extends the cache, a smaller one takes its first)."""
+    key = json.dumps({"version": DEMO_FORMAT_VERSION, "task": task,
                       "config": {k: v for k, v in asdict(cfg).items() if k in DEMO_FIELDS}},
                      sort_keys=True, default=list)
-    return Path(cfg.demo_cache_dir) / f"{task}-{cfg.ft_demos}-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
+    return Path(cfg.demo_cache_dir) / f"{task}-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
 
 
 def load_or_collect_demos(task: str, cfg: Config, log: Callable = print) -> list[dict]:
-    """cfg.ft_demos successful expert episodes of `task` from seeds ft_demo_seed, +1, ... (a failed
-    one is skipped and counted), in `resolve_workers(cfg)` processes; cached under demo_cache_dir."""
-    path = demo_path(task, cfg)
-    if cfg.ft_demos == 0:
-        return []
+    """The first cfg.ft_demos successful expert episodes of `task`, seeds ft_demo_seed, +1, ... (a failed
+    one is skipped and counted), collected in `resolve_workers(cfg)` processes and cached."""
+    path, demos, failed, seed = demo_path(task, cfg), [], 0, cfg.ft_demo_seed
     if path.exists():
         with np.load(path) as f:
-            lengths = f["lengths"]
+            lengths, failed, seed = f["lengths"], int(f["failed"]), int(f["next_seed"])
             cut = lambda k, extra: np.split(f[k], np.cumsum(lengths + extra)[:-1])
             parts = {k: cut(k, 0 if k in ("actions", "rewards", "terminated") else 1) for k in DEMO_KEYS}
-        return [{k: parts[k][e] for k in DEMO_KEYS} for e in range(len(lengths))]
-    demos, failed, seed = [], 0, cfg.ft_demo_seed
-    progress = Progress(cfg.ft_demos, cfg.log_every_s, log, unit="demo")
+        demos = [{k: parts[k][e] for k in DEMO_KEYS} for e in range(len(lengths))]
+    if len(demos) >= cfg.ft_demos:
+        return demos[: cfg.ft_demos]
+    progress = Progress(cfg.ft_demos, cfg.log_every_s, log, start=len(demos), unit="demo")
     while len(demos) < cfg.ft_demos:
-        if failed > cfg.ft_demos // 2 + 10:
+        if failed > len(demos) // 2 + 10:
             raise ValueError(f"the {task} expert failed {failed} of its first {seed - cfg.ft_demo_seed} episodes "
                              f"(max_episode_steps {cfg.max_episode_steps}): too few demonstrations")
         jobs = [(task, cfg, seed + k) for k in range(cfg.ft_demos - len(demos))]
@@ -4360,7 +4360,7 @@ def load_or_collect_demos(task: str, cfg: Config, log: Callable = print) -> list
         f"{failed} failed and skipped) -> {path}")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".tmp{os.getpid()}.npz")
-    np.savez_compressed(tmp, lengths=np.array([len(d["actions"]) for d in demos]),
+    np.savez_compressed(tmp, lengths=np.array([len(d["actions"]) for d in demos]), failed=failed, next_seed=seed,
                         **{k: np.concatenate([d[k] for d in demos]) for k in DEMO_KEYS})
     os.replace(tmp, path)
     return demos

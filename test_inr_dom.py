@@ -2707,13 +2707,15 @@ def test_demonstrations_keep_the_successes_count_the_failures_and_are_cached(tmp
     demos = m.load_or_collect_demos("sealing", cfg, logs.append)
     assert [d["actions"][0, 0] for d in demos] == [10, 11, 13, 14]  # seeds 9 and 12 failed
     assert "(seeds 9..14, 2 failed and skipped)" in logs[-1]
+    more = m.load_or_collect_demos("sealing", cfg.replace(ft_demos=6), logs.append)  # the cache extended
+    assert [d["actions"][0, 0] for d in more] == [10, 11, 13, 14, 16, 17] and "3 failed" in logs[-1]
     monkeypatch.setattr(m, "_demo_job", None)  # cached: nothing is collected again
     again = m.load_or_collect_demos("sealing", cfg, logs.append)
     assert len(again) == 4 and all(np.array_equal(a[k], b[k]) for a, b in zip(demos, again) for k in m.DEMO_KEYS)
     assert again[0]["terminated"].dtype == bool
     assert m.demo_path("sealing", cfg) != m.demo_path("sealing", cfg.replace(ft_demo_seed=10))
     assert m.demo_path("sealing", cfg) != m.demo_path("installation", cfg)
-    assert m.demo_path("sealing", cfg) == m.demo_path("sealing", cfg.replace(sac_lr_actor=1.0, workers=3))
+    assert m.demo_path("sealing", cfg) == m.demo_path("sealing", cfg.replace(ft_demos=9, sac_lr_actor=1.0, workers=3))
 
 
 def test_real_demonstrations_are_expert_successes_alike_for_any_workers(tmp_path):

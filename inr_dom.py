@@ -596,6 +596,7 @@ def cross2(u, v):
 # A particle whose bottom clears an obstacle's top is HIGH for it (its shape filter stops the
 # collision) and turns LOW only once clear of it in x-y: re-enabled mid-overlap, a contact would pop
 # it through walls. A rounded rim (the cylinder's lead-in) tips off a particle whose centre passed it.
+# Jaws pressed below a top pull the particle they hold off it alike: a clamped band goes with them.
 # Band pairs (chain neighbours excepted) are decided once, at first contact, in pymunk's `begin`:
 #   rule 1: absent rules 2-4, a new crossing (lifted over) needs a height gap >= `crossing_gap` d_CSD;
 #   rule 2: a pair next to an existing crossing entry inherits its over/under;
@@ -948,13 +949,18 @@ class BandSim:
             # A rounded rim holds no particle whose centre passed its edge: LOW with its centre
             # outside, the re-enabled contact pushes it outward, never through (README, Deviations).
             overlap &= ~(self._rounded[None, :] & (distance > 0.0))
+        held, held_z = self.held, self.gripper.held_heights()
+        if held.any() and self.obstacles:
+            # Jaws pressed below a top pull the particle they hold off it once its centre has passed
+            # the edge (a clamped band goes where the jaws go); LOW, the contact pushes it outward.
+            pressed = (held_z - self.r)[:, None] < self._tops[None, :]
+            overlap[held] &= ~(pressed & (distance[held] > 0.0))
         floor = np.full(self.n, self.r)  # resting on the table
         if self.obstacles:
             high_over = overlap & self.high[:, self.obstacle_class]  # HIGH over an obstacle
             tops = np.where(high_over, self._tops, 0.0)
             floor = np.maximum(floor, tops.max(axis=1) + self.r)
         self._floor = floor
-        held, held_z = self.held, self.gripper.held_heights()
         pairs = np.array([(over, b if over == a else a) for (a, b), over in self.crossings.items()],
                          dtype=int).reshape(-1, 2)
         z = floor.copy()

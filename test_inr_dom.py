@@ -641,6 +641,30 @@ def test_pole_blocks_at_table_height_and_lifted_particle_passes():
     assert sim.twist() == 0 and sim.truncation is None
 
 
+def test_jaws_pressed_below_a_top_pull_the_held_particle_off_its_edge():
+    """A thick band's particle on a box's square edge (HIGH, its centre past the edge), grasped beside
+    the box and pressed down: it goes down with the jaws, LOW, and the box pushes it outward. Kept on
+    the top by "held, never below its support", it stayed a top's height above the closed jaws."""
+    band = m.BandType(0.10, 0.03)
+    r, xy = band.r, m.circle_centres(band, m.particle_count(band, CFG))
+    box = m.Obstacle("box", (xy[0, 0] + 0.8 * r + 0.02, 0.0), half_size=(0.02, 0.004), z_top=0.015)
+    on_edge = box.footprint_distance(xy) < r
+    assert np.flatnonzero(on_edge).tolist() == [0]  # only particle 0 overlaps the box, centre outside
+    sim = m.BandSim(band, [box], CFG, centres=np.column_stack([xy, np.where(on_edge, box.z_top + r, r)]))
+    assert sim.high[0, 0] and sim.z[0] == pytest.approx(box.z_top + r)
+    tip = np.array([xy[0, 0] - 0.0075, 0.0, box.z_top + r])  # the closed jaws' reach clears the box
+    sim.gripper.position[:] = tip
+    sim.gripper.body.position = tuple(tip[:2])
+    sim.gripper.command(np.zeros(3), np.zeros(3), True)
+    assert np.flatnonzero(sim.held).tolist() == [0]
+    goto(sim, [tip[0], 0.0, r], steps=5)
+    for _ in range(10):
+        assert sim.step() is None, sim.truncation
+    assert sim.gripper.position[2] == pytest.approx(r)  # the jaws went down beside the box ...
+    assert not sim.high[0, 0] and sim.z[0] == pytest.approx(r)  # ... and so did the particle they hold
+    assert box.footprint_distance(sim.xy()[:1])[0] > 0.9 * r  # pushed outward, not through
+
+
 def test_strand_cannot_pass_through_strand_at_table_height():
     sim = looped_sim(0, half_gap=0.05)
     xy = sim.xy()

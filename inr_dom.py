@@ -2204,7 +2204,10 @@ class InstallationExpert(ScriptedExpert):
         xy = sim.xy()
         i = int(np.argmin(np.abs(xy[:, 1]) + cyl.footprint_distance(xy)))  # nearest, on the x axis
         x0, rim = float(xy[i, 0]), cyl.radius + sim.r
-        x1 = -(rim + cfg.install_overshoot)
+        # Over to the cylinder's other side, whichever side the ring is on (an arch can leave all of it
+        # beyond); a ring already around it with a part on the top: that part down on its own side.
+        around = abs(winding_number(xy, cyl.center)) == 1
+        x1 = math.copysign(rim + cfg.install_overshoot, x0 if around else -x0)
         xs = np.linspace(x0, x1, cfg.install_arch_points)
         zs = cyl.z_top + sim.r + cfg.install_clearance \
             + cfg.install_arch_gain * np.sqrt(np.maximum(rim ** 2 - xs ** 2, 0.0))

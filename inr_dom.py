@@ -2220,7 +2220,7 @@ class InstallationExpert(ScriptedExpert):
 class DisentanglementExpert(ScriptedExpert):
     """Grasp the right lobe at its tip, lift it clear of the pole, turn it 180 degrees against the
     twist (lifting further while the turn waits for the lobe to leave the table) until T = 0, carry
-    it out beyond the pole, lower it there and let go."""
+    it out beyond the pole, lower it there, bring it back to the pole and let go."""
 
     def action(self, v, close, yaw):
         return np.clip(np.r_[v, yaw, 1.0 if close else -1.0], -1, 1).astype(np.float32)
@@ -2233,8 +2233,10 @@ class DisentanglementExpert(ScriptedExpert):
             if sim.gripper.closed:  # out beyond the pole first, so the lobe comes down around it
                 pole = max(sim.obstacles, key=lambda o: o.center[0])
                 x = pole.center[0] + pole.radius + 3 * sim.band.d_csd + 0.02
-                return [move([x, 0.0, here[2]], True), move([x, 0.0, sim.r], True),
-                        move([x, 0.0, sim.r], False), move([x, 0.0, clear + 0.03], False)]
+                # ... then back to the pole (the goal's lobe), so the band is let go slack: taut, it snaps back
+                back = pole.center[0] + pole.radius + sim.r + cfg.gripper_radius + 0.003
+                return [move([x, 0.0, here[2]], True), move([x, 0.0, sim.r], True), move([back, 0.0, sim.r], True),
+                        move([back, 0.0, sim.r], False), move([back, 0.0, clear + 0.03], False)]
             return [move([here[0], here[1], clear + 0.03], False)]
         if sim.gripper.pending_passages:  # the turn waits for the lobe to leave the table: lift
             return [move([here[0], here[1], min(here[2] + 0.01, cfg.workspace_hi[2])], True)]

@@ -601,6 +601,7 @@ def cross2(u, v):
 # A particle whose bottom clears an obstacle's top is HIGH for it (its shape filter stops the
 # collision) and turns LOW only once clear of it in x-y: re-enabled mid-overlap, a contact would pop
 # it through walls. A rounded rim (the cylinder's lead-in) tips off a particle whose centre passed it.
+# Jaws pressed below a top pull the particle they hold off it alike: a clamped band goes with them.
 # Band pairs (chain neighbours excepted) are decided once, at first contact, in pymunk's `begin`:
 #   rule 1: absent rules 2-4, a new crossing (lifted over) needs a height gap >= `crossing_gap` d_CSD;
 #   rule 2: a pair next to an existing crossing entry inherits its over/under;
@@ -953,13 +954,18 @@ class BandSim:
             # A rounded rim holds no particle whose centre passed its edge: LOW with its centre
             # outside, the re-enabled contact pushes it outward, never through (README, Deviations).
             overlap &= ~(self._rounded[None, :] & (distance > 0.0))
+        held, held_z = self.held, self.gripper.held_heights()
+        if held.any() and self.obstacles:
+            # Jaws pressed below a top pull the particle they hold off it once its centre has passed
+            # the edge (a clamped band goes where the jaws go); LOW, the contact pushes it outward.
+            pressed = (held_z - self.r)[:, None] < self._tops[None, :]
+            overlap[held] &= ~(pressed & (distance[held] > 0.0))
         floor = np.full(self.n, self.r)  # resting on the table
         if self.obstacles:
             high_over = overlap & self.high[:, self.obstacle_class]  # HIGH over an obstacle
             tops = np.where(high_over, self._tops, 0.0)
             floor = np.maximum(floor, tops.max(axis=1) + self.r)
         self._floor = floor
-        held, held_z = self.held, self.gripper.held_heights()
         pairs = np.array([(over, b if over == a else a) for (a, b), over in self.crossings.items()],
                          dtype=int).reshape(-1, 2)
         z = floor.copy()
@@ -2209,7 +2215,10 @@ class InstallationExpert(ScriptedExpert):
         xy = sim.xy()
         i = int(np.argmin(np.abs(xy[:, 1]) + cyl.footprint_distance(xy)))  # nearest, on the x axis
         x0, rim = float(xy[i, 0]), cyl.radius + sim.r
-        x1 = -(rim + cfg.install_overshoot)
+        # Over to the cylinder's other side, whichever side the ring is on (an arch can leave all of it
+        # beyond); a ring already around it with a part on the top: that part down on its own side.
+        around = abs(winding_number(xy, cyl.center)) == 1
+        x1 = math.copysign(rim + cfg.install_overshoot, x0 if around else -x0)
         xs = np.linspace(x0, x1, cfg.install_arch_points)
         zs = cyl.z_top + sim.r + cfg.install_clearance \
             + cfg.install_arch_gain * np.sqrt(np.maximum(rim ** 2 - xs ** 2, 0.0))
@@ -2222,7 +2231,7 @@ class InstallationExpert(ScriptedExpert):
 class DisentanglementExpert(ScriptedExpert):
     """Grasp the right lobe at its tip, lift it clear of the pole, turn it 180 degrees against the
     twist (lifting further while the turn waits for the lobe to leave the table) until T = 0, carry
-    it out beyond the pole, lower it there and let go."""
+    it out beyond the pole, lower it there, bring it back to the pole and let go."""
 
     def action(self, v, close, yaw):
         return np.clip(np.r_[v, yaw, 1.0 if close else -1.0], -1, 1).astype(np.float32)
@@ -2235,8 +2244,10 @@ class DisentanglementExpert(ScriptedExpert):
             if sim.gripper.closed:  # out beyond the pole first, so the lobe comes down around it
                 pole = max(sim.obstacles, key=lambda o: o.center[0])
                 x = pole.center[0] + pole.radius + 3 * sim.band.d_csd + 0.02
-                return [move([x, 0.0, here[2]], True), move([x, 0.0, sim.r], True),
-                        move([x, 0.0, sim.r], False), move([x, 0.0, clear + 0.03], False)]
+                # ... then back to the pole (the goal's lobe), so the band is let go slack: taut, it snaps back
+                back = pole.center[0] + pole.radius + sim.r + cfg.gripper_radius + 0.003
+                return [move([x, 0.0, here[2]], True), move([x, 0.0, sim.r], True), move([back, 0.0, sim.r], True),
+                        move([back, 0.0, sim.r], False), move([back, 0.0, clear + 0.03], False)]
             return [move([here[0], here[1], clear + 0.03], False)]
         if sim.gripper.pending_passages:  # the turn waits for the lobe to leave the table: lift
             return [move([here[0], here[1], min(here[2] + 0.01, cfg.workspace_hi[2])], True)]

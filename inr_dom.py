@@ -604,9 +604,15 @@ def cross2(u, v):
 # Jaws pressed below a top pull the particle they hold off it alike: a clamped band goes with them.
 # Band pairs (chain neighbours excepted) are decided once, at first contact, in pymunk's `begin`:
 #   rule 1: absent rules 2-4, a new crossing (lifted over) needs a height gap >= `crossing_gap` d_CSD;
-#   rule 2: a pair next to an existing crossing entry inherits its over/under;
+#   rule 2: a pair next to an existing crossing entry inherits its over/under, unless its heights say
+#           the opposite by rule 1's gap (a strand on the table would be put over a lifted one and
+#           jump up onto it): then it collides;
 #   rule 3: ... unless neighbouring entries disagree (a real twist): it collides, so no self-undoing;
-#   rule 4: a pair inside the jaws and their tent never crosses: no crossing vanishes in the grasp;
+#   rule 4: a pair inside the jaws and their tent never crosses: no crossing vanishes in the grasp; nor
+#           does a pair < MIN_LOOP apart along the band: so short a loop has inner particles that are
+#           chain neighbours of the crossing's, which never collide, so nothing holds it open and it
+#           untwists by itself (an R-I move, T +- 1); a curl of segments < MIN_LOOP - 1 apart is a
+#           sharp bend, not a crossing (no entry can hold one);
 #   rule 5: else the pair collides until pymunk's `separate`, where its crossing entry is dropped;
 #   rule 6: T = the sum of crossing signs, over/under from the table; it changes only by a jaw event
 #           (section 4): any other change, or an intersection with no entry, ends the episode.
@@ -614,6 +620,7 @@ def cross2(u, v):
 # Sign: with tangents in particle-index order, sign((t_over x t_under) . z); +180 degrees yaw adds +1.
 
 BAND, CATEGORY_BITS = 1, 15  # shape-filter bit of band particles; obstacle height classes < 15
+MIN_LOOP = 5  # rule 4: band pairs fewer particles apart than this never cross
 
 
 @dataclass(frozen=True)
@@ -912,12 +919,15 @@ class BandSim:
             return
         jaws = (self._in_jaws(i) and self._lifted_with_grasp(j)) or \
                (self._in_jaws(j) and self._lifted_with_grasp(i))
-        if jaws:  # rule 4
+        if jaws or cyclic_distance(i, j, self.n) < MIN_LOOP:  # rule 4
             return
         order = self._inherited_order(i, j)
         if order == "conflict":  # rule 3: equal-sign crossings meet and collide
             return
-        if order is None and abs(self.z[i] - self.z[j]) >= self.cfg.crossing_gap * self.band.d_csd:
+        gap = self.cfg.crossing_gap * self.band.d_csd
+        if order is not None and self.z[i + j - order] - self.z[order] >= gap:  # rule 2: refuted
+            return
+        if order is None and abs(self.z[i] - self.z[j]) >= gap:
             order = i if self.z[i] > self.z[j] else j  # rule 1: arrived above with a height gap
         if order is not None:
             self.crossings[(i, j)] = order
@@ -1007,6 +1017,8 @@ class BandSim:
         xy = self.xy() if xy is None else xy
         table = self.crossings if table is None else table
         a, b, _, _ = segment_intersections(xy)
+        curl = cyclic_distance(a, b, self.n) < MIN_LOOP - 1  # rule 4: a sharp bend, not a crossing
+        a, b = a[~curl], b[~curl]
         out, self._leak = [], False
         t = np.roll(xy, -1, 0) - xy  # segment directions = tangents in index order (n, 2)
         for sa, sb in zip(a, b):

@@ -721,6 +721,48 @@ def test_strand_laid_over_another_crosses_by_height():
         assert sim.z[over] > sim.z[under]
 
 
+def test_a_table_strand_next_to_a_crossing_is_not_put_over_a_held_one():
+    """Rule 2 refuted by the heights. Beside the start's crossing, a particle of the over strand
+    lying on the table meets a held particle of the under strand lifted 15 mm above it. Inheriting
+    the neighbouring entry would record the table particle over the held one, and the heights would
+    lift it onto it at once (5 -> 25 mm in one physics step): it must collide instead."""
+    sim = looped_sim(1)
+    over = max(sim.crossings.values())  # the last particle of the over strand in the entries
+    under = min(b if o == a else a for (a, b), o in sim.crossings.items())  # the under strand's first
+    q, p = under - 2, over + 2  # each two along its strand from the crossing: rule 2's neighbourhood
+    xy, g = sim.xy(), sim.gripper
+    g.position[:] = [*xy[q], sim.r]
+    g.body.position = tuple(xy[q])
+    g.grasp()
+    g.position[2] = 0.02
+    sim.physics_step()
+    assert sim.held[q] and sim.z[q] == pytest.approx(0.02) and sim.z[p] == pytest.approx(sim.r)
+    xy = sim.xy()
+    away = (xy[p] - xy[q]) / np.linalg.norm(xy[p] - xy[q])
+    sim.bodies[p].position = tuple(xy[q] + 1.9 * sim.r * away)  # the table particle against the held one
+    sim.physics_step()
+    assert sim.crossings.get((min(p, q), max(p, q))) != p
+    assert sim.z[p] == pytest.approx(sim.r)  # still on the table
+    assert sim.twist() == 1 and sim.truncation is None
+
+
+def test_a_pair_three_apart_never_gets_a_crossing_entry():
+    """Rule 4: a loop of three segments cannot hold a crossing (its inner pairs are chain neighbours,
+    which never collide), so it would untwist by itself and T would change by one. A particle on a
+    pole's top and the one three along the band, on the table beside the pole, meet with rule 1's
+    height gap: they collide, no crossing entry."""
+    band = m.BandType(0.06, 0.03)
+    xy = m.circle_centres(band, m.particle_count(band, CFG))
+    away = (xy[0] - xy[3]) / np.linalg.norm(xy[0] - xy[3])
+    pole = m.Obstacle("cylinder", tuple(xy[0] + 0.005 * away), radius=0.01, z_top=0.03)
+    on_top = pole.footprint_distance(xy) < band.r
+    sim = m.BandSim(band, [pole], CFG, centres=np.column_stack([xy, np.where(on_top, 0.03 + band.r, band.r)]))
+    assert on_top[0] and not on_top[3] and sim.z[0] - sim.z[3] >= CFG.crossing_gap * band.d_csd
+    sim.bodies[3].position = tuple(xy[0] - 1.9 * band.r * away)  # in contact, on the table beside the pole
+    sim.physics_step()
+    assert sim.crossings == {} and sim.twist() == 0 and sim.truncation is None
+
+
 @pytest.mark.parametrize("direction", [1, -1])
 def test_yaw_of_lifted_lobe_changes_twist_by_one_half_twist(direction):
     sim = looped_sim(0)

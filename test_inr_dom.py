@@ -1267,6 +1267,28 @@ def test_installation_needs_every_particle_below_the_rim():
     assert not state["encircles"] and not env.goal_reached(state)
 
 
+def test_installation_expert_arches_over_to_the_cylinders_other_side():
+    """The start's ring mirrored to the cylinder's far side, as a first arch can leave it: the replan
+    arches from its nearest point over the top down to the near base (it arched out to the far base,
+    never over, until the time limit). Around the cylinder with one particle on the top near the far
+    base, the arch takes that particle down on its own side."""
+    env = m.make_env("installation")
+    env.reset(seed=0)
+    band, cyl = env.sim.band, env.sim.obstacles[0]
+    beside = env.sim.centres() * [-1, 1, 1]
+    _, _, _, goal = goal_scene("installation")
+    on_top = moved_onto_the_top(goal, len(goal) // 2, cyl, band.r, 0.004)  # the particle at (-rim, 0)
+    base = cyl.radius + band.r + CFG.install_overshoot
+    for centres, x1 in ((beside, base), (on_top, -base)):
+        env.sim = m.BandSim(band, [cyl], CFG, centres=centres)
+        plan = m.expert_policy(env).replan(env.sim)
+        x0 = plan[0][0][0]
+        assert x0 < 0  # grasped on the far side ...
+        assert plan[-3][0][0] == pytest.approx(x1) and plan[-3][1]  # ... lowered at this base, still held
+        arch = [p[0][0] for p in plan[2:-3]]
+        assert arch == sorted(arch, reverse=x1 < 0)  # one way from the grasp to there
+
+
 def test_disentanglement_needs_no_particle_on_a_pole_top():
     """Untwisted and once around each pole, with one particle resting on a pole's top: no goal."""
     env, band, obstacles, goal = goal_scene("disentanglement")  # the geometric goal, clear of the obstacles

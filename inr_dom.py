@@ -2928,7 +2928,7 @@ def extract_surface_points(model: INR, partial, cfg: Config, n_points: int,
 # type): the same seed and config give the same arrays bit for bit. The cache key hashes the Config
 # sections in DATA_FIELDS (section 1).
 
-DATA_FORMAT_VERSION = 2  # bump when the generator below (or the physics it runs) changes what it produces
+DATA_FORMAT_VERSION = 3  # bump when the generator below (or the physics it runs) changes what it produces
 
 
 # ------------------------------------------------------------------------------ one random state

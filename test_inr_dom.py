@@ -3145,9 +3145,9 @@ def test_cache_keys_of_the_default_paper_and_smoke_configs_stay_put():
     """Refactoring Config must not rename the cached Stage I checkpoints and data sets (a new
     DATA_FORMAT_VERSION does: the data set changed)."""
     configs = {"default": m.Config(), "paper": m.Config.paper(), "smoke": m.Config().replace(**m.SMOKE)}
-    expected = {"default": ("aa85bf1eb7", "4ee7a9df48f64039", "d3c459bd3fd4a6b3"),
-                "paper": ("a70ad88284", "dd5bdf849e14b635", "682ddd390dfc1eef"),
-                "smoke": ("284a8ae522", "a0a8ae984f6c7897", "348d21783a3616e0")}
+    expected = {"default": ("011f28a086", "a33c73d8eebfaabe", "4d4218a7c63ca9c9"),
+                "paper": ("af81380dde", "860ff03ac8988225", "bde63eade565d6e4"),
+                "smoke": ("772a32d9e7", "151a84ccfc487ace", "8087bbf5dd822867")}
     for name, cfg in configs.items():
         stage1, id6, id10 = expected[name]
         assert m.stage1_dir(cfg).endswith(f"stage1-{stage1}")

@@ -613,7 +613,9 @@ def cross2(u, v):
 #           chain neighbours of the crossing's, which never collide, so nothing holds it open and it
 #           untwists by itself (an R-I move, T +- 1); a curl of segments < MIN_LOOP - 1 apart is a
 #           sharp bend, not a crossing (no entry can hold one);
-#   rule 5: else the pair collides until pymunk's `separate`, where its crossing entry is dropped;
+#   rule 5: else the pair collides until pymunk's `separate`, where its crossing entry is dropped,
+#           unless an intersection's order still rests on it (stretched strands crossing between
+#           their particles, the pairs beside them too short to hold one): it lingers until none does;
 #   rule 6: T = the sum of crossing signs, over/under from the table; it changes only by a jaw event
 #           (section 4): any other change, or an intersection with no entry, ends the episode.
 # Opposite-sign crossings (R-II) need no code: they slide together and their entries merge.
@@ -824,6 +826,7 @@ class BandSim:
         self.high = np.zeros((self.n, len(heights)), dtype=bool)  # HIGH per obstacle height class
         self._filter_key = np.full(self.n, -1)
         self.crossings: dict = {}  # (lo, hi) particle pair -> index of the particle on top
+        self._lingering: set = set()  # rule 5: entries kept past `separate` for the crossing they order
         space.on_collision(BAND, BAND, begin=self._band_contact, separate=self._band_separate)
         self.gripper = SimGripper(self)
         self.held = np.zeros(self.n, dtype=bool)
@@ -915,6 +918,7 @@ class BandSim:
         a, b = arbiter.shapes
         i, j = sorted((a.idx, b.idx))
         if (i, j) in self.crossings:
+            self._lingering.discard((i, j))  # in contact again: `separate` decides it afresh
             arbiter.process_collision = False
             return
         jaws = (self._in_jaws(i) and self._lifted_with_grasp(j)) or \
@@ -935,7 +939,26 @@ class BandSim:
 
     def _band_separate(self, arbiter, space, data):
         a, b = arbiter.shapes
-        self.crossings.pop(tuple(sorted((a.idx, b.idx))), None)  # rule 5
+        key = tuple(sorted((a.idx, b.idx)))
+        if key not in self.crossings:
+            return
+        if self._needed(key, self.xy()):
+            self._lingering.add(key)  # rule 5: its strands still cross between the particles
+        else:
+            del self.crossings[key]  # rule 5
+
+    def _needed(self, key, xy) -> bool:
+        """Entry `key` decides an intersection of the diagram: without it, that one's order changes."""
+        rest = {k: v for k, v in self.crossings.items() if k != key}
+        return any(self._segment_order(sa, sb, rest) != self._segment_order(sa, sb, self.crossings)
+                   for sa, sb in zip(*self._diagram_intersections(xy)))
+
+    def _drop_lingering(self, xy):
+        """Rule 5: a lingering entry goes once no intersection's order rests on it."""
+        for key in list(self._lingering):
+            if key not in self.crossings or not self._needed(key, xy):
+                self.crossings.pop(key, None)
+                self._lingering.discard(key)
 
     # --- heights ----------------------------------------------------------------------------------
     def _segment_lengths(self, xy: np.ndarray) -> np.ndarray:
@@ -1016,9 +1039,7 @@ class BandSim:
         table; sets `_leak` if an intersection has no entry. Defaults: the current state."""
         xy = self.xy() if xy is None else xy
         table = self.crossings if table is None else table
-        a, b, _, _ = segment_intersections(xy)
-        curl = cyclic_distance(a, b, self.n) < MIN_LOOP - 1  # rule 4: a sharp bend, not a crossing
-        a, b = a[~curl], b[~curl]
+        a, b = self._diagram_intersections(xy)
         out, self._leak = [], False
         t = np.roll(xy, -1, 0) - xy  # segment directions = tangents in index order (n, 2)
         for sa, sb in zip(a, b):
@@ -1029,6 +1050,12 @@ class BandSim:
             under = sb if over == sa else sa
             out.append((sa, sb, over, int(np.sign(cross2(t[over], t[under])))))
         return out
+
+    def _diagram_intersections(self, xy):
+        """Segment pairs (a, b) of the knot diagram: the x-y intersections, sharp bends left out."""
+        a, b, _, _ = segment_intersections(xy)
+        curl = cyclic_distance(a, b, self.n) < MIN_LOOP - 1  # rule 4: a sharp bend, not a crossing
+        return a[~curl], b[~curl]
 
     def _segment_order(self, sa: int, sb: int, table: dict):
         """The segment on top at the intersection, voted by nearby table entries; None if none."""
@@ -1070,6 +1097,8 @@ class BandSim:
         if not np.isfinite(xy).all():
             self.truncation = "nan: the physics produced a non-finite particle position"
             return
+        if self._lingering:
+            self._drop_lingering(xy)
         seg = self._segment_lengths(xy)
         self._update_heights(xy, seg)
         self._update_filters()
@@ -1224,6 +1253,7 @@ class BandSim:
             self.space.remove(self.shapes[i])
             self.space.add(self.shapes[i])
         self.crossings = table
+        self._lingering = {key for key in self._lingering if key in table}  # dropped with their entries
         self.gripper.repin()
         self.events += 1
         self.jaw_wait = None

@@ -763,6 +763,38 @@ def test_a_pair_three_apart_never_gets_a_crossing_entry():
     assert sim.crossings == {} and sim.twist() == 0 and sim.truncation is None
 
 
+def test_a_crossing_between_stretched_particles_keeps_its_entry_past_separate():
+    """Rule 5. A curl of four particles: its stretched strands 0-1 and 4-5 cross between their
+    particles, ordered only by the entry (0, 5) (the pairs beside it are < MIN_LOOP apart and never
+    cross). Pulled a little apart, 0 and 5 separate while their strands still cross: dropping the
+    entry would leave an intersection with no entry (a topology leak); it must linger, and go once
+    the curl opens."""
+    band = m.BandType(0.06, 0.01)
+    n = m.particle_count(band, CFG)
+    loop = np.array([[0, 0], [1.9, 2.3], [1.5, 3.5], [0.3, 3.4], [-0.2, 2.2], [1.8, 0]])  # [r]
+    rho, c = 6.3, np.array([0.9, -np.sqrt(6.3 ** 2 - 0.9 ** 2)])  # the rest: a circle through 5 and 0
+    a0, a5 = np.arctan2(-c[1], -c[0]), np.arctan2(-c[1], 1.8 - c[0])
+    u = a5 - np.linspace(0, 2 * np.pi - (a0 - a5), n - 4)[1:-1]
+    xy = np.vstack([loop, c + rho * np.column_stack([np.cos(u), np.sin(u)])]) * band.r
+    z = np.full(n, band.r)
+    z[5] = 3 * band.r  # 5 over 0
+    sim = m.BandSim(band, [], CFG, centres=np.column_stack([xy, z]))
+    assert sim.crossings == {(0, 5): 5} and sim.twist() == sim.twist_count != 0
+    sim.physics_step()  # 0 and 5 in contact
+    for i, dx in ((0, -0.15), (5, 0.15)):  # 2.1 r apart, at rest: `separate` in the next step
+        sim.bodies[i].position = tuple(xy[i] + np.array([dx, -0.05]) * band.r)
+    for b in sim.bodies:
+        b.velocity = (0.0, 0.0)
+    assert sim.step(substeps=1) is None
+    assert np.linalg.norm(sim.xy()[0] - sim.xy()[5]) > 2 * band.r and len(sim.crossing_list()) == 1
+    assert sim.crossings == {(0, 5): 5} and sim.twist() == sim.twist_count
+    sim.bodies[4].position = tuple(np.array([2.9, 2.4]) * band.r)  # the curl opened: nothing crosses
+    for b in sim.bodies:
+        b.velocity = (0.0, 0.0)
+    sim.physics_step()
+    assert sim.crossing_list() == [] and sim.crossings == {}  # no intersection rests on it: dropped
+
+
 @pytest.mark.parametrize("direction", [1, -1])
 def test_yaw_of_lifted_lobe_changes_twist_by_one_half_twist(direction):
     sim = looped_sim(0)

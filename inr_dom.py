@@ -267,7 +267,8 @@ class StageII:  # Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A)
     ft_warmup: int = 1_000  # random-action steps before the first update, without a cloned start
     ft_demos: int = 200  # successful expert demonstrations (RLPD; README, Deviations; 0 = pure SAC)
     ft_demo_seed: int = 50_000  # first seed of the demonstration episodes
-    ft_bc_steps: int = 2_000  # behaviour-cloned start: updates on the demos before acting (0: warm-up)
+    ft_bc_steps: int = 20_000  # behaviour-cloned start: steps on the demos before acting (0: warm-up)
+    ft_bc_batch: int = 256  # demo transitions per clone step (fixed features: cheap)
     privileged_nodes: int = 16  # the privileged row's state: centres resampled along the band
 
 
@@ -4157,7 +4158,6 @@ class SACAgent:
             self.cl_opt = torch.optim.Adam(self.encoder.parameters(), lr=cfg.cl_lr) if self.has_encoder else None
             self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.sac_lr_actor)
             self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.sac_lr_alpha)
-        self.bc_opt = None  # the `bc` row's optimiser, made at its first clone_step
         self.target_entropy = -float(action_dim)  # -|A|
         self.generator = torch.Generator().manual_seed(seed)  # on the CPU: a checkpoint loads on any device
         self.n_updates = 0
@@ -4212,17 +4212,22 @@ class SACAgent:
 
     def critic_loss(self, t: dict) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Soft Bellman loss of both Q heads; also returns z (B, N_z) of the online encoder."""
-        cfg = self.cfg
         with torch.no_grad():
             x2 = self._features(t["next_proprio"], t.get("next_points"), self.encoder)
-            a2, logp2 = self.actor.sample(x2, self.generator)
             x2_target = self._features(t["next_proprio"], t.get("next_points"), self.encoder_target)
-            q2_target = torch.min(*self.critic_target(x2_target, a2)) - self.alpha * logp2
-            y = t["rewards"] + cfg.sac_gamma * (1.0 - t["terminated"]) * q2_target
         z = self._z(self.encoder, t["points"]) if self.has_encoder else None
         x = t["proprio"] if z is None else torch.cat([t["proprio"], z], dim=-1)
-        q1, q2 = self.critic(x, t["actions"])
-        return F.mse_loss(q1, y) + F.mse_loss(q2, y), z
+        return self.bellman_loss(x, t["actions"], t["rewards"], t["terminated"], x2, x2_target), z
+
+    def bellman_loss(self, x: torch.Tensor, a: torch.Tensor, r: torch.Tensor, done: torch.Tensor,
+                     x2: torch.Tensor, x2_target: torch.Tensor) -> torch.Tensor:
+        """sum_i (Q_i(x, a) - y)^2 with y = r + gamma (1 - done) (min Q_target(x2', a2) - alpha log pi(a2 | x2))."""
+        with torch.no_grad():
+            a2, logp2 = self.actor.sample(x2, self.generator)
+            q2_target = torch.min(*self.critic_target(x2_target, a2)) - self.alpha * logp2
+            y = r + self.cfg.sac_gamma * (1.0 - done) * q2_target
+        q1, q2 = self.critic(x, a)
+        return F.mse_loss(q1, y) + F.mse_loss(q2, y)
 
     def actor_loss(self, proprio: torch.Tensor, z: torch.Tensor | None, demo_actions: torch.Tensor | None = None,
                    demo: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -4238,36 +4243,36 @@ class SACAgent:
             loss = loss + self.cfg.sac_bc_weight * q.abs().mean().detach() * bc
         return loss, logp
 
-    def clone_step(self, batch: dict, through_encoder: bool = False) -> dict:
-        """One step of the behaviour-cloned start on demonstration rows: the actor's tanh(mean) regresses
-        the demo actions, mean_A (tanh(mean) - a)^2, on a detached z, while the critic (owning the encoder,
-        Sec. III-C) learns the demos by offline TD, so its first online targets agree with the actor.
-        through_encoder (the `bc` row): no critic, and the BC loss trains the encoder too."""
-        t = self._tensors(batch)
-        logs = {}
-        if through_encoder:
-            z = self._z(self.encoder, t["points"]) if self.has_encoder else None
-        else:
-            critic_loss, z = self.critic_loss(t)
-            self.critic_opt.zero_grad()
-            critic_loss.backward()
-            self.critic_opt.step()
-            ema_update(self.critic_target, self.critic, 1.0 - self.cfg.sac_tau)
+    @torch.no_grad()
+    def demo_features(self, demos: EpisodeReplay, chunk: int = 256) -> dict:
+        """Every demo transition's x = (s^p, z), z by the online encoder as it is now, and x' of the
+        next observation, with a, r and done: the cloned start's fixed inputs. (T_all, P + N_z) each."""
+        xs, x2s = [], []
+        for e in demos.episodes:
+            proprio = self.tensor(e["proprio"])  # (T + 1, P)
             if self.has_encoder:
-                ema_update(self.encoder_target, self.encoder, self.cfg.cl_momentum)
-                z = z.detach()
-            logs["critic_loss"] = critic_loss.item()
-        x = t["proprio"] if z is None else torch.cat([t["proprio"], z], dim=-1)
-        bc = (torch.tanh(self.actor(x)[0]) - t["actions"]).pow(2).mean()
-        if through_encoder and self.bc_opt is None:  # the `bc` row's: actor and encoder together
-            self.bc_opt = torch.optim.Adam([*self.actor.parameters(),
-                                            *(self.encoder.parameters() if self.has_encoder else [])],
-                                           lr=self.cfg.sac_lr_actor)
-        opt = self.bc_opt if through_encoder else self.actor_opt
-        opt.zero_grad()
+                pts = self.tensor(e["points"])  # (T + 1, N_p, 3)
+                z = torch.cat([self._z(self.encoder, pts[s:s + chunk]) for s in range(0, len(pts), chunk)])
+                proprio = torch.cat([proprio, z], dim=-1)
+            xs.append(proprio[:-1])
+            x2s.append(proprio[1:])
+        rows = {k: self.tensor(np.concatenate([e[k] for e in demos.episodes])) for k in ("actions", "rewards", "terminated")}
+        return {"x": torch.cat(xs), "next_x": torch.cat(x2s), **rows}
+
+    def clone_step(self, f: dict) -> dict:
+        """One step of the behaviour-cloned start on demo rows of fixed features (demo_features): the
+        critic learns the demos by offline TD, so that its first online targets agree with the actor,
+        and the actor's tanh(mean) regresses the demo actions, mean_A (tanh(mean) - a)^2."""
+        critic_loss = self.bellman_loss(f["x"], f["actions"], f["rewards"], f["terminated"], f["next_x"], f["next_x"])
+        self.critic_opt.zero_grad()
+        critic_loss.backward()
+        self.critic_opt.step()
+        ema_update(self.critic_target, self.critic, 1.0 - self.cfg.sac_tau)
+        bc = (torch.tanh(self.actor(f["x"])[0]) - f["actions"]).pow(2).mean()
+        self.actor_opt.zero_grad()
         bc.backward()
-        opt.step()
-        return {**logs, "bc_loss": bc.item()}
+        self.actor_opt.step()
+        return {"critic_loss": critic_loss.item(), "bc_loss": bc.item()}
 
     def contrastive_loss(self, cb: dict) -> torch.Tensor:
         """InfoNCE (Eq. 6): queries by the online encoder; the keys came from the key encoder."""
@@ -4324,7 +4329,9 @@ class SACAgent:
 # deterministic policy on fresh seeded episodes. The encoder sees clouds in metres; `FramedEncoder`
 # maps them into Stage I's normalised frame. Ablations (Table I): none = INR-DOM, no-pretrain =
 # INR-DOM -p (the same encoder, randomly initialised), no-contrastive = INR-DOM -cl (no InfoNCE).
-# Scripted-expert demonstrations fill half of each batch (RLPD, Sec. IV-B; README, Deviations).
+# Scripted-expert demonstrations fill half of each batch (RLPD, Sec. IV-B; README, Deviations), and
+# the actor clones them before the first step (README, Stage II). Two reference rows locate the limit:
+# bc = that cloned start with no RL; privileged = SAC on the simulator's true state, no camera.
 # A checkpoint is the whole state at an episode boundary; Ctrl-C saves the last one, and `--resume`
 # continues from it bit for bit (episodes are seeded by index).
 
@@ -4565,8 +4572,8 @@ def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
 
 def check_stage2_config(cfg: Config) -> None:
     """ValueError naming a Stage II field out of its range."""
-    if cfg.ft_steps < 1 or cfg.ft_eval_episodes < 1 or cfg.ft_demos < 0 or cfg.sac_utd_ratio < 1:
-        raise ValueError("ft_steps, ft_eval_episodes and sac_utd_ratio must be >= 1, ft_demos >= 0")
+    if min(cfg.ft_steps, cfg.ft_eval_episodes, cfg.sac_utd_ratio, cfg.ft_bc_batch) < 1 or min(cfg.ft_demos, cfg.ft_bc_steps) < 0:
+        raise ValueError("ft_steps, ft_eval_episodes, sac_utd_ratio and ft_bc_batch must be >= 1, ft_demos and ft_bc_steps >= 0")
     if cfg.checkpoint_every_episodes < 1 or cfg.max_episode_steps < 1 or not cfg.sac_hidden or min(cfg.sac_hidden) < 1:
         raise ValueError("checkpoint_every_episodes and max_episode_steps must be >= 1, sac_hidden non-empty and >= 1")
     if min(cfg.cl_batch, cfg.cl_negatives, cfg.cl_top_m, cfg.cl_episodes) < 1 or cfg.cl_frames < 2 \
@@ -4598,11 +4605,16 @@ def demo_replay(demos: list[dict], cfg: Config, privileged: bool, action_dim: in
 
 
 def clone_demos(agent: SACAgent, demos: EpisodeReplay, cfg: Config, rng: np.random.Generator,
-                through_encoder: bool, log: Callable) -> dict:
-    """The behaviour-cloned start (README, Deviations): cfg.ft_bc_steps clone steps on demo batches."""
+                log: Callable) -> dict:
+    """The behaviour-cloned start (README, Stage II): x = (s^p, z) of every demo observation once, z by
+    the encoder as Stage I left it (the encoder stays the critic's, Sec. III-C), then cfg.ft_bc_steps
+    clone steps on batches of cfg.ft_bc_batch of them."""
+    features = agent.demo_features(demos)
+    n = len(features["actions"])
     progress, logs = Progress(cfg.ft_bc_steps, cfg.log_every_s, log, unit="clone step"), {}
     for k in range(1, cfg.ft_bc_steps + 1):
-        logs = agent.clone_step(demos.sample_transitions(cfg.sac_batch_size, rng), through_encoder)
+        idx = torch.as_tensor(rng.integers(n, size=cfg.ft_bc_batch), device=agent.device)
+        logs = agent.clone_step({key: v[idx] for key, v in features.items()})
         progress(k, **logs)
     progress(cfg.ft_bc_steps, force=True, **logs)
     return logs
@@ -4660,8 +4672,8 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
             os.remove(metrics_path)
         if cloned:
             log(f"[stage II] behaviour-cloned start: {cfg.ft_bc_steps} steps on {len(demos)} demonstrations "
-                f"({demos.n_transitions} transitions){', encoder included, no RL' if ablation == 'bc' else ''}")
-            logs = clone_demos(agent, demos, cfg, rng, ablation == "bc", log)
+                f"({demos.n_transitions} transitions){', then no RL' if ablation == 'bc' else ''}")
+            logs = clone_demos(agent, demos, cfg, rng, log)
 
     def boundary_state() -> dict:
         """Everything a resume needs, copied at an episode boundary (what a checkpoint holds)."""

@@ -2862,28 +2862,50 @@ def linear_demos(rng, n=8, length=20, proprio_dim=3):
     return buf
 
 
+def clone_batches(agent, demos, rng, steps, batch=64):
+    """`steps` clone steps on random batches of the demos' fixed features; the last step's logs."""
+    f = agent.demo_features(demos)
+    for _ in range(steps):
+        idx = torch.as_tensor(rng.integers(len(f["actions"]), size=batch))
+        logs = agent.clone_step({k: v[idx] for k, v in f.items()})
+    return logs
+
+
 def test_cloned_start_learns_the_demo_actions_and_its_critic_learns_them_too():
     cfg = CFG.replace(sac_hidden=(32, 32))
     agent = m.SACAgent(3, 2, cfg, None, seed=0)
     demos, rng = linear_demos(np.random.default_rng(0)), np.random.default_rng(1)
     critic0 = [p.detach().clone() for p in agent.critic.parameters()]
-    first = agent.clone_step(demos.sample_transitions(64, rng))["bc_loss"]
-    for _ in range(300):
-        logs = agent.clone_step(demos.sample_transitions(64, rng))
+    first = clone_batches(agent, demos, rng, 1)["bc_loss"]
+    logs = clone_batches(agent, demos, rng, 300)
     assert logs["bc_loss"] < 0.05 * first and "critic_loss" in logs
     assert any(not torch.equal(a, b) for a, b in zip(critic0, agent.critic.parameters()))  # offline TD ran
 
 
-def test_bc_row_trains_encoder_and_actor_by_cloning_and_leaves_the_critic_alone():
+def test_demo_features_are_the_online_encoders_z_beside_s_p_and_cloning_leaves_the_encoder():
+    """Online and key encoders made different: the features carry the online one's z of each observation
+    (x' the next one's), and clone steps move actor and critic, never an encoder (Sec. III-C)."""
     rng = np.random.default_rng(20)
-    buf, _ = filled_buffer(rng, 3)
+    buf, episodes = filled_buffer(rng, 3)
     agent, _ = encoder_agent()
-    before = {name: [p.detach().clone() for p in net.parameters()]
-              for name, net in (("critic", agent.critic), ("encoder", agent.encoder), ("actor", agent.actor))}
-    logs = agent.clone_step(buf.sample_transitions(8, rng), through_encoder=True)
-    changed = {name: any(not torch.equal(a, b) for a, b in zip(old, net.parameters()))
-               for (name, old), net in zip(before.items(), (agent.critic, agent.encoder, agent.actor))}
-    assert changed == {"critic": False, "encoder": True, "actor": True} and list(logs) == ["bc_loss"]
+    with torch.no_grad():
+        for p in agent.encoder_target.parameters():
+            p.add_(1.0)
+    f = agent.demo_features(buf)
+    e = episodes[1]
+    row = len(episodes[0]["actions"]) + 2  # episode 1, step 2
+    with torch.no_grad():
+        z = agent.encoder(torch.as_tensor(e["points"][2:4], dtype=torch.float32))
+    assert torch.allclose(f["x"][row], torch.cat([torch.as_tensor(e["proprio"][2]), z[0]]), atol=1e-6)
+    assert torch.allclose(f["next_x"][row], torch.cat([torch.as_tensor(e["proprio"][3]), z[1]]), atol=1e-6)
+    assert torch.equal(f["actions"][row], torch.as_tensor(e["actions"][2]))
+    before = {name: [p.detach().clone() for p in net.parameters()] for name, net in
+              (("encoder", agent.encoder), ("encoder_target", agent.encoder_target), ("actor", agent.actor),
+               ("critic", agent.critic))}
+    clone_batches(agent, buf, rng, 2, batch=8)
+    changed = {name: any(not torch.equal(a, b) for a, b in zip(old, getattr(agent, name).parameters()))
+               for name, old in before.items()}
+    assert changed == {"encoder": False, "encoder_target": False, "actor": True, "critic": True}
 
 
 def test_bc_and_privileged_rows_run_end_to_end(tmp_path, quick_demos):
@@ -2892,8 +2914,8 @@ def test_bc_and_privileged_rows_run_end_to_end(tmp_path, quick_demos):
     bc = m.fine_tune("installation", cfg, "bc", str(tmp_path / "bc"), encoder_state=state, log=lambda s: None)
     assert bc["steps"] == 0 and bc["updates"] == 0 and not (tmp_path / "bc" / "metrics.jsonl").exists()
     ckpt = torch.load(tmp_path / "bc" / "checkpoint.pt", weights_only=False)
-    trained = ckpt["agent"]["modules"]["encoder"]
-    assert any(not torch.equal(trained[f"phi.{k}"], v) for k, v in state.items())  # cloning moved it
+    kept = ckpt["agent"]["modules"]["encoder"]
+    assert all(torch.equal(kept[f"phi.{k}"], v) for k, v in state.items())  # Stage I's: the critic's to train
     assert (tmp_path / "bc" / "test_episode.png").exists()
     logs = []
     run = m.fine_tune("installation", cfg, "privileged", str(tmp_path / "p"), log=logs.append)

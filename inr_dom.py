@@ -267,7 +267,7 @@ class StageII:  # Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A)
     ft_warmup: int = 1_000  # random-action steps before the first update, without a cloned start
     ft_demos: int = 200  # successful expert demonstrations (RLPD; README, Deviations; 0 = pure SAC)
     ft_demo_seed: int = 50_000  # first seed of the demonstration episodes
-    ft_bc_steps: int = 20_000  # behaviour-cloned start: steps on the demos before acting (0: warm-up)
+    ft_bc_steps: int = 10_000  # behaviour-cloned start: steps on the demos before acting (0: warm-up)
     ft_bc_batch: int = 256  # demo transitions per clone step (fixed features: cheap)
     privileged_nodes: int = 16  # the privileged row's state: centres resampled along the band
 
@@ -4263,7 +4263,8 @@ class SACAgent:
         """One step of the behaviour-cloned start on demo rows of fixed features (demo_features): the
         critic learns the demos by offline TD, so that its first online targets agree with the actor,
         and the actor's tanh(mean) regresses the demo actions, mean_A (tanh(mean) - a)^2."""
-        critic_loss = self.bellman_loss(f["x"], f["actions"], f["rewards"], f["terminated"], f["next_x"], f["next_x"])
+        c = {k: v[:self.cfg.sac_batch_size] for k, v in f.items()}  # the critic's TD at the online batch size
+        critic_loss = self.bellman_loss(c["x"], c["actions"], c["rewards"], c["terminated"], c["next_x"], c["next_x"])
         self.critic_opt.zero_grad()
         critic_loss.backward()
         self.critic_opt.step()

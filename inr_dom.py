@@ -2286,7 +2286,8 @@ class DisentanglementExpert(ScriptedExpert):
         if sim.twist_count == 0:
             if sim.gripper.closed:  # out beyond the pole first, so the lobe comes down around it
                 pole = max(sim.obstacles, key=lambda o: o.center[0])
-                x = pole.center[0] + pole.radius + 3 * sim.band.d_csd + 0.02
+                # nearer, the lobe does not come down around the pole; farther, the band stretches past particle_count's design: the far pole slips through
+                x = pole.center[0] + pole.radius + 2 * sim.band.d_csd + 0.02
                 # ... then back to the pole (the goal's lobe), so the band is let go slack: taut, it snaps back
                 back = pole.center[0] + pole.radius + sim.r + cfg.gripper_radius + 0.003
                 return [move([x, 0.0, here[2]], True), move([x, 0.0, sim.r], True), move([back, 0.0, sim.r], True),

@@ -4375,7 +4375,7 @@ def record_episode(env, policy: Callable, seed: int, state: bool = False):
 
 # --- demonstrations: the scripted expert's successful episodes, collected in workers and cached ----
 DEMO_FIELDS = section_fields(Simulator, Gripper, Camera, Tasks) | {"ft_demo_seed", "privileged_nodes"}
-DEMO_FORMAT_VERSION = 1  # bump when an episode's recording changes
+DEMO_FORMAT_VERSION = 2  # bump when an episode's recording or an expert changes
 DEMO_KEYS = ("proprio", "points", "state", "actions", "rewards", "terminated")
 
 
@@ -4389,7 +4389,7 @@ def _demo_job(job) -> tuple[dict, bool]:
 def demo_path(task: str, cfg: Config) -> Path:
     """The cache of `task`'s demonstrations, keyed by what they depend on (not their number: a larger
     ft_demos extends the cache, a smaller one takes its first)."""
-    key = json.dumps({"version": DEMO_FORMAT_VERSION, "task": task,
+    key = json.dumps({"version": DEMO_FORMAT_VERSION, "physics": DATA_FORMAT_VERSION, "task": task,
                       "config": {k: v for k, v in asdict(cfg).items() if k in DEMO_FIELDS}},
                      sort_keys=True, default=list)
     return Path(cfg.demo_cache_dir) / f"{task}-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"

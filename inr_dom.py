@@ -267,7 +267,7 @@ class StageII:  # Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A)
     ft_warmup: int = 1_000  # random-action steps before the first update, without a cloned start
     ft_demos: int = 200  # successful expert demonstrations (RLPD; README, Deviations; 0 = pure SAC)
     ft_demo_seed: int = 50_000  # first seed of the demonstration episodes
-    ft_bc_steps: int = 10_000  # behaviour-cloned start: steps on the demos before acting (0: warm-up)
+    ft_bc_steps: int = 20_000  # behaviour-cloned start: steps on the demos before acting (0: warm-up)
     ft_bc_batch: int = 256  # demo transitions per clone step (fixed features: cheap)
     privileged_nodes: int = 16  # the privileged row's state: centres resampled along the band
 

@@ -2286,7 +2286,8 @@ class DisentanglementExpert(ScriptedExpert):
         if sim.twist_count == 0:
             if sim.gripper.closed:  # out beyond the pole first, so the lobe comes down around it
                 pole = max(sim.obstacles, key=lambda o: o.center[0])
-                # nearer, the lobe does not come down around the pole; farther, the band stretches past particle_count's design: the far pole slips through
+                # nearer, the lobe misses the pole; farther, the band stretches past particle_count's design
+                # (2x) and the far pole slips through
                 x = pole.center[0] + pole.radius + 2 * sim.band.d_csd + 0.02
                 # ... then back to the pole (the goal's lobe), so the band is let go slack: taut, it snaps back
                 back = pole.center[0] + pole.radius + sim.r + cfg.gripper_radius + 0.003
@@ -4332,7 +4333,7 @@ class SACAgent:
 # maps them into Stage I's normalised frame. Ablations (Table I): none = INR-DOM, no-pretrain =
 # INR-DOM -p (the same encoder, randomly initialised), no-contrastive = INR-DOM -cl (no InfoNCE).
 # Scripted-expert demonstrations fill half of each batch (RLPD, Sec. IV-B; README, Deviations), and
-# the actor clones them before the first step (README, Stage II). Two reference rows locate the limit:
+# the actor clones them before the first step (README, Deviations). Two reference rows locate the limit:
 # bc = that cloned start with no RL; privileged = SAC on the simulator's true state, no camera.
 # A checkpoint is the whole state at an episode boundary; Ctrl-C saves the last one, and `--resume`
 # continues from it bit for bit (episodes are seeded by index).
@@ -4608,7 +4609,7 @@ def demo_replay(demos: list[dict], cfg: Config, privileged: bool, action_dim: in
 
 def clone_demos(agent: SACAgent, demos: EpisodeReplay, cfg: Config, rng: np.random.Generator,
                 log: Callable) -> dict:
-    """The behaviour-cloned start (README, Stage II): x = (s^p, z) of every demo observation once, z by
+    """The behaviour-cloned start (README, Deviations): x = (s^p, z) of every demo observation once, z by
     the encoder as Stage I left it (the encoder stays the critic's, Sec. III-C), then cfg.ft_bc_steps
     clone steps on batches of cfg.ft_bc_batch of them."""
     features = agent.demo_features(demos)

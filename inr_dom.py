@@ -118,8 +118,6 @@ class Camera:  # depth camera (section 5)
     cam_fov_y_deg: float = 32.0  # vertical field of view of the pinhole camera [degrees]
     cam_position: tuple = (0.0, -0.45, 0.55)  # camera centre [m]: above and in front of the table
     cam_target: tuple = (0.0, 0.0, 0.0)  # a point on the optical axis [m]
-    cam_voxel: float = 0.0  # voxel edge [m] thinning FPS candidates first; 0 = no thinning
-    cam_depth_noise: float = 0.0  # std [m] of Gaussian range noise (needs an rng)
 
 
 @dataclass
@@ -240,7 +238,6 @@ class Reporting:  # how Stage I reports and is scored: no trained weight depends
 @dataclass
 class StageII:  # Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A)
     sac_hidden: tuple[int, ...] = (256, 128, 64)  # actor and critic MLP widths, ReLU (Sec. IV-A)
-    sac_critic_layer_norm: bool = False  # RLPD's LayerNorm in the Q heads; off: no gain measured (README)
     sac_bc_weight: float = 0.4  # BC on demo rows x mean |Q| (TD3+BC: 1 / alpha, alpha 2.5); 0 = off
     sac_gamma: float = 0.99  # discount factor
     sac_tau: float = 0.005  # Polyak rate of the target Q heads
@@ -262,7 +259,6 @@ class StageII:  # Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A)
     cl_pool: int = 12  # episodes of B searched for positives per update (B' included)
     cl_frames: int = 8  # observations per episode embedded for d_sg and DTW (first, last, random)
     replay_capacity_episodes: int = 200  # whole episodes kept; the oldest is dropped
-    replay_points_dtype: str = "float32"  # storage dtype of point clouds ("float16" halves memory)
     rlpd_demo_fraction: float = 0.5  # share of each batch drawn from demonstrations (RLPD)
     ft_warmup: int = 1_000  # random-action steps before the first update, without a cloned start
     ft_demos: int = 200  # successful expert demonstrations (RLPD; README, Deviations; 0 = pure SAC)
@@ -428,18 +424,6 @@ def farthest_point_sampling(points, n, start=0):
         tmp += sq[i]
         np.minimum(d, tmp, out=d)
     return idx
-
-
-def voxel_thin(points, voxel):
-    """Indices (ascending) of the first point in each occupied cubic voxel of edge `voxel`."""
-    p = _as_points("points", points, min_rows=0)
-    if len(p) == 0:
-        return np.zeros(0, dtype=np.intp)
-    key = np.floor((p - p.min(axis=0)) / voxel).astype(np.int64)  # (M, 3) >= 0
-    span = key.max(axis=0) + 1
-    flat = (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]
-    _, first = np.unique(flat, return_index=True)
-    return np.sort(first)
 
 
 def chamfer_distance(a, b):
@@ -1527,9 +1511,8 @@ class RealRobotAdapter(VelocityInterface):
 # a capsule's screen box are tested) and the solid obstacles exactly, and the nearest hit wins, so
 # the image is hole-free and all occlusions follow. The table is not an occluder (no band lies below
 # it outside the groove channel). Segmentation is given, as SAM2 gives it (Sec. IV-B): band pixels
-# become points exactly on the tube surface. p = FPS to N_p (Sec. IV-A), after optional voxel
-# thinning (`cam_voxel`). Fewer band pixels than N_p: the FPS order repeats; none: p is all zeros.
-# Nothing is taken from the privileged complete cloud. `cam_depth_noise` moves points along rays.
+# become points exactly on the tube surface. p = FPS to N_p (Sec. IV-A). Fewer band pixels than
+# N_p: the FPS order repeats; none: p is all zeros. Nothing is taken from the privileged complete cloud.
 
 
 class DepthCamera:
@@ -1665,30 +1648,19 @@ class DepthCamera:
         pix, t = pix[seen], t[seen]
         return self.origin + t[:, None] * self.rays[pix], pix
 
-    def observe(
-        self, centres, r, obstacles=(), n_points=None, rng=None, return_visible_count=False
-    ):
+    def observe(self, centres, r, obstacles=(), n_points=None, return_visible_count=False):
         """Partial cloud p (n_points, 3): visible band surface, FPS-downsampled (Sec. IV-A).
-        With return_visible_count, also the number of visible band pixels (0: p is all zeros).
-        Raises ValueError if cam_depth_noise > 0 and no rng is given."""
+        With return_visible_count, also the number of visible band pixels (0: p is all zeros)."""
         n_points = self.cfg.n_points if n_points is None else int(n_points)
         if n_points < 1:
             raise ValueError(f"n_points must be >= 1, got {n_points}")
-        pts, pix = self.visible_points(centres, r, obstacles)
+        pts, _ = self.visible_points(centres, r, obstacles)
         m = len(pts)
-        if self.cfg.cam_depth_noise > 0.0:
-            if rng is None:
-                raise ValueError("cam_depth_noise > 0 needs an rng (np.random.Generator)")
-            pts = pts + self.cfg.cam_depth_noise * rng.standard_normal(m)[:, None] * self.rays[pix]
         out = self.downsample(pts, n_points) if m else np.zeros((n_points, 3))
         return (out, m) if return_visible_count else out
 
     def downsample(self, pts, n_points):
-        """FPS of points (M >= 1, 3) to (n_points, 3), voxel-thinned first if that leaves >= n_points."""
-        if self.cfg.cam_voxel > 0.0 and len(pts) > n_points:
-            keep = voxel_thin(pts, self.cfg.cam_voxel)
-            if len(keep) >= n_points:
-                pts = pts[keep]
+        """FPS of points (M >= 1, 3) to (n_points, 3)."""
         return pts[farthest_point_sampling(pts, n_points)]
 
     def depth_image(self, centres, r, obstacles=()):
@@ -1738,14 +1710,14 @@ def rotate_xy(xy: np.ndarray, angle: float) -> np.ndarray:
 class BandTaskEnv(gymnasium.Env):
     """Shared machinery of the three tasks; subclasses define the scene, the goal and the state."""
 
-    metadata: ClassVar[dict] = {"render_modes": ["rgb_array", "ansi"], "render_fps": 10}
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 10}
     task = ""
     action_names: tuple = ()
 
     def __init__(self, cfg: Config | None = None, render_mode: str | None = None):
         self.cfg = cfg = cfg or Config()
         if render_mode not in (None, *self.metadata["render_modes"]):
-            raise ValueError(f"render_mode must be None, 'rgb_array' or 'ansi', got {render_mode!r}")
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
         self.camera = DepthCamera(cfg)
         bound = np.float32(1.0)  # metres: every cloud point lies well inside +-1 m
@@ -1884,8 +1856,7 @@ class BandTaskEnv(gymnasium.Env):
     def render(self):
         if self.sim is None or self.render_mode is None:
             return None
-        draw = render_top_down if self.render_mode == "rgb_array" else text_top_down
-        return draw(self.sim, self.goal_centres, self.cfg)
+        return render_top_down(self.sim, self.goal_centres, self.cfg)
 
 
 def reward_eq5(success: bool, cd: float, alpha: float) -> float:
@@ -1929,34 +1900,6 @@ def render_top_down(sim: BandSim, goal: np.ndarray, cfg: Config, size: int = 240
     g = sim.gripper.position
     disc(g[0], g[1], 0.006, (0, 0, 0), ring=not sim.gripper.closed)
     return img
-
-
-TEXT_LEGEND = ("'#' obstacle (':' if lower than 2 cm), '.' goal centre line, 'o' band resting, "
-               "'O' band lifted, '@' gripper closed, 'Y' gripper open")
-
-
-def text_top_down(sim: BandSim, goal: np.ndarray, cfg: Config, cols: int = 64) -> str:
-    """The same view as text (render_mode "ansi"), legend TEXT_LEGEND; rows = cols / 2 (tall characters)."""
-    rows = cols // 2
-    grid = np.full((rows, cols), " ")
-    centre_x = (np.arange(cols) + 0.5) / cols * 2 * VIEW_HALF - VIEW_HALF
-    centre_y = VIEW_HALF - (np.arange(rows) + 0.5) / rows * 2 * VIEW_HALF
-    cells = np.stack(np.meshgrid(centre_x, centre_y), -1).reshape(-1, 2)  # (rows * cols, 2)
-    for o in sorted(sim.obstacles, key=lambda o: o.z_top):
-        grid[(o.footprint_distance(cells) <= 0).reshape(rows, cols)] = "#" if o.z_top >= 0.02 else ":"
-
-    def put(xy, chars):
-        col = np.floor((xy[:, 0] + VIEW_HALF) / (2 * VIEW_HALF) * cols).astype(int)
-        row = np.floor((VIEW_HALF - xy[:, 1]) / (2 * VIEW_HALF) * rows).astype(int)
-        ok = (col >= 0) & (col < cols) & (row >= 0) & (row < rows)
-        grid[row[ok], col[ok]] = np.broadcast_to(chars, len(xy))[ok]
-
-    put(goal[:, :2], ".")
-    support = np.array([max([o.z_top for o in sim.obstacles if o.footprint_distance(p[None])[0] <= sim.r]
-                            + [0.0]) for p in sim.xy()])
-    put(sim.xy(), np.where(sim.z - sim.r > support + 0.005, "O", "o"))
-    put(sim.gripper.position[None, :2], "@" if sim.gripper.closed else "Y")
-    return "\n".join("".join(r) for r in grid)
 
 
 # --- the three tasks -----------------------------------------------------------------------------
@@ -2473,10 +2416,6 @@ def report_rollouts(task: str, policy: str, episodes: int, cfg: Config, out_dir:
         counts = {k: truncations.count(k) for k in sorted(set(truncations))}
         print(f"  guards (episodes ended early, as failures, by the simulator's guards): {counts}")
     if render and frames:
-        env = make_env(task, cfg, render_mode="ansi")
-        env.reset(seed=cfg.seed)
-        print(f"  episode 0 at the start, seen from above: {TEXT_LEGEND}")
-        print(env.render())
         os.makedirs(out_dir, exist_ok=True)
         path = os.path.join(out_dir, f"{task}_{policy}_episode.png")
         write_png(path, np.concatenate(frames, axis=1))
@@ -3167,7 +3106,7 @@ def generate_pairs(band: BandType, cfg: Config, n_pairs: int, seed: int, log=Non
         state, reason = random_band_state(band, cfg, rng)
         if state is not None:
             c = state["centres"]
-            partial, visible = camera.observe(c, band.r, state["obstacles"], cfg.n_points, rng=rng,
+            partial, visible = camera.observe(c, band.r, state["obstacles"], cfg.n_points,
                                               return_visible_count=True)
             if visible == 0:
                 state, reason = None, "camera: band entirely hidden"
@@ -3729,8 +3668,7 @@ def leave_one_out(cfg: Config, band_types=BAND_TYPES, held_out=None, steps: int 
 # - Keys are searched in a sample of B embedded fresh by the key encoder (README, Deviations), drawn from
 #   their own generator so the -cl ablation sees the same RL batches; InfoNCE steps after SAC (CURL).
 # - Sec. IV-B's RLPD option: half of each batch from demonstrations (`sample_mixed`; `--set ft_demos=0` off).
-#   One addition, a TD3+BC term on the demo rows (README, Deviations); RLPD's LayerNorm in the Q heads is
-#   an option (`--set sac_critic_layer_norm=true`).
+#   One addition, a TD3+BC term on the demo rows (README, Deviations).
 
 # ----------------------------------------------------------------------------
 # Dynamic time warping and InfoNCE
@@ -3861,13 +3799,9 @@ class EpisodeReplay:
     """
 
     def __init__(self, capacity_episodes: int, proprio_dim: int, action_dim: int,
-                 n_points: int | None, points_dtype: str):
-        if capacity_episodes < 1 or points_dtype not in ("float32", "float16"):
-            raise ValueError(f"capacity_episodes must be >= 1 and points_dtype float32 or float16, "
-                             f"got {capacity_episodes}, {points_dtype!r}")
+                 n_points: int | None):
         self.capacity = capacity_episodes
         self.proprio_dim, self.action_dim, self.n_points = proprio_dim, action_dim, n_points
-        self.points_dtype = np.dtype(points_dtype)
         self.episodes: list[dict] = []
         self.episode_ids: list[int] = []
         self._next_id = 0
@@ -3875,7 +3809,7 @@ class EpisodeReplay:
 
     @classmethod
     def from_config(cls, cfg: Config, proprio_dim: int, action_dim: int, n_points: int | None):
-        return cls(cfg.replay_capacity_episodes, proprio_dim, action_dim, n_points, cfg.replay_points_dtype)
+        return cls(cfg.replay_capacity_episodes, proprio_dim, action_dim, n_points)
 
     def __len__(self) -> int:
         return len(self.episodes)
@@ -3892,7 +3826,7 @@ class EpisodeReplay:
         terminated = np.asarray(terminated, dtype=bool)
         ep = {"proprio": proprio, "actions": actions, "rewards": rewards, "terminated": terminated}
         if self.n_points is not None:
-            ep["points"] = np.asarray(points).astype(self.points_dtype)
+            ep["points"] = np.asarray(points, dtype=np.float32)
         self.episodes.append(ep)
         self.episode_ids.append(self._next_id)
         self._next_id += 1
@@ -3913,10 +3847,6 @@ class EpisodeReplay:
     def _copied(state: dict) -> dict:
         return {**state, "episodes": list(state["episodes"]), "episode_ids": list(state["episode_ids"])}
 
-    def points_sequence(self, pos: int) -> np.ndarray:
-        """All T + 1 clouds of the episode at position pos, float32 (T + 1, N_p, 3)."""
-        return self.episodes[pos]["points"].astype(np.float32)
-
     def sample_transitions(self, batch: int, rng: np.random.Generator) -> dict:
         """Uniform sample of `batch` transitions (with replacement), float32 numpy arrays."""
         return self.transitions(rng.integers(self.n_transitions, size=batch))
@@ -3934,8 +3864,8 @@ class EpisodeReplay:
             "next_proprio": np.stack([e["proprio"][s + 1] for e, s in zip(eps, t)]),
         }
         if self.n_points is not None:
-            out["points"] = np.stack([e["points"][s] for e, s in zip(eps, t)]).astype(np.float32)
-            out["next_points"] = np.stack([e["points"][s + 1] for e, s in zip(eps, t)]).astype(np.float32)
+            out["points"] = np.stack([e["points"][s] for e, s in zip(eps, t)])  # (B, N_p, 3)
+            out["next_points"] = np.stack([e["points"][s + 1] for e, s in zip(eps, t)])
         return out
 
 
@@ -4064,18 +3994,11 @@ def assign_keys(online: EpisodeReplay, demos: EpisodeReplay, embed_fn: Callable[
 # ----------------------------------------------------------------------------
 # Soft actor-critic with an encoder (Sec. III-C)
 # ----------------------------------------------------------------------------
-class LayerNorm(nn.LayerNorm):
-    """nn.LayerNorm, affine part as plain ops (the fused kernel's gradients depend on the thread count)."""
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.layer_norm(x, self.normalized_shape, eps=self.eps) * self.weight + self.bias
-
-
-def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int, layer_norm: bool = False) -> nn.Sequential:
-    """Linear-ReLU stack; with layer_norm, Linear-LayerNorm-ReLU (RLPD's critic)."""
+def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
+    """Linear-ReLU stack."""
     layers: list[nn.Module] = []
     for h in hidden:
-        layers += [nn.Linear(in_dim, h), *([LayerNorm(h)] if layer_norm else []), nn.ReLU()]
+        layers += [nn.Linear(in_dim, h), nn.ReLU()]
         in_dim = h
     layers.append(nn.Linear(in_dim, out_dim))
     return nn.Sequential(*layers)
@@ -4117,8 +4040,8 @@ class TwinQ(nn.Module):
 
     def __init__(self, in_dim: int, action_dim: int, cfg: Config):
         super().__init__()
-        self.q1 = mlp(in_dim + action_dim, cfg.sac_hidden, 1, cfg.sac_critic_layer_norm)
-        self.q2 = mlp(in_dim + action_dim, cfg.sac_hidden, 1, cfg.sac_critic_layer_norm)
+        self.q1 = mlp(in_dim + action_dim, cfg.sac_hidden, 1)
+        self.q2 = mlp(in_dim + action_dim, cfg.sac_hidden, 1)
 
     def forward(self, x: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         xa = torch.cat([x, a], dim=-1)
@@ -4584,10 +4507,9 @@ def check_stage2_config(cfg: Config) -> None:
         raise ValueError("cl_batch, cl_negatives, cl_top_m and cl_episodes must be >= 1, cl_frames >= 2 "
                          "(o_0 and o_T), cl_pool >= 3 (query, positive and negative episodes)")
     if not (0 <= cfg.sac_tau <= 1 and 0 <= cfg.cl_momentum <= 1 and 0 <= cfg.rlpd_demo_fraction <= 1 and cfg.cl_tau > 0
-            and min(cfg.sac_batch_size, cfg.replay_capacity_episodes) >= 1
-            and cfg.replay_points_dtype in ("float32", "float16")):
+            and min(cfg.sac_batch_size, cfg.replay_capacity_episodes) >= 1):
         raise ValueError("sac_tau, cl_momentum and rlpd_demo_fraction must be in [0, 1], cl_tau > 0, sac_batch_size "
-                         "and replay_capacity_episodes >= 1, replay_points_dtype 'float32' or 'float16'")
+                         "and replay_capacity_episodes >= 1")
 
 
 def privileged_view(env) -> Callable:
@@ -4598,8 +4520,7 @@ def privileged_view(env) -> Callable:
 def demo_replay(demos: list[dict], cfg: Config, privileged: bool, action_dim: int) -> EpisodeReplay:
     """The demonstrations as a replay buffer of the agent's observations (all of them kept)."""
     proprio_dim = PROPRIO_DIM + (3 * cfg.privileged_nodes + 2 if privileged else 0)
-    buf = EpisodeReplay(max(len(demos), 1), proprio_dim, action_dim, None if privileged else cfg.n_points,
-                        cfg.replay_points_dtype)
+    buf = EpisodeReplay(max(len(demos), 1), proprio_dim, action_dim, None if privileged else cfg.n_points)
     for d in demos:
         seen = ({"proprio": np.concatenate([d["proprio"], d["state"]], 1)} if privileged
                 else {"proprio": d["proprio"], "points": d["points"]})
@@ -4865,45 +4786,6 @@ def bench_stage1(cfg: Config, steps: int = 20) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def print_profile(cfg: Config, top: int = 6) -> None:
-    """`--bench profile`: top own-time costs of an env step, a Stage I step and a Stage II update."""
-    import cProfile
-    import pstats
-
-    from torch.profiler import profile
-
-    env = make_env("sealing", cfg)
-    env.reset(seed=cfg.seed)
-    env.action_space.seed(cfg.seed)
-    profiler = cProfile.Profile()
-    profiler.runcall(lambda: [env.step(env.action_space.sample()) for _ in range(40)])
-    stats = pstats.Stats(profiler).stats  # {(file, line, name): (calls, _, own s, cumulative s, _)}
-    total = sum(v[2] for v in stats.values())
-    print(f"env step (sealing, random actions): {1e3 * total / 40:.1f} ms of Python-visible time per step")
-    for (_, _, name), v in sorted(stats.items(), key=lambda kv: -kv[1][2])[:top]:
-        print(f"  {100 * v[2] / total:5.1f} %  {name}")
-    generator = torch.Generator().manual_seed(cfg.seed)
-    model, batch = INR(cfg, cfg.seed), random_stage1_batch(cfg, generator)
-    optimiser = make_stage1_optimiser(model, cfg)
-    agent = SACAgent(PROPRIO_DIM, 4, cfg, lambda: FramedEncoder(cfg).eval(), seed=cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    buffer, none = sac_bench_buffers(cfg, rng)
-    jobs = {"Stage I step": lambda: pretrain_step(model, optimiser, batch, cfg, generator),
-            "SAC + InfoNCE update": lambda: agent.update(
-                buffer.sample_transitions(cfg.sac_batch_size, rng),
-                assign_keys(buffer, none, agent.key_embeddings, rng, cfg))}
-    for label, job in jobs.items():
-        job()
-        with profile() as prof:
-            for _ in range(5):
-                job()
-        ops = [e for e in prof.key_averages() if not e.key.startswith(("Optimizer", "autograd::"))]
-        total = sum(e.self_cpu_time_total for e in ops)
-        print(f"{label}: {total / 5e3:.0f} ms of torch ops (torch threads {torch.get_num_threads()})")
-        for e in sorted(ops, key=lambda e: -e.self_cpu_time_total)[:top]:
-            print(f"  {100 * e.self_cpu_time_total / total:5.1f} %  {e.key} ({e.count // 5} calls)")
-
-
 def print_bench_sim(cfg: Config):
     r = bench_sim(cfg)
     print(f"band {r['band']} ({r['particles']} particles), N_p = {r['n_points']}")
@@ -4932,9 +4814,8 @@ def print_bench_sim(cfg: Config):
 #   reward curves   episode return vs environment step per variant and task, mean over table1's seeds
 #   reconstruction  partial, reconstructed and complete cloud of a twisted band of an unseen size
 #   latent map      z of scripted disentanglement states, PCA to 2-D (paper: t-SNE), coloured by T;
-#                   `sign_accuracy` (T = +-1 sign from the other episodes' centroids, beside its
-#                   permutation chance) and `convergence` (last / first states' mean pairwise
-#                   distance; < 1: trajectories converge) test the paper's reading of its figure.
+#                   `convergence` (last / first states' mean pairwise distance; < 1: trajectories
+#                   converge) tests the paper's reading of its figure; the probe reads the twist sign.
 
 
 def pca_2d(x: np.ndarray) -> np.ndarray:
@@ -4942,47 +4823,6 @@ def pca_2d(x: np.ndarray) -> np.ndarray:
     centred = x - x.mean(axis=0)
     _, _, vt = np.linalg.svd(centred, full_matrices=False)
     return centred @ vt[:2].T
-
-
-def sign_accuracy(z: np.ndarray, sign: np.ndarray, episode: np.ndarray) -> float:
-    """Leave-one-episode-out nearest-centroid accuracy of sign (+-1) from z (N, D)."""
-    hits = []
-    for e in np.unique(episode):
-        train, test = episode != e, episode == e
-        if len(np.unique(sign[train])) < 2:
-            continue
-        c_pos, c_neg = z[train & (sign > 0)].mean(0), z[train & (sign < 0)].mean(0)
-        guess = np.where(np.linalg.norm(z[test] - c_pos, axis=1) < np.linalg.norm(z[test] - c_neg, axis=1), 1, -1)
-        hits.append(guess == sign[test])
-    return float(np.concatenate(hits).mean()) if hits else float("nan")
-
-
-def sign_accuracy_chance(z: np.ndarray, sign: np.ndarray, episode: np.ndarray,
-                         max_relabelings: int = 4096, seed: int = 0) -> dict:
-    """Permutation test of `sign_accuracy`: the episodes' signs rearranged over the episodes (all
-    arrangements up to `max_relabelings`, else that many drawn with `seed`). Returns "chance", the
-    mean accuracy (not 0.5: leaving an episode out thins its sign's centroid), and "p", two-sided.
-    Raises ValueError unless each episode's states share one sign."""
-    episodes, index = np.unique(episode, return_inverse=True)  # index: (N,) episode as 0..E-1
-    per_episode = np.zeros(len(episodes))
-    np.add.at(per_episode, index, sign)
-    if not np.array_equal(np.abs(per_episode), np.bincount(index)):
-        raise ValueError("sign_accuracy_chance: every episode's states must share one sign")
-    per_episode = np.sign(per_episode)  # (E,) the sign of each episode
-    positives = int((per_episode > 0).sum())
-    if math.comb(len(episodes), positives) <= max_relabelings:
-        arrangements = []
-        for chosen in itertools.combinations(range(len(episodes)), positives):
-            s = -np.ones(len(episodes))
-            s[list(chosen)] = 1
-            arrangements.append(s)
-    else:
-        rng = np.random.default_rng(seed)
-        arrangements = [rng.permutation(per_episode) for _ in range(max_relabelings)]
-    scores = np.array([sign_accuracy(z, s[index], episode) for s in arrangements])
-    chance, observed = scores.mean(), sign_accuracy(z, sign, episode)
-    return {"chance": float(chance),
-            "p": float((np.abs(scores - chance) >= abs(observed - chance) - 1e-12).mean())}
 
 
 def mean_pairwise_distance(x: np.ndarray) -> float:
@@ -5024,12 +4864,8 @@ def latent_map(encoder: nn.Module, states: dict) -> dict:
     ep, t = states["episode"], states["t"]
     first = np.array([np.flatnonzero(ep == e)[0] for e in np.unique(ep)])
     last = np.array([np.flatnonzero(ep == e)[-1] for e in np.unique(ep)])
-    one = np.abs(states["twist"]) == 1
-    signed = (z[one], np.sign(states["twist"][one]), ep[one])  # the T = +-1 states: z, sign, episode
     return {"xy": pca_2d(z).tolist(), "twist": states["twist"].tolist(), "episode": ep.tolist(),
-            "t": t.tolist(), "sign_accuracy": sign_accuracy(*signed),
-            **{f"sign_{k}": v for k, v in sign_accuracy_chance(*signed).items()},
-            "convergence": mean_pairwise_distance(z[last]) / max(mean_pairwise_distance(z[first]), 1e-12)}
+            "t": t.tolist(), "convergence": mean_pairwise_distance(z[last]) / max(mean_pairwise_distance(z[first]), 1e-12)}
 
 
 def reward_curves(root: str, bins: int = 20) -> dict:
@@ -5107,9 +4943,7 @@ def experiment_figures(cfg: Config, table1_root: str = "runs/table1", log: Calla
         encoders["fine-tuned encoder"].load_state_dict(state["agent"]["modules"]["encoder"])
     result["latent_maps"] = {name: latent_map(enc.eval(), states) for name, enc in encoders.items()}
     for name, mp in result["latent_maps"].items():
-        log(f"[figures] {name}: sign accuracy of T = +-1 states {mp['sign_accuracy']:.2f} "
-            f"(chance under this rule {mp['sign_chance']:.2f}, permutation p {mp['sign_p']:.2f}), "
-            f"convergence (last / first pairwise distance) {mp['convergence']:.2f}")
+        log(f"[figures] {name}: convergence (last / first pairwise distance) {mp['convergence']:.2f}")
     out = Path(cfg.fig_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "figures.json").write_text(json.dumps(result))
@@ -5387,8 +5221,7 @@ def plot_figures(result: dict, out: Path, log: Callable = print) -> list[str]:
         for e in np.unique(ep):
             ax.plot(*xy[ep == e].T, color="0.8", lw=0.6, zorder=0)
         dots = ax.scatter(*xy.T, c=mp["twist"], cmap="coolwarm", vmin=-2, vmax=2, s=7)
-        ax.set_title(f"{name}\nsign acc. {mp['sign_accuracy']:.2f} (chance {mp['sign_chance']:.2f}), "
-                     f"conv. {mp['convergence']:.2f}", fontsize=9)  # two lines: panels side by side
+        ax.set_title(f"{name}\nconvergence {mp['convergence']:.2f}", fontsize=9)  # two lines: panels side by side
         ax.set(xlabel="PC 1", ylabel="PC 2")
     fig.colorbar(dots, ax=axes[0].tolist(), label="twist count T (half twists)")
     fig.savefig(out / "latent_map.png", dpi=120)
@@ -5549,15 +5382,14 @@ def build_parser() -> argparse.ArgumentParser:
                    "the jaws open and does not move")
     p.add_argument("--tear", type=int, metavar="N", help="the same for a policy that drags the band "
                    "until it overstretches (a guard's ending never pays)")
-    p.add_argument("--render", action="store_true", help="with a baseline flag: print the first "
-                   "episode's start as text and write a picture strip of it under runs/")
-    p.add_argument("--bench", choices=["sim", "profile"], help="sim: simulator, observation, SAC-update and "
-                   "Stage I rates; profile: the top costs of an env step, a Stage I step and a SAC update")
+    p.add_argument("--render", action="store_true", help="with a baseline flag: write a picture "
+                   "strip of the first episode under runs/")
+    p.add_argument("--bench", choices=["sim"], help="sim: simulator, observation, SAC-update and Stage I "
+                   "rates (their top costs: python -m cProfile, README)")
     p.add_argument("--seed", type=int, default=Config.seed, help="master seed")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="set any Config field, parsed by its type (repeatable; after --smoke), e.g. "
-                   "ft_steps=2000, ft_demos=0, n_points=256, seal_arc=1, workers=1, threads=1, device=cuda, "
-                   "sac_critic_layer_norm=true")
+                   "ft_steps=2000, ft_demos=0, n_points=256, seal_arc=1, workers=1, threads=1, device=cuda")
     return p
 
 
@@ -5650,7 +5482,7 @@ def run_cli(argv=None) -> int:
         return 2
     try:
         if args.bench:
-            print_bench_sim(cfg) if args.bench == "sim" else print_profile(cfg)
+            print_bench_sim(cfg)
             return 0
         for flag in BASELINES:
             n = getattr(args, flag.replace("-", "_"))

@@ -39,7 +39,6 @@ from inr_dom import (
     medial_axis,
     resample_closed_polyline,
     tube_sdf,
-    voxel_thin,
 )
 
 m.configure_runtime(m.Config(threads=1))  # before any torch math: MKL reads its mode at its first call
@@ -226,17 +225,6 @@ def test_fps_with_fewer_points_repeats_deterministically():
     assert np.array_equal(idx, np.tile(idx[:5], 3)[:12])
     with pytest.raises(ValueError, match="start"):
         farthest_point_sampling(p, 3, start=5)
-
-
-def test_voxel_thin_keeps_the_first_point_of_each_voxel():
-    p = np.random.default_rng(2).random((300, 3)) * 0.05
-    voxel = 0.01
-    keep = voxel_thin(p, voxel)
-    key = [tuple(k) for k in np.floor((p - p.min(axis=0)) / voxel).astype(int)]
-    first = {}
-    for i, k in enumerate(key):
-        first.setdefault(k, i)
-    assert keep.tolist() == sorted(first.values())
 
 
 def test_chamfer_and_emd_match_brute_force():
@@ -502,31 +490,6 @@ def test_hidden_band_and_too_few_pixels():
     p, visible = cam.observe(c, r, [], len(seen) + 50, return_visible_count=True)
     assert visible == len(seen) and p.shape == (len(seen) + 50, 3)
     assert np.array_equal(np.unique(p, axis=0), np.unique(seen, axis=0))
-
-
-def test_depth_noise_needs_an_rng_and_is_seeded():
-    cam = DepthCamera(Config(cam_depth_noise=0.001))
-    c, r = ring(), 0.005
-    with pytest.raises(ValueError, match="rng"):
-        cam.observe(c, r, [], 64)
-    p1 = cam.observe(c, r, [], 64, rng=np.random.default_rng(0))
-    p2 = cam.observe(c, r, [], 64, rng=np.random.default_rng(0))
-    assert np.array_equal(p1, p2)
-    assert 0.0003 < np.abs(tube_sdf(p1, c, r)).mean() < 0.003
-
-
-def test_voxel_thinning_in_observe_keeps_the_surface():
-    cam = DepthCamera(Config(cam_voxel=0.004))
-    c, r = ring(), 0.005
-    p = cam.observe(c, r, [], 128)
-    assert p.shape == (128, 3) and np.abs(tube_sdf(p, c, r)).max() < 1e-9
-    assert len(np.unique(p, axis=0)) == 128
-    seen, _ = cam.visible_points(c, r, [])
-    kept = len(voxel_thin(seen, 0.004))
-    assert 128 < kept < len(seen)  # thinning did thin
-    # thinning that would leave fewer than N_p candidates is skipped, not padded by repeats
-    p = cam.observe(c, r, [], kept + 10)
-    assert len(np.unique(p, axis=0)) == kept + 10
 
 
 def test_bad_input_raises_value_error_naming_the_problem():
@@ -1129,25 +1092,13 @@ def test_cli_unknown_task_lists_valid_ones(capsys):
     assert "disentanglement" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("task", m.TASKS)
-def test_ansi_render_draws_band_goal_obstacles_and_gripper(task):
-    env = m.make_env(task, render_mode="ansi")
-    env.reset(seed=1)
-    text = env.render()
-    rows = text.split("\n")
-    assert len(rows) == 32 and {len(r) for r in rows} == {64}
-    sim = env.unwrapped.sim
-    assert text.count("o") + text.count("O") > sim.n // 3  # band particles (several share a cell)
-    assert "." in text and ("#" in text or ":" in text) and text.count("Y") == 1  # goal, obstacles, open jaws
-    with pytest.raises(ValueError, match="render_mode"):
-        m.make_env(task, render_mode="human")
-
-
 def test_render_draws_the_scene():
     env = m.make_env("disentanglement", render_mode="rgb_array")
     env.reset(seed=0)
     img = env.render()
     assert img.shape == (240, 240, 3) and img.dtype == np.uint8
+    with pytest.raises(ValueError, match="render_mode"):
+        m.make_env("sealing", render_mode="human")
     assert (img[..., 2] > img[..., 0] + 60).sum() > 100  # blue band pixels
     grey = (img[..., 0] == img[..., 1]) & (img[..., 1] == img[..., 2]) & (img[..., 0] < 200)
     assert grey.sum() > 20  # the poles
@@ -1785,7 +1736,7 @@ def random_episode(rng, T, n_points=16, action_dim=2, proprio_dim=14):
 
 
 def filled_buffer(rng, n_episodes, capacity=50, n_points=16):
-    buf = m.EpisodeReplay(capacity, 14, 2, n_points, "float32")
+    buf = m.EpisodeReplay(capacity, 14, 2, n_points)
     episodes = [random_episode(rng, int(rng.integers(6, 11)), n_points) for _ in range(n_episodes)]
     for ep in episodes:
         buf.add_episode(**ep)
@@ -1943,24 +1894,22 @@ def test_replay_drops_oldest_and_samples_consistent_transitions():
     assert len({tuple(a) for a in batch["actions"]}) == sum(len(e["actions"]) for e in kept)
 
 
-def test_replay_float16_storage_and_terminal_flag():
+def test_replay_terminal_flag():
     rng = np.random.default_rng(6)
-    buf = m.EpisodeReplay(2, 14, 2, 16, "float16")
+    buf = m.EpisodeReplay(2, 14, 2, 16)
     ep = random_episode(rng, 4)
     ep["terminated"][-1] = True
     buf.add_episode(**ep)
-    assert buf.episodes[0]["points"].dtype == np.float16
     batch = buf.sample_transitions(200, rng)
     assert batch["points"].dtype == np.float32
     last = np.isclose(batch["rewards"], ep["rewards"][-1])
     assert np.all(batch["terminated"][last] == 1.0) and np.all(batch["terminated"][~last] == 0.0)
-    np.testing.assert_allclose(buf.points_sequence(0), ep["points"], atol=1e-2)
 
 
 def test_sample_mixed_takes_half_from_demonstrations():
     rng = np.random.default_rng(8)
     online, _ = filled_buffer(rng, 3)
-    demo = m.EpisodeReplay(5, 14, 2, 16, "float32")
+    demo = m.EpisodeReplay(5, 14, 2, 16)
     ep = random_episode(rng, 5)
     ep["rewards"][:] = 1000.0  # marks demonstration transitions
     demo.add_episode(**ep)
@@ -1968,14 +1917,6 @@ def test_sample_mixed_takes_half_from_demonstrations():
     assert batch["actions"].shape == (64, 2)
     assert (batch["rewards"] == 1000.0).sum() == 32
     np.testing.assert_array_equal(batch["demo"], batch["rewards"] == 1000.0)  # rows marked
-
-
-def test_critic_layer_norm_is_an_option_and_the_actor_has_none():
-    agent = m.SACAgent(3, 2, CFG.replace(sac_critic_layer_norm=True), seed=0)
-    assert sum(isinstance(x, nn.LayerNorm) for x in agent.critic.modules()) == 2 * len(CFG.sac_hidden)
-    assert not any(isinstance(x, nn.LayerNorm) for x in agent.actor.modules())
-    plain = m.SACAgent(3, 2, CFG, seed=0)  # the default: the paper's SAC critic
-    assert not any(isinstance(x, nn.LayerNorm) for x in plain.critic.modules())
 
 
 def test_bc_term_matches_hand_computation_on_demo_rows():
@@ -2032,7 +1973,7 @@ def test_match_agrees_with_naive_search():
     rng = np.random.default_rng(9)
     buf, _ = filled_buffer(rng, 8)
     embed = encoder_embed_fn(TinyPointNet(8))
-    z_seqs = [embed(buf.points_sequence(p)) for p in range(len(buf))]
+    z_seqs = [embed(buf.episodes[p]["points"]) for p in range(len(buf))]
     normed = [z / np.linalg.norm(z, axis=1, keepdims=True) for z in z_seqs]
     for i in range(len(buf)):
         j, t_map = naive_match(z_seqs, i, top_m=3)
@@ -2043,7 +1984,7 @@ def test_match_agrees_with_naive_search():
 def key_setup(n_online=6, n_demos=0, seed=10, **cfg_changes):
     rng = np.random.default_rng(seed)
     online, _ = filled_buffer(rng, n_online)
-    demos, _ = filled_buffer(rng, n_demos) if n_demos else (m.EpisodeReplay(50, 14, 2, 16, "float32"), None)
+    demos, _ = filled_buffer(rng, n_demos) if n_demos else (m.EpisodeReplay(50, 14, 2, 16), None)
     encoder = TinyPointNet(8)
     cfg = replace(m.Config(), **{"cl_batch": 32, "cl_negatives": 5, "cl_top_m": 3, **cfg_changes})
     return online, demos, encoder, cfg
@@ -2051,7 +1992,7 @@ def key_setup(n_online=6, n_demos=0, seed=10, **cfg_changes):
 
 def cloud_of(online, demos, episode_id, t):
     buf, eid = (demos, -1 - episode_id) if episode_id < 0 else (online, episode_id)
-    return buf.points_sequence(buf.episode_ids.index(eid))[t]
+    return buf.episodes[buf.episode_ids.index(eid)]["points"][t]
 
 
 def test_keys_are_the_current_key_encoders_embeddings_of_their_clouds():
@@ -2113,7 +2054,7 @@ def test_key_buffer_holds_the_demonstrations_drawn_as_the_rl_batch_draws():
         queries += keys["query_episode"].tolist()
         positives += keys["positive_episode"].tolist()
     assert 0.3 < np.mean(np.array(queries) < 0) < 0.7 and 0.2 < np.mean(np.array(positives) < 0) < 0.8
-    none = m.EpisodeReplay(50, 14, 2, 16, "float32")
+    none = m.EpisodeReplay(50, 14, 2, 16)
     keys = m.assign_keys(online, none, embed, rng, cfg)
     assert (keys["query_episode"] >= 0).all() and (keys["positive_episode"] >= 0).all()
 
@@ -2143,7 +2084,7 @@ def test_assign_keys_is_deterministic_and_needs_three_episodes():
     k1 = m.assign_keys(online, demos, embed, np.random.default_rng(0), cfg)
     k2 = m.assign_keys(online, demos, embed, np.random.default_rng(0), cfg)
     assert all(np.array_equal(k1[k], k2[k]) for k in k1)
-    two = m.EpisodeReplay(3, 14, 2, 16, "float32")
+    two = m.EpisodeReplay(3, 14, 2, 16)
     for _ in range(2):
         two.add_episode(**random_episode(np.random.default_rng(1), 4))
     with pytest.raises(ValueError, match="three episodes"):
@@ -2157,7 +2098,7 @@ def test_replay_state_round_trip():
     saved = buf.state_dict()
     buf.add_episode(**random_episode(rng, 7))
     assert len(saved["episodes"]) == 3 and saved["episode_ids"] == [0, 1, 2]
-    restored = m.EpisodeReplay(4, 14, 2, 16, "float32")
+    restored = m.EpisodeReplay(4, 14, 2, 16)
     restored.load_state_dict(saved)
     restored.add_episode(**random_episode(rng, 7))
     assert restored.episode_ids == [0, 1, 2, 3] and len(saved["episodes"]) == 3
@@ -2180,9 +2121,9 @@ def test_sac_solves_point_mass():
     cfg = replace(m.Config(), sac_hidden=(64, 64), sac_batch_size=64)
     agent = m.SACAgent(2, 2, cfg, encoder_factory=None, seed=0)
     env, rng = PointMass(0), np.random.default_rng(0)
-    buf = m.EpisodeReplay(1000, 2, 2, None, "float32")
+    buf = m.EpisodeReplay(1000, 2, 2, None)
     steps, warmup, first_logs, logs = 0, 200, None, None
-    while steps < 1500:  # long enough for the default critic (the paper's, no LayerNorm)
+    while steps < 1500:  # long enough for the default critic
         obs, done = env.reset(), False
         rec = m.EpisodeRecorder(obs)
         while not done:
@@ -2226,7 +2167,7 @@ def test_update_trains_infonce_and_keeps_key_encoder_an_ema():
     rng = np.random.default_rng(15)
     buf, _ = filled_buffer(rng, 6)
     agent, cfg = encoder_agent(cl_lr=1e-3)
-    keys = m.assign_keys(buf, m.EpisodeReplay(5, 14, 2, 16, "float32"), agent.key_embeddings, rng, cfg)
+    keys = m.assign_keys(buf, m.EpisodeReplay(5, 14, 2, 16), agent.key_embeddings, rng, cfg)
     batch = buf.sample_transitions(32, rng)
     losses = []
     for _ in range(40):
@@ -2853,7 +2794,7 @@ def test_real_demonstrations_are_expert_successes_alike_for_any_workers(tmp_path
 
 def linear_demos(rng, n=8, length=20, proprio_dim=3):
     """A replay of 'demonstrations' whose actions are a fixed tanh-linear function of s^p."""
-    buf = m.EpisodeReplay(n, proprio_dim, 2, None, "float32")
+    buf = m.EpisodeReplay(n, proprio_dim, 2, None)
     w = np.array([[0.8, -0.4], [0.3, 0.6], [-0.5, 0.2]])
     for _ in range(n):
         s = rng.normal(size=(length + 1, proprio_dim)).astype(np.float32)
@@ -3059,7 +3000,7 @@ def test_kill_stops_a_run_as_ctrl_c_does(monkeypatch, capsys):
 def test_fine_tune_checks_the_fields_its_helpers_take_as_given(tmp_path):
     """ema_update, info_nce, EpisodeReplay and sample_mixed do not check these: fine_tune does, before it starts."""
     for field, value in (("sac_tau", -0.1), ("cl_momentum", 1.5), ("rlpd_demo_fraction", 2.0), ("cl_tau", 0.0),
-                         ("sac_batch_size", 0), ("replay_capacity_episodes", 0), ("replay_points_dtype", "int8")):
+                         ("sac_batch_size", 0), ("replay_capacity_episodes", 0)):
         with pytest.raises(ValueError, match=field):
             m.fine_tune("sealing", smoke_cfg().replace(**{field: value}), "no-pretrain", str(tmp_path / "x"))
     assert not (tmp_path / "x").exists()
@@ -3242,41 +3183,6 @@ def test_pca_2d_finds_the_plane_of_the_data():
     assert xy[:, 0].var() > xy[:, 1].var()
 
 
-def test_sign_accuracy_is_one_when_separable_and_near_chance_when_not():
-    rng = np.random.default_rng(1)
-    episode = np.repeat(np.arange(8), 10)
-    sign = np.where(episode % 2 == 0, 1, -1)
-    z = rng.normal(size=(80, 4)) + 5.0 * sign[:, None]
-    assert m.sign_accuracy(z, sign, episode) == 1.0
-    noise = rng.normal(size=(80, 4))
-    assert 0.2 < m.sign_accuracy(noise, sign, episode) < 0.8
-
-
-def test_sign_accuracy_chance_is_a_permutation_test_over_episode_signs():
-    rng = np.random.default_rng(2)
-    episode = np.repeat(np.arange(8), 10)
-    sign = np.where(episode % 2 == 0, 1, -1)
-    separable = rng.normal(size=(80, 4)) + 5.0 * sign[:, None]
-    test = m.sign_accuracy_chance(separable, sign, episode)
-    assert test["p"] == 2 / math.comb(8, 4)  # of the 70 arrangements only the real one and its
-    # negation (the same split of the episodes) score 1.0
-    # z clustered by episode and blind to the sign: the rule's chance level is below 0.5 (leaving
-    # an episode out thins its own sign's centroid only), and the real labels are unremarkable
-    clustered = 3.0 * rng.normal(size=(8, 4))[episode] + 0.1 * rng.normal(size=(80, 4))
-    test = m.sign_accuracy_chance(clustered, sign, episode)
-    assert test["chance"] < 0.48 and test["p"] > 0.1
-    # one sign's episodes spread wide around the other's: every held-out episode is nearer the
-    # other sign's centroid (accuracy 0); p is two-sided, so far below chance is not p = 1
-    directions = np.array([[1, 0], [-1, 0], [0, 1], [0, -1]], dtype=float)  # each sign's 4 episodes
-    spread = np.where(sign > 0, 10.0, 1.0)[:, None] * directions[episode // 2]  # +: wide, -: compact
-    assert m.sign_accuracy(spread, sign, episode) == 0.0
-    assert m.sign_accuracy_chance(spread, sign, episode)["p"] < 0.5  # (one-sided: 1.0)
-    drawn = m.sign_accuracy_chance(clustered, sign, episode, max_relabelings=60, seed=3)
-    assert abs(drawn["chance"] - test["chance"]) < 0.05  # 60 random permutations estimate the 70
-    with pytest.raises(ValueError, match="one sign"):
-        m.sign_accuracy_chance(clustered, np.where(np.arange(80) % 2 == 0, 1, -1), episode)
-
-
 def test_reward_curves_average_bins_then_seeds(tmp_path):
     for seed, offset, finished in ((0, 0.0, True), (1, 10.0, True), (2, 100.0, False)):
         run = tmp_path / f"sealing-none-s{seed}"
@@ -3314,7 +3220,7 @@ def test_figures_experiment_writes_data_and_survives_without_matplotlib(tmp_path
     assert result["written"] == [str(tmp_path / "fig" / "figures.json")]
     saved = json.loads((tmp_path / "fig" / "figures.json").read_text())
     stage1 = saved["latent_maps"]["Stage I encoder"]
-    assert len(stage1["xy"]) == len(stage1["twist"]) > 2 and 0.0 <= stage1["sign_accuracy"] <= 1.0
+    assert len(stage1["xy"]) == len(stage1["twist"]) > 2 and stage1["convergence"] > 0.0
     assert set(stage1["twist"]) >= {-2, -1, 1, 2}  # episodes start from T = -2, -1, 1, 2
     assert saved["reconstruction"]["twist"] != 0 and len(saved["reconstruction"]["partial"]) == cfg.n_points
 
@@ -3324,8 +3230,7 @@ def test_plot_figures_draws_three_pngs_when_matplotlib_is_installed(tmp_path):
     rng = np.random.default_rng(0)
     cloud = rng.normal(size=(16, 3)).tolist()
     latent = {"xy": rng.normal(size=(8, 2)).tolist(), "twist": [-2, -1, 0, 1, 2, 1, -1, 0],
-              "episode": [0] * 4 + [1] * 4, "t": [0, 1, 2, 3] * 2, "sign_accuracy": 0.75, "sign_chance": 0.4,
-              "sign_p": 0.3, "convergence": 0.5}
+              "episode": [0] * 4 + [1] * 4, "t": [0, 1, 2, 3] * 2, "convergence": 0.5}
     result = {"reward_curves": {"sealing": {"INR-DOM": ([100.0, 200.0], [-3.0, -2.0])}},
               "reconstruction": {"band": "ID8-CSD1.5", "twist": 1, "cd": 0.01, "emd": 0.02, "copy_cd": 0.008,
                                  "copy_emd": 0.015, "partial": cloud, "reconstruction": None, "complete": cloud},
@@ -3808,7 +3713,7 @@ def test_probe_alignment_ignores_the_same_bands_twin():
 def test_untouched_episodes_count_other_actions_that_left_the_same_clouds():
     """Episode 0 acted alike (warm-up), 1 otherwise with the same clouds, 2 otherwise and moved the band."""
     def replay(actions, points):
-        buffer = m.EpisodeReplay(10, 2, 1, 4, "float32")
+        buffer = m.EpisodeReplay(10, 2, 1, 4)
         for a, p in zip(actions, points):
             buffer.add_episode(proprio=np.zeros((3, 2)), points=np.full((3, 4, 3), p), actions=np.full((2, 1), a),
                                rewards=np.zeros(2), terminated=np.zeros(2, dtype=bool))
@@ -3905,10 +3810,10 @@ def test_no_success_once_a_guard_has_fired():
 
 
 def test_set_overrides_are_parsed_by_field_type_and_checked():
-    got = m.parse_overrides(["sac_critic_layer_norm=false", "sac_hidden=(64, 32)", "cl_lr=1e-3", "cl_pool=7"])
-    assert got == {"sac_critic_layer_norm": False, "sac_hidden": (64, 32), "cl_lr": 1e-3, "cl_pool": 7}
+    got = m.parse_overrides(["pretrain_resample_queries=false", "sac_hidden=(64, 32)", "cl_lr=1e-3", "cl_pool=7"])
+    assert got == {"pretrain_resample_queries": False, "sac_hidden": (64, 32), "cl_lr": 1e-3, "cl_pool": 7}
     for bad, match in (("nofield=1", "not FIELD=VALUE"), ("cl_pool", "not FIELD=VALUE"),
-                       ("cl_pool=1.5", "takes a int"), ("sac_critic_layer_norm=yes", "takes a bool"),
+                       ("cl_pool=1.5", "takes a int"), ("pretrain_resample_queries=yes", "takes a bool"),
                        ("cam_position=(1, 2)", "tuple of 3 numbers"), ("encoder_widths=()", "non-empty tuple"),
                        ("data_pole_radius={1: 2}", "tuple of 2 numbers")):
         with pytest.raises(ValueError, match=match):
@@ -3936,9 +3841,9 @@ def test_stage2_diagnostics_summarise_the_episodes_after_warm_up(tmp_path):
 # --------------------------------------------------------------------------------------------------
 
 def test_sac_and_stage1_steps_give_the_same_bits_on_one_and_two_torch_threads():
-    """configure_runtime's strict MKL mode and the critic's LayerNorm keep every parameter bit
-    equal across thread counts, at the default sizes (where MKL would split the sums)."""
-    cfg = CFG.replace(sac_critic_layer_norm=True)
+    """configure_runtime's strict MKL mode keeps every parameter bit equal across thread counts,
+    at the default sizes (where MKL would split the sums)."""
+    cfg = CFG
 
     def after_updates(threads):
         torch.set_num_threads(threads)
@@ -4004,8 +3909,6 @@ def test_cli_checks_every_range_before_any_stage_starts(tmp_path, monkeypatch, c
     assert not (tmp_path / "runs").exists()  # nothing was generated or trained
     with pytest.raises(ValueError, match="n_nodes must be >= 1"):
         m.medial_axis(np.random.default_rng(0).normal(size=(8, 3)), 0)
-    with pytest.raises(ValueError, match="points_dtype"):
-        m.EpisodeReplay(10, 14, 4, 32, "int8")  # would store every cloud as zeros
 
 
 def test_device_setting_resolves_or_says_why_not():

@@ -3138,11 +3138,11 @@ def test_yaw_the_wrong_way_adds_a_half_twist(k):
 
 def test_cache_keys_of_the_default_paper_and_smoke_configs_stay_put():
     """Refactoring Config must not rename the cached Stage I checkpoints and data sets (a new
-    DATA_FORMAT_VERSION does: the data set changed)."""
+    DATA_FORMAT_VERSION or a removed field does)."""
     configs = {"default": m.Config(), "paper": m.Config.paper(), "smoke": m.Config().replace(**m.SMOKE)}
-    expected = {"default": ("011f28a086", "a33c73d8eebfaabe", "4d4218a7c63ca9c9"),
-                "paper": ("af81380dde", "860ff03ac8988225", "bde63eade565d6e4"),
-                "smoke": ("772a32d9e7", "151a84ccfc487ace", "8087bbf5dd822867")}
+    expected = {"default": ("d9f71b0aa6", "8bc5053e9937fb8f", "81ac5500a8882054"),
+                "paper": ("5097f445d5", "d89b90d3e11fcab2", "0e2c34a209dcd42c"),
+                "smoke": ("93c7b0e137", "edb902b031840cca", "7f807f364ccb6f5e")}
     for name, cfg in configs.items():
         stage1, id6, id10 = expected[name]
         assert m.stage1_dir(cfg).endswith(f"stage1-{stage1}")

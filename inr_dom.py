@@ -1543,16 +1543,6 @@ class DepthCamera:
         self.cos_axis = self.rays @ self.forward  # (H*W,) range -> z-depth factor
 
     # ------------------------------------------------------------------------------- geometry
-    def project(self, points):
-        """Continuous pixel coordinates (u, v) and z-depth of points (N, 3)."""
-        q = points - self.origin
-        z = q @ self.forward
-        return (
-            self.cx + self.focal * (q @ self.right) / z,
-            self.cy + self.focal * (q @ self.down) / z,
-            z,
-        )
-
     def _band_hits(self, c, r):
         """Nearest ray hit of the tube per covered pixel: pixel ids (K,) ascending, ranges (K,)."""
         a, ab, l2 = _segments(c)
@@ -1663,15 +1653,6 @@ class DepthCamera:
         """FPS of points (M >= 1, 3) to (n_points, 3)."""
         return pts[farthest_point_sampling(pts, n_points)]
 
-    def depth_image(self, centres, r, obstacles=()):
-        """Depth image (H, W): z-depth along the optical axis of the nearest surface (band or
-        obstacle), inf for background (the table is not rendered)."""
-        c = _as_points("centres", centres, min_rows=3)
-        r = _as_radius(r)
-        ranges = self._obstacle_ranges(np.arange(self.width * self.height), list(obstacles))
-        pix, t = self._band_hits(c, r)
-        ranges[pix] = np.minimum(ranges[pix], t)
-        return (ranges * self.cos_axis).reshape(self.height, self.width)  # range -> z-depth
 
 
 # ==================================================================================================
@@ -2662,27 +2643,6 @@ class INR(nn.Module):
         return {"z": z, "mu": mu, "logvar": logvar, "theta": theta, "sdf": self.siren(x, z, theta)}
 
 
-# ------------------------------------------------------------------------------ differential operators
-def gradient(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """grad_x y for y (B, Q, 1) computed pointwise from x (B, Q, 3): (B, Q, 3), graph kept."""
-    if y.shape[:-1] != x.shape[:-1] or y.shape[-1] != 1:
-        raise ValueError(f"y must have shape {tuple(x.shape[:-1]) + (1,)}, got {tuple(y.shape)}")
-    return torch.autograd.grad(y, x, torch.ones_like(y), create_graph=True)[0]
-
-
-def laplacian(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """Delta_x y = div grad y (SIREN's convention), summed over the 3 coordinates: (B, Q, 1)."""
-    g = gradient(y, x)  # (B, Q, 3)
-    lap = torch.zeros_like(y)
-    if not g.requires_grad:  # y affine in x: the gradient is constant
-        return lap
-    for i in range(x.shape[-1]):
-        d2 = torch.autograd.grad(g[..., i], x, torch.ones_like(g[..., i]), create_graph=True, allow_unused=True)[0]
-        if d2 is not None:
-            lap = lap + d2[..., i:i + 1]  # d^2 y / dx_i^2
-    return lap
-
-
 # ------------------------------------------------------------------------------ Stage I losses
 def sdf_loss_terms(f_surface, grad_surface, normals, f_off, grad_off, cfg: Config) -> dict:
     """The four weighted terms of Eq. (3); each integral is a mean over its query set.
@@ -2701,11 +2661,6 @@ def sdf_loss_terms(f_surface, grad_surface, normals, f_off, grad_off, cfg: Confi
         "sdf_normal": cfg.sdf_w_normal * normal,
         "sdf_offsurface": cfg.sdf_w_offsurface * offsurface,
     }
-
-
-def loss_sdf(f_surface, grad_surface, normals, f_off, grad_off, cfg: Config) -> torch.Tensor:
-    """L_SDF, Eq. (3): the sum of `sdf_loss_terms`."""
-    return sum(sdf_loss_terms(f_surface, grad_surface, normals, f_off, grad_off, cfg).values())
 
 
 def loss_skel(lap_medial: torch.Tensor, cfg: Config) -> torch.Tensor:
@@ -3715,16 +3670,6 @@ def dtw_path(acc: np.ndarray) -> list[tuple[int, int]]:
             i, j = (i - 1, j - 1) if step == 0 else (i - 1, j) if step == 1 else (i, j - 1)
         path.append((i, j))
     return path[::-1]
-
-
-def dtw(a: np.ndarray, b: np.ndarray) -> tuple[float, list[tuple[int, int]]]:
-    """DTW of sequences a (T_a, D) and b (T_b, D), tslearn's convention.
-
-    Returns (sqrt of the minimal accumulated squared Euclidean cost, path), the path a list of
-    (i, j) from (0, 0) to (T_a - 1, T_b - 1) with steps (1, 0), (0, 1), (1, 1).
-    """
-    acc = dtw_accumulated_cost(a, b)
-    return math.sqrt(max(float(acc[-1, -1]), 0.0)), dtw_path(acc)
 
 
 def info_nce(q: torch.Tensor, k_pos: torch.Tensor, k_neg: torch.Tensor, tau: float) -> torch.Tensor:

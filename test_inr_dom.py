@@ -46,6 +46,56 @@ CFG = m.Config(workers=1)  # serial unless a test asks for workers
 
 
 # --------------------------------------------------------------------------------------------------
+# Reference operators the tests compare the file's fast paths against.
+# --------------------------------------------------------------------------------------------------
+
+def project(cam, points):
+    """Continuous pixel coordinates (u, v) and z-depth of points (N, 3) in camera `cam`."""
+    q = points - cam.origin
+    z = q @ cam.forward
+    return cam.cx + cam.focal * (q @ cam.right) / z, cam.cy + cam.focal * (q @ cam.down) / z, z
+
+
+def depth_image(cam, centres, r, obstacles=()):
+    """Depth image (H, W) of `cam`: z-depth of the nearest surface (band or obstacle), inf for background."""
+    ranges = cam._obstacle_ranges(np.arange(cam.width * cam.height), list(obstacles))
+    pix, t = cam._band_hits(m._as_points("centres", centres, min_rows=3), m._as_radius(r))
+    ranges[pix] = np.minimum(ranges[pix], t)
+    return (ranges * cam.cos_axis).reshape(cam.height, cam.width)  # range -> z-depth
+
+
+def gradient(y, x):
+    """grad_x y for y (B, Q, 1) computed pointwise from x (B, Q, 3): (B, Q, 3), graph kept."""
+    if y.shape[:-1] != x.shape[:-1] or y.shape[-1] != 1:
+        raise ValueError(f"y must have shape {tuple(x.shape[:-1]) + (1,)}, got {tuple(y.shape)}")
+    return torch.autograd.grad(y, x, torch.ones_like(y), create_graph=True)[0]
+
+
+def laplacian(y, x):
+    """Delta_x y = div grad y by nested autograd (SIREN's convention): (B, Q, 1)."""
+    g = gradient(y, x)  # (B, Q, 3)
+    lap = torch.zeros_like(y)
+    if not g.requires_grad:  # y affine in x: the gradient is constant
+        return lap
+    for i in range(x.shape[-1]):
+        d2 = torch.autograd.grad(g[..., i], x, torch.ones_like(g[..., i]), create_graph=True, allow_unused=True)[0]
+        if d2 is not None:
+            lap = lap + d2[..., i:i + 1]  # d^2 y / dx_i^2
+    return lap
+
+
+def loss_sdf(f_surface, grad_surface, normals, f_off, grad_off, cfg):
+    """L_SDF, Eq. (3): the sum of the file's sdf_loss_terms."""
+    return sum(m.sdf_loss_terms(f_surface, grad_surface, normals, f_off, grad_off, cfg).values())
+
+
+def dtw(a, b):
+    """(sqrt of the minimal accumulated cost, path) of sequences a (T_a, D), b (T_b, D), tslearn's convention."""
+    acc = m.dtw_accumulated_cost(a, b)
+    return math.sqrt(max(float(acc[-1, -1]), 0.0)), m.dtw_path(acc)
+
+
+# --------------------------------------------------------------------------------------------------
 # Helpers: drive the simulated gripper like a policy would, through the velocity interface.
 # --------------------------------------------------------------------------------------------------
 
@@ -321,18 +371,18 @@ def test_complete_cloud_is_uniform_by_area():
 # ----------------------------------------------------------------------------------- camera
 def test_camera_geometry():
     cam = DepthCamera(CAM)
-    u, v, z = cam.project(np.array([CAM.cam_target]))
+    u, v, z = project(cam, np.array([CAM.cam_target]))
     assert (u[0], v[0]) == pytest.approx((CAM.cam_width / 2, CAM.cam_height / 2), abs=1e-9)
     assert z[0] == pytest.approx(np.linalg.norm(np.subtract(CAM.cam_target, CAM.cam_position)))
     pix = np.array([0, 17, CAM.cam_width * 40 + 99, CAM.cam_width * CAM.cam_height - 1])
-    u, v, _ = cam.project(cam.origin + 0.3 * cam.rays[pix])
+    u, v, _ = project(cam, cam.origin + 0.3 * cam.rays[pix])
     assert np.allclose(u, pix % CAM.cam_width + 0.5) and np.allclose(v, pix // CAM.cam_width + 0.5)
     top, bottom = cam.rays[CAM.cam_width // 2], cam.rays[-CAM.cam_width // 2]
     span = np.arccos(top @ bottom)
     half = np.tan(np.radians(CAM.cam_fov_y_deg) / 2) * (CAM.cam_height - 1) / CAM.cam_height
     assert span == pytest.approx(2 * np.arctan(half), abs=1e-3)
     # x right, z up: a point right of the target is right in the image, a higher one is higher up
-    u0, v0, _ = cam.project(np.array([[0.05, 0, 0], [0, 0, 0.05]]))
+    u0, v0, _ = project(cam, np.array([[0.05, 0, 0], [0, 0, 0.05]]))
     assert u0[0] > CAM.cam_width / 2 and v0[1] < CAM.cam_height / 2
 
 
@@ -368,7 +418,7 @@ def test_depth_image_matches_sphere_tracing():
         Obstacle("cylinder", (0.13, -0.05), z_bottom=0.0, z_top=0.05, radius=0.05),
     ]
     t, state = sphere_trace(cam, c, r, obstacles)
-    depth = cam.depth_image(c, r, obstacles).ravel()
+    depth = depth_image(cam, c, r, obstacles).ravel()
     hit, esc = state == 1, state == 2
     assert (state == 0).mean() < 0.01  # a few grazing rays may not converge
     assert hit.sum() > 200 and esc.sum() > 200
@@ -393,7 +443,7 @@ def test_band_reaching_behind_the_camera_is_rendered_exactly():
         [rear + 0.015 * dn, front + 0.015 * dn, front - 0.015 * dn, rear - 0.015 * dn]
     )
     t, state = sphere_trace(cam, c, 0.008, [])
-    depth = cam.depth_image(c, 0.008, []).ravel()
+    depth = depth_image(cam, c, 0.008, []).ravel()
     hit = state == 1
     assert hit.sum() > 20 and (state == 0).mean() < 0.01
     assert np.abs(depth[hit] - t[hit] * cam.cos_axis[hit]).max() < 1e-6
@@ -504,7 +554,7 @@ def test_bad_input_raises_value_error_naming_the_problem():
     with pytest.raises(ValueError, match=r"centres.*at least 3"):
         complete_cloud(c[:2], 0.005, 10, np.random.default_rng(0))
     with pytest.raises(ValueError, match="radius"):
-        cam.depth_image(c, 0.0, [])
+        depth_image(cam, c, 0.0, [])
     with pytest.raises(ValueError, match=r"points.*NaN"):
         tube_sdf(bad, c, 0.005)
     with pytest.raises(ValueError, match=r"centres.*NaN"):
@@ -1478,8 +1528,8 @@ def random_points(n, lo, hi, seed):
 def test_gradient_and_laplacian_of_sphere_sdf():
     x = random_points(200, 0.1, 2.0, 0)
     f = x.norm(dim=-1, keepdim=True) - 0.3  # exact SDF of a sphere of radius 0.3
-    g = m.gradient(f, x)
-    lap = m.laplacian(f, x)
+    g = gradient(f, x)
+    lap = laplacian(f, x)
     r = x.detach().norm(dim=-1, keepdim=True)
     torch.testing.assert_close(g.norm(dim=-1), torch.ones(1, 200, dtype=torch.float64))
     torch.testing.assert_close(g, x.detach() / r)
@@ -1491,8 +1541,8 @@ def test_gradient_and_laplacian_of_straight_tube_sdf():
     rho = torch.sqrt(x[..., :1] ** 2 + x[..., 1:2] ** 2)  # distance to the z axis
     keep = rho.detach()[0, :, 0] > 0.05
     f = rho - 0.2  # exact SDF of an infinite tube of radius 0.2 around the z axis
-    g = m.gradient(f, x)
-    lap = m.laplacian(f, x)
+    g = gradient(f, x)
+    lap = laplacian(f, x)
     torch.testing.assert_close(g.norm(dim=-1)[0, keep], torch.ones(int(keep.sum()), dtype=torch.float64))
     assert torch.allclose(g[..., 2], torch.zeros_like(g[..., 2]))
     torch.testing.assert_close(lap[0, keep], 1.0 / rho.detach()[0, keep])  # Delta rho = 1 / rho
@@ -1502,10 +1552,10 @@ def test_gradient_of_linear_and_laplacian_of_quadratic():
     x = random_points(20, 0.0, 1.0, 2)
     a = torch.tensor([0.3, -1.2, 2.0], dtype=torch.float64)
     f = (x * a).sum(-1, keepdim=True) + 0.7
-    torch.testing.assert_close(m.gradient(f, x), a.expand(1, 20, 3))
-    torch.testing.assert_close(m.laplacian(f, x), torch.zeros(1, 20, 1, dtype=torch.float64))
+    torch.testing.assert_close(gradient(f, x), a.expand(1, 20, 3))
+    torch.testing.assert_close(laplacian(f, x), torch.zeros(1, 20, 1, dtype=torch.float64))
     q = (x ** 2).sum(-1, keepdim=True)  # Delta |x|^2 = 6
-    torch.testing.assert_close(m.laplacian(q, x), torch.full((1, 20, 1), 6.0, dtype=torch.float64))
+    torch.testing.assert_close(laplacian(q, x), torch.full((1, 20, 1), 6.0, dtype=torch.float64))
 
 
 def test_siren_forward_mode_laplacian_equals_nested_autograd_and_a_finite_difference():
@@ -1517,7 +1567,7 @@ def test_siren_forward_mode_laplacian_equals_nested_autograd_and_a_finite_differ
     theta = model.hyper(z)
     x = torch.cat([random_points(30, 0.0, 0.5, 2), random_points(30, 0.0, 0.5, 3)]).requires_grad_(True)
     lap = model.siren.laplacian(x, z, theta)
-    torch.testing.assert_close(lap, m.laplacian(model.siren(x, z, theta), x))
+    torch.testing.assert_close(lap, laplacian(model.siren(x, z, theta), x))
     h, f = 1e-4, lambda p: model.siren(p, z, theta).detach()
     eye = torch.eye(3, dtype=torch.float64)
     fd = sum(f(x.detach() + h * e) - 2 * f(x.detach()) + f(x.detach() - h * e) for e in eye) / h ** 2
@@ -1528,7 +1578,7 @@ def test_siren_forward_mode_laplacian_equals_nested_autograd_and_a_finite_differ
 def test_gradient_rejects_mismatched_shapes():
     x = torch.zeros(1, 4, 3, requires_grad=True)
     with pytest.raises(ValueError, match="shape"):
-        m.gradient(x.sum(-1), x)  # (1, 4) instead of (1, 4, 1)
+        gradient(x.sum(-1), x)  # (1, 4) instead of (1, 4, 1)
 
 
 # ------------------------------------------------------------------------------ losses
@@ -1536,7 +1586,7 @@ def linear_field(points, a=(0.0, 0.0, 2.0), b=0.0):
     """f(x) = a . x + b on (1, Q, 3) points: values and autograd gradients (= a)."""
     x = torch.tensor([points], dtype=torch.float64, requires_grad=True)
     f = (x * torch.tensor(a, dtype=torch.float64)).sum(-1, keepdim=True) + b
-    return f, m.gradient(f, x)
+    return f, gradient(f, x)
 
 
 def test_loss_sdf_matches_hand_computation():
@@ -1550,7 +1600,7 @@ def test_loss_sdf_matches_hand_computation():
     assert float(terms["sdf_value"]) == pytest.approx(3000.0 * 0.15)  # mean(0.2, 0.1)
     assert float(terms["sdf_normal"]) == pytest.approx(100.0 * 0.5)  # mean(1 - 1, 1 - 0)
     assert float(terms["sdf_offsurface"]) == pytest.approx(100.0 * (math.exp(-1.0) + 1.0) / 2)
-    total = m.loss_sdf(f_s, g_s, normals, f_o, g_o, cfg).detach()
+    total = loss_sdf(f_s, g_s, normals, f_o, g_o, cfg).detach()
     assert float(total) == pytest.approx(50 + 450 + 50 + 50 * (1 + math.exp(-1.0)))
 
 
@@ -1563,7 +1613,7 @@ def test_loss_sdf_vanishes_for_exact_sdf_far_off_surface():
     f_s = x_s.norm(dim=-1, keepdim=True) - 0.3  # sphere SDF; normals = x / |x|
     f_o = x_o.norm(dim=-1, keepdim=True) - 0.3
     normals = torch.tensor(surf[None] / 0.3)
-    loss = m.loss_sdf(f_s, m.gradient(f_s, x_s), normals, f_o, m.gradient(f_o, x_o), cfg)
+    loss = loss_sdf(f_s, gradient(f_s, x_s), normals, f_o, gradient(f_o, x_o), cfg)
     # only exp(-100 * 0.6) and exp(-100 * 0.7) remain
     assert float(loss.detach()) == pytest.approx(100 * (math.exp(-60) + math.exp(-70)) / 2, abs=1e-12)
 
@@ -1574,7 +1624,7 @@ def test_loss_skel_matches_hand_computation():
     assert float(m.loss_skel(lap, cfg)) == pytest.approx(-(math.log(2.0) + math.log(1e-3)) / 2)
     x = random_points(5, 0.2, 1.0, 3)
     q = (x ** 2).sum(-1, keepdim=True)  # Laplacian 6 everywhere
-    assert float(m.loss_skel(m.laplacian(q, x), cfg).detach()) == pytest.approx(-math.log(6.0))
+    assert float(m.loss_skel(laplacian(q, x), cfg).detach()) == pytest.approx(-math.log(6.0))
 
 
 def test_loss_kl_matches_closed_form():
@@ -1775,7 +1825,7 @@ def test_dtw_matches_brute_force_over_monotone_paths():
     rng = np.random.default_rng(0)
     for ta, tb, d in itertools.product(range(1, 6), range(1, 6), (1, 3)):
         a, b = rng.normal(size=(ta, d)), rng.normal(size=(tb, d))
-        cost, path = m.dtw(a, b)
+        cost, path = dtw(a, b)
         assert cost == pytest.approx(np.sqrt(brute_force_dtw(a, b)), rel=1e-10, abs=1e-12)
         assert path[0] == (0, 0) and path[-1] == (ta - 1, tb - 1)
         steps = {(i2 - i1, j2 - j1) for (i1, j1), (i2, j2) in itertools.pairwise(path)}
@@ -1786,7 +1836,7 @@ def test_dtw_matches_brute_force_over_monotone_paths():
 
 def test_dtw_zero_for_repeated_element():
     a, b, c = np.array([0.0, 1.0]), np.array([2.0, -1.0]), np.array([3.0, 3.0])
-    cost, path = m.dtw(np.stack([a, b, b, c]), np.stack([a, b, c]))
+    cost, path = dtw(np.stack([a, b, b, c]), np.stack([a, b, c]))
     assert cost == 0.0
     assert path == [(0, 0), (1, 1), (2, 1), (3, 2)]
     assert m.dtw_time_map(path, 4).tolist() == [0, 1, 1, 2]
@@ -1799,13 +1849,13 @@ def test_dtw_time_map_takes_lower_median():
 
 def test_dtw_rejects_bad_input():
     with pytest.raises(ValueError, match="same dimension"):
-        m.dtw(np.zeros((3, 2)), np.zeros((3, 3)))
+        dtw(np.zeros((3, 2)), np.zeros((3, 3)))
     with pytest.raises(ValueError, match=r"\(T, D\)"):
-        m.dtw(np.zeros((3, 2, 1)), np.zeros((3, 2)))
+        dtw(np.zeros((3, 2, 1)), np.zeros((3, 2)))
     with pytest.raises(ValueError, match=r"\(T, D\)"):
-        m.dtw(np.zeros((0, 2)), np.zeros((3, 2)))
+        dtw(np.zeros((0, 2)), np.zeros((3, 2)))
     with pytest.raises(ValueError, match="NaN"):
-        m.dtw(np.array([[np.nan, 0.0]]), np.zeros((3, 2)))
+        dtw(np.array([[np.nan, 0.0]]), np.zeros((3, 2)))
 
 
 # ----------------------------------------------------------------------------
@@ -3570,9 +3620,9 @@ def test_eikonal_term_is_the_mean_over_all_queries():
 
 
 def test_dtw_breaks_ties_toward_the_diagonal():
-    _, path = m.dtw(np.zeros((3, 1)), np.zeros((2, 1)))
+    _, path = dtw(np.zeros((3, 1)), np.zeros((2, 1)))
     assert path == [(0, 0), (1, 0), (2, 1)]  # tslearn's rule
-    _, path = m.dtw(np.zeros((2, 1)), np.zeros((3, 1)))
+    _, path = dtw(np.zeros((2, 1)), np.zeros((3, 1)))
     assert path == [(0, 0), (0, 1), (1, 2)]
 
 

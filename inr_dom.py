@@ -330,8 +330,13 @@ def section_fields(*sections) -> frozenset:
 # What each cache and checkpoint depends on, by Config section: the keys follow the sections.
 DATA_FIELDS = section_fields(Simulator, Gripper, Camera, Frame, Data)  # a band type's data set
 STAGE1_FIELDS = DATA_FIELDS | section_fields(RealRobot, Encoder, Decoder, Pretrain, Seeds)  # a Stage I model
-STAGE2_RESUME_FREE = section_fields(Reporting, StageIIBudget, Runtime) | {"eval_seed"}  # a resume may change
-STAGE1_ONLY = section_fields(Decoder, Data, Pretrain)  # read by Stage I alone: a -p run ignores them
+# What a resume may not change (nanoGPT's rule): the networks' shapes, the data, the task and the seed;
+# a run fine-tuned from Stage I also keeps that Stage I. Hyperparameters and budgets may change.
+ENCODER_SHAPE = section_fields(Encoder, Frame)
+STAGE1_FIXED = DATA_FIELDS | ENCODER_SHAPE | {"hyper_hidden", "hyper_layers", "siren_width", "siren_layers",
+                                              "siren_omega", "seed"}
+STAGE2_FIXED = section_fields(Simulator, Gripper, Camera, Tasks) | ENCODER_SHAPE | {
+    "sac_hidden", "privileged_nodes", "ft_demos", "ft_demo_seed", "seed"}
 
 
 def available_cores() -> int:
@@ -4357,7 +4362,7 @@ def save_checkpoint(path: str, state: dict) -> None:
 
 
 def load_checkpoint(path: str, cfg: Config, kind: str, run: dict | None = None) -> dict:
-    """The checkpoint dict of `kind` at path, if its config (less the fields a resumed run may change)
+    """The checkpoint dict of `kind` at path, if its config's fixed fields (STAGE1_FIXED, STAGE2_FIXED)
     and its `run` entries equal this run's; else a ValueError naming the differences.
     One scheme for both stages: {"kind", "config", ...state}."""
     try:  # Stage I holds tensors and plain data only; Stage II also numpy generator states
@@ -4368,14 +4373,12 @@ def load_checkpoint(path: str, cfg: Config, kind: str, run: dict | None = None) 
                          f"kind): {type(error).__name__}: {first}") from None
     if not isinstance(state, dict) or state.get("kind", state.get("format")) != kind or "config" not in state:
         raise ValueError(f"checkpoint {path} is not an {kind} checkpoint")
-    if kind == STAGE1_KIND:  # a resumed Stage I may run longer; it reads no task or Stage II field
-        free = lambda k: k not in STAGE1_FIELDS or k == "pretrain_steps"
-    else:  # -p trains no Stage I: a -p run ignores the Stage I fields
-        unread = STAGE1_ONLY if kind.split("-", 2)[2] not in PRETRAINED else frozenset()
-        free = lambda k: k in STAGE2_RESUME_FREE or k in unread
+    fixed = STAGE1_FIXED
+    if kind != STAGE1_KIND:  # -p trains no Stage I: only a pre-trained run keeps its Stage I
+        fixed = STAGE2_FIXED | (STAGE1_FIELDS - {"eval_seed"} if kind.split("-", 2)[2] in PRETRAINED else set())
     theirs, ours = state["config"], asdict(cfg)
     diffs = [f"{k}: checkpoint {theirs.get(k, '<absent>')!r}, now {ours[k]!r}"
-             for k in sorted(ours) if not free(k) and theirs.get(k, "<absent>") != ours[k]]  # a removed field is read by no one
+             for k in sorted(fixed & set(ours)) if theirs.get(k, "<absent>") != ours[k]]  # a removed field is read by no one
     diffs += [f"{k}: checkpoint {state.get(k)!r}, now {v!r}" for k, v in (run or {}).items() if state.get(k) != v]
     if diffs:
         raise ValueError(f"checkpoint {path} belongs to a different run, another config ({'; '.join(diffs[:6])}); "

@@ -3060,8 +3060,9 @@ def test_checkpoint_from_another_config_or_corrupt_is_a_clear_error(tmp_path):
     cfg = smoke_cfg()
     m.fine_tune("sealing", cfg, "no-pretrain", str(tmp_path / "run"), log=lambda s: None)
     path = str(tmp_path / "run" / "checkpoint.pt")
-    with pytest.raises(ValueError, match="another config"):
-        m.load_checkpoint(path, cfg.replace(sac_gamma=0.9), kind="stage2-sealing-no-pretrain")
+    m.load_checkpoint(path, cfg.replace(sac_gamma=0.9, sac_lr_actor=1e-4), kind="stage2-sealing-no-pretrain")
+    with pytest.raises(ValueError, match="sac_hidden"):  # hyperparameters may change, the networks' shapes not
+        m.load_checkpoint(path, cfg.replace(sac_hidden=(8,)), kind="stage2-sealing-no-pretrain")
     # -p trains no Stage I: fields only Stage I reads do not refuse its checkpoint, but they do
     # refuse a run fine-tuned from a Stage I encoder (another Stage I, another encoder)
     stage1_change = cfg.replace(pretrain_steps=7, stage1_lr_schedule="constant", siren_width=8)
@@ -3081,7 +3082,7 @@ def test_checkpoint_from_another_config_or_corrupt_is_a_clear_error(tmp_path):
     assert m.stage1_dir(cfg) == m.stage1_dir(cfg.replace(pretrain_log_every=3, eval_points=8))
     assert m.stage1_dir(cfg) != m.stage1_dir(cfg.replace(pretrain_steps=7))
     with pytest.raises(ValueError, match="another config"):
-        m.fine_tune("sealing", cfg.replace(sac_gamma=0.9), "no-pretrain", str(tmp_path / "run"),
+        m.fine_tune("sealing", cfg.replace(ft_demo_seed=7), "no-pretrain", str(tmp_path / "run"),
                     resume=True, log=lambda s: None)
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="corrupt"):

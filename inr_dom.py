@@ -4920,24 +4920,19 @@ def ridge_predict(w: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 def probe_scores(z: np.ndarray, states: dict, penalty: float, top_m: int = 5, n_frames: int = 8,
                  seed: int = 0) -> dict:
-    """What z (S, D) tells of the true state: twist-sign and progress read-outs fitted on all blocks
-    of four episodes but one and scored on it (mean and sd over the blocks); the progress gap to the
+    """What z (S, D) tells of the true state: a progress read-out fitted on all blocks of four
+    episodes but one and scored on it (mean and sd over the blocks); the progress gap to the
     z-nearest state of another band's episode (a same-band mirror start would be a free match); and
     how often key assignment's DTW positive (n_frames per episode) starts with the query's twist sign."""
     ep, progress, twist, band = states["episode"], states["progress"], states["twist"], states["band"]
-    block, signed = ep // 4, twist != 0  # each block of four episodes starts with T = -2, -1, 1, 2
-    sign, r2 = [], []
+    block, r2 = ep // 4, []  # each block of four episodes starts with T = -2, -1, 1, 2
     for b in np.unique(block):
         fit, score = block != b, block == b
         zs = (z - z[fit].mean(0)) / (z[fit].std(0) + 1e-8)  # standardised by the fitting episodes
         residual = progress[score] - ridge_predict(ridge_fit(zs[fit], progress[fit], penalty), zs[score])
         r2.append(1 - (residual ** 2).sum() / ((progress[score] - progress[score].mean()) ** 2).sum())
-        if len(np.unique(np.sign(twist[fit & signed]))) == 2 and (score & signed).any():
-            w = ridge_fit(zs[fit & signed], np.sign(twist[fit & signed]), penalty)
-            sign.append(np.mean(np.sign(ridge_predict(w, zs[score & signed])) == np.sign(twist[score & signed])))
     nan = float("nan")
-    out = {"sign_accuracy": float(np.mean(sign)) if sign else nan, "sign_sd": float(np.std(sign)) if sign else nan,
-           "progress_r2": float(np.mean(r2)), "progress_r2_sd": float(np.std(r2))}
+    out = {"progress_r2": float(np.mean(r2)), "progress_r2_sd": float(np.std(r2))}
     zn = z / np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-12)
     other = band[:, None] != band[None, :]  # (S, S): state pairs from episodes of different bands
     has = other.any(1)

@@ -3740,14 +3740,13 @@ def test_probe_scores_on_embeddings_that_hold_the_answer_or_nothing():
     angle = states["progress"] * np.pi / 2  # z turns with progress: cosine nearest = same progress
     told = np.column_stack([np.cos(angle), np.sin(angle), np.sign(states["twist"]), rng.normal(size=(len(angle), 2)) * 1e-3])
     good = m.probe_scores(told, states, penalty=1e-3)
-    assert good["sign_accuracy"] == 1.0 and good["sign_sd"] == 0.0 and good["progress_r2"] > 0.9
+    assert good["progress_r2"] > 0.9
     assert good["alignment_error"] < 0.05 and good["key_same_sign"] == 1.0  # DTW pairs same progress, same sign
     assert good["key_same_sign_chance"] == pytest.approx(3 / 7)  # of the 7 other episodes, 3 share the sign
     pairs = np.column_stack([told[:, :2], np.eye(4)[states["episode"] // 2] * 5.0])  # 2k and 2k + 1 alike
     assert m.probe_scores(pairs, states, penalty=1e-3)["key_same_sign"] == 0.0  # they differ in sign
     noise = m.probe_scores(rng.normal(size=(len(angle), 5)), states, penalty=1e-3)
     assert noise["alignment_error"] > 0.5 * noise["alignment_chance"] and noise["progress_r2"] < 0.5
-    assert abs(noise["sign_accuracy"] - 0.5) < 0.2 and np.isfinite(noise["sign_sd"])
     assert good["alignment_chance"] == pytest.approx(noise["alignment_chance"])
 
 
@@ -3811,7 +3810,7 @@ def test_probe_experiment_lists_every_encoder_and_says_what_is_missing(tmp_path,
     rows = result["rows"]
     assert list(rows) == ["noise (reference)", "cloud statistics (reference)", "random init", "Stage I",
                           "INR-DOM", "INR-DOM -cl", "INR-DOM -p", "BC only (reference)"]
-    assert 0.0 <= rows["random init"]["sign_accuracy"] <= 1.0
+    assert 0.0 <= rows["random init"]["paired_sign_accuracy"] <= 1.0
     r = rows["random init"]
     assert r["paired_sign_low"] <= r["paired_sign_accuracy"] <= r["paired_sign_high"]
     assert "--stage pretrain" in rows["Stage I"]["missing"] and "--ablation none" in rows["INR-DOM"]["missing"]

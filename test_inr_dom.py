@@ -184,7 +184,7 @@ def test_segment_intersections_against_brute_force():
 
 
 # --------------------------------------------------------------------------------------------------
-# 2. Geometry utilities and 5. depth camera (tests written against sphere tracing / brute force)
+# 2. Geometry utilities and 5. depth camera, against sphere tracing and brute force
 # --------------------------------------------------------------------------------------------------
 CAM = Config()  # the default camera: 160 x 160, 32 deg vertical field of view
 
@@ -1352,6 +1352,66 @@ def test_a_kick_that_dies_out_within_the_step_is_not_at_rest():
     assert info_now(env)["success"]
 
 
+def test_the_time_limit_truncates_and_a_guard_or_a_success_terminates():
+    env = m.make_env("sealing", CFG.replace(max_episode_steps=2))
+    env.reset(seed=0)
+    idle = m.do_nothing_policy(env)(None)
+    assert env.step(idle)[2:4] == (False, False)
+    assert env.step(idle)[2:4] == (False, True)  # the time limit: truncated, not terminated
+    env.reset(seed=0)
+    env.sim.truncation = "overstretch: planted"
+    assert env.step(idle)[2:4] == (True, False)  # a guard: an absorbing failure, terminated
+    env = goal_state_env("sealing")
+    env.t = 0
+    assert env.step(idle)[2:4] == (True, False)  # success: terminated
+
+
+def test_a_guard_charges_the_worse_of_its_cd_and_the_starts_for_every_step_left():
+    """R = -100 - alpha max(CD, CD_0) (T - t + 1) at a guard, by hand, at the 4th step of 10."""
+    cfg = CFG.replace(max_episode_steps=10)
+    env = m.make_env("disentanglement", cfg)
+    _, info0 = env.reset(seed=0)
+    idle = m.do_nothing_policy(env)(None)
+    for _ in range(3):
+        env.step(idle)
+    env.sim.truncation = "overstretch: planted"
+    _, reward, terminated, truncated, info = env.step(idle)
+    assert (terminated, truncated) and not info["success"]
+    worse = max(info["cd"], info0["cd"])
+    assert info["cd"] != info0["cd"]
+    assert reward == pytest.approx(-100.0 - cfg.reward_alpha * worse * (10 - 4 + 1), rel=1e-12)
+    assert m.reward_guard(0.002, 0.001, 100.0, 7) == pytest.approx(-100 - 100 * 0.002 * 7)
+    assert m.reward_guard(0.001, 0.002, 100.0, 7) == pytest.approx(-100 - 100 * 0.002 * 7)
+
+
+@pytest.mark.parametrize("task", m.TASKS)
+def test_tearing_the_band_returns_less_than_doing_nothing(task):
+    """The tear baseline drags the band until it overstretches: its return is below doing nothing's on
+    the same seed (a guard that only stopped the per-step CD paid it to break the band)."""
+    seed = {"sealing": 90_004, "installation": 90_004, "disentanglement": 90_001}[task]
+    (tear,), _ = m.run_episodes(task, m.TearPolicy, 1, CFG, seed=seed)
+    assert tear["truncation"].startswith("overstretch") and tear["steps"] < 60
+    (idle,), _ = m.run_episodes(task, m.do_nothing_policy, 1, CFG, seed=seed)
+    assert tear["return"] < idle["return"]
+
+
+@pytest.mark.parametrize("ending", ["success", "guard", "time limit"])
+def test_a_step_after_the_episode_ended_raises_until_reset(ending):
+    env = goal_state_env("sealing") if ending == "success" else m.make_env("sealing", CFG)
+    if ending != "success":
+        env.reset(seed=0)
+    env.t = CFG.max_episode_steps - 1 if ending == "time limit" else 0
+    if ending == "guard":
+        env.sim.truncation = "overstretch: planted"
+    idle = m.do_nothing_policy(env)(None)
+    env.step(idle)
+    reason = "overstretch" if ending == "guard" else ending
+    with pytest.raises(RuntimeError, match=f"ended \\({reason}\\).*reset"):
+        env.step(idle)
+    env.reset(seed=0)
+    assert env.step(idle)[2:4] == (False, False)
+
+
 # --------------------------------------------------------------------------------------------------
 # 9. Model and Stage I losses
 # --------------------------------------------------------------------------------------------------
@@ -1732,6 +1792,14 @@ def test_config_dataclass_replace_keeps_paper_overrides():
     assert dataclasses.replace(paper, lambda_skel=0.0).lambda_skel == 0.0  # the "no L_skel" ablation
 
 
+def test_eikonal_term_is_the_mean_over_all_queries():
+    cfg = CFG.replace(sdf_w_eikonal=1.0)
+    unit = torch.tensor([[[1.0, 0.0, 0.0]] * 2])  # (1, 2, 3): |grad f| = 1 on the surface
+    triple = torch.tensor([[[0.0, 3.0, 0.0]] * 6])  # (1, 6, 3): |grad f| = 3 off it
+    terms = m.sdf_loss_terms(torch.zeros(1, 2, 1), unit, unit, torch.ones(1, 6, 1), triple, cfg)
+    assert terms["sdf_eikonal"].item() == pytest.approx((0 * 2 + 2 * 6) / 8)
+
+
 # --------------------------------------------------------------------------------------------------
 # 10. Stage II: SAC, DTW, InfoNCE
 # --------------------------------------------------------------------------------------------------
@@ -1856,6 +1924,13 @@ def test_dtw_rejects_bad_input():
         dtw(np.zeros((0, 2)), np.zeros((3, 2)))
     with pytest.raises(ValueError, match="NaN"):
         dtw(np.array([[np.nan, 0.0]]), np.zeros((3, 2)))
+
+
+def test_dtw_breaks_ties_toward_the_diagonal():
+    _, path = dtw(np.zeros((3, 1)), np.zeros((2, 1)))
+    assert path == [(0, 0), (1, 0), (2, 1)]  # tslearn's rule
+    _, path = dtw(np.zeros((2, 1)), np.zeros((3, 1)))
+    assert path == [(0, 0), (0, 1), (1, 2)]
 
 
 # ----------------------------------------------------------------------------
@@ -2046,7 +2121,7 @@ def cloud_of(online, demos, episode_id, t):
 
 
 def test_keys_are_the_current_key_encoders_embeddings_of_their_clouds():
-    """Item 1 of issue 16: every key embedding assign_keys returns is the embedding, by the encoder
+    """Every key embedding assign_keys returns is the embedding, by the encoder
     it was given now, of the cloud its ids name; the query cloud too."""
     online, demos, encoder, cfg = key_setup(n_online=5, n_demos=4)
     keys = m.assign_keys(online, demos, encoder_embed_fn(encoder), np.random.default_rng(0), cfg)
@@ -2073,7 +2148,7 @@ def test_duplicate_episode_is_the_positive_at_the_same_time():
 
 
 def test_negatives_come_from_b_prime_without_the_query_and_positive_episodes():
-    """Item 3 of issue 16 (a negative from the positive's episode is a near-copy of the positive)."""
+    """No negative from the positive's episode (it would be a near-copy of the positive)."""
     online, demos, encoder, cfg = key_setup(n_online=30, n_demos=6, cl_batch=12, cl_negatives=6,
                                             cl_episodes=4, cl_pool=10, cl_top_m=3)
     rng, embed = np.random.default_rng(3), encoder_embed_fn(encoder)
@@ -2093,7 +2168,7 @@ def test_negatives_come_from_b_prime_without_the_query_and_positive_episodes():
 
 
 def test_key_buffer_holds_the_demonstrations_drawn_as_the_rl_batch_draws():
-    """Item 2 of issue 16: B' and the pool are half demonstrations (rlpd_demo_fraction), so
+    """B' and the pool are half demonstrations (rlpd_demo_fraction), so
     queries and positives come from demonstrations too; with no demos, all online."""
     online, demos, encoder, cfg = key_setup(n_online=12, n_demos=12, cl_episodes=4, cl_pool=8)
     rng, embed = np.random.default_rng(4), encoder_embed_fn(encoder)
@@ -2315,6 +2390,28 @@ def test_key_embeddings_are_the_ema_key_encoders_not_the_online_ones():
         key, online = (net(torch.as_tensor(points)).numpy() for net in (agent.encoder_target, agent.encoder))
     assert np.abs(key - online).max() > 0.1
     np.testing.assert_allclose(agent.key_embeddings(points, chunk=2), key, rtol=1e-6, atol=1e-6)
+
+
+def test_critic_target_is_the_soft_bellman_backup_by_hand():
+    cfg = CFG.replace(sac_hidden=(16,))
+    agent = m.SACAgent(3, 2, cfg, encoder_factory=None, seed=0)
+    rng = np.random.default_rng(0)
+    batch = {"proprio": rng.normal(size=(5, 3)), "actions": rng.uniform(-1, 1, (5, 2)),
+             "rewards": rng.normal(size=5), "terminated": np.array([0, 1, 0, 0, 1.0]),
+             "next_proprio": rng.normal(size=(5, 3))}
+    t = agent._tensors(batch)
+    state = agent.generator.get_state()
+    loss, _ = agent.critic_loss(t)
+    agent.generator.set_state(state)
+    with torch.no_grad():
+        a2, logp2 = agent.actor.sample(t["next_proprio"], agent.generator)  # the same noise
+        q1t, q2t = agent.critic_target(t["next_proprio"], a2)
+        soft = torch.min(q1t, q2t) - agent.alpha * logp2  # min Q'(s', a') - alpha log pi(a' | s')
+        y = t["rewards"] + cfg.sac_gamma * (1 - t["terminated"]) * soft
+        q1, q2 = agent.critic(t["proprio"], t["actions"])
+        expected = ((q1 - y) ** 2).mean() + ((q2 - y) ** 2).mean()
+    assert abs(agent.alpha * logp2).max() > 1e-3  # the entropy term matters here
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-6)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -3219,6 +3316,57 @@ def test_stage1_checkpoint_is_reused_when_only_stage2_fields_differ(tmp_path):
         m.pretrain(cfg.replace(siren_width=8), [m.BAND_TYPES[0]], out, steps=2, log=lambda s: None)
 
 
+def test_contrastive_and_no_contrastive_runs_see_the_same_rl_batches(tmp_path, monkeypatch, quick_demos):
+    """Item 5 of issue 16: key sampling has its own generator, so for one seed INR-DOM and -cl see
+    the same demonstrations and RL batches until their buffers differ (their first post-warm-up
+    episode ends at step 24: the 9 updates up to it sample the same two warm-up episodes)."""
+    seen = {}
+
+    def recording(ablation):
+        def sample(online, demos, batch, rng, fraction):
+            out = original(online, demos, batch, rng, fraction)
+            seen[ablation].append((len(online), out["actions"].copy(), out["points"].copy()))
+            return out
+        return sample
+
+    original = m.sample_mixed
+    for ablation in ("none", "no-contrastive"):
+        seen[ablation] = []
+        monkeypatch.setattr(m, "sample_mixed", recording(ablation))
+        cfg = smoke_cfg(max_episode_steps=8, ft_steps=24, ft_warmup=16, ft_demos=2, ft_bc_steps=0)
+        m.fine_tune("installation", cfg, ablation, str(tmp_path / ablation), log=lambda s: None,
+                    encoder_state=m.PointNetVAE(cfg).state_dict())
+    lines = [json.loads(x) for x in (tmp_path / "none" / "metrics.jsonl").read_text().splitlines()]
+    assert "infonce_loss" in lines[-1]  # INR-DOM ran contrastive steps in between
+    assert len(seen["none"]) == len(seen["no-contrastive"]) == 9
+    for (n1, a1, p1), (n2, a2, p2) in zip(seen["none"], seen["no-contrastive"]):
+        assert n1 == n2 and np.array_equal(a1, a2) and np.array_equal(p1, p2)
+
+
+def test_fine_tuning_logs_key_drift_gradient_ratio_and_q_on_demos(tmp_path, quick_demos):
+    """The fields metrics.jsonl carries per episode; the Monte-Carlo
+    return of the demos is the discounted sum of their rewards."""
+    cfg = smoke_cfg(max_episode_steps=8, ft_steps=32, ft_warmup=8, ft_demos=2, ft_bc_steps=0)
+    m.fine_tune("installation", cfg, "none", str(tmp_path / "run"), log=lambda s: None,
+                encoder_state=m.PointNetVAE(cfg).state_dict())
+    lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert np.isnan(lines[0]["key_drift"]) and all(0 <= x["key_drift"] <= 2 for x in lines[1:])
+    assert lines[1]["key_drift"] > 0  # the key encoder moved during an episode of updates
+    last = lines[-1]
+    assert last["grad_ratio"] > 0 and last["grad_rl"] > 0 and last["grad_nce"] > 0  # episode means
+    assert np.isfinite(last["q_demo"]) and np.isfinite(last["mc_demo"]) and last["mc_demo"] <= 100
+    np.testing.assert_allclose(m.discounted_returns(np.array([1.0, 0.0, 2.0]), 0.5), [1.5, 1.0, 2.0])
+
+
+def test_fine_tuning_stores_time_outs_as_not_terminal(tmp_path):
+    cfg = smoke_cfg(max_episode_steps=8, ft_steps=24, ft_warmup=24, ft_demos=0)
+    m.fine_tune("sealing", cfg, "no-pretrain", str(tmp_path / "run"), log=lambda s: None)
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    episodes = state["online"]["episodes"]
+    assert len(episodes) == 3 and all(len(e["terminated"]) == 8 for e in episodes)
+    assert not any(np.asarray(e["terminated"]).any() for e in episodes)
+
+
 # --------------------------------------------------------------------------------------------------
 # 15. Figures
 # --------------------------------------------------------------------------------------------------
@@ -3337,7 +3485,7 @@ def test_interrupted_and_resumed_fine_tuning_equals_uninterrupted(tmp_path, monk
 
 
 # --------------------------------------------------------------------------------------------------
-# Honest tasks: attempts to game the success predicate and Eq. (5) (each failed on 6bbf043)
+# Gaming the tasks: policies and states that must not pass the success predicate or Eq. (5)
 # --------------------------------------------------------------------------------------------------
 def never_lets_go(env):
     """The scripted expert, except that once the jaws close they never open again."""
@@ -3550,157 +3698,6 @@ def test_yaw_one_way_and_back_leaves_no_crossing():
 
 
 # --------------------------------------------------------------------------------------------------
-# Six bugs the suite once let through, each planted by hand against its test
-# --------------------------------------------------------------------------------------------------
-def test_the_time_limit_truncates_and_a_guard_or_a_success_terminates():
-    env = m.make_env("sealing", CFG.replace(max_episode_steps=2))
-    env.reset(seed=0)
-    idle = m.do_nothing_policy(env)(None)
-    assert env.step(idle)[2:4] == (False, False)
-    assert env.step(idle)[2:4] == (False, True)  # the time limit: truncated, not terminated
-    env.reset(seed=0)
-    env.sim.truncation = "overstretch: planted"
-    assert env.step(idle)[2:4] == (True, False)  # a guard: an absorbing failure, terminated
-    env = goal_state_env("sealing")
-    env.t = 0
-    assert env.step(idle)[2:4] == (True, False)  # success: terminated
-
-
-def test_a_guard_charges_the_worse_of_its_cd_and_the_starts_for_every_step_left():
-    """R = -100 - alpha max(CD, CD_0) (T - t + 1) at a guard, by hand, at the 4th step of 10."""
-    cfg = CFG.replace(max_episode_steps=10)
-    env = m.make_env("disentanglement", cfg)
-    _, info0 = env.reset(seed=0)
-    idle = m.do_nothing_policy(env)(None)
-    for _ in range(3):
-        env.step(idle)
-    env.sim.truncation = "overstretch: planted"
-    _, reward, terminated, truncated, info = env.step(idle)
-    assert (terminated, truncated) and not info["success"]
-    worse = max(info["cd"], info0["cd"])
-    assert info["cd"] != info0["cd"]
-    assert reward == pytest.approx(-100.0 - cfg.reward_alpha * worse * (10 - 4 + 1), rel=1e-12)
-    assert m.reward_guard(0.002, 0.001, 100.0, 7) == pytest.approx(-100 - 100 * 0.002 * 7)
-    assert m.reward_guard(0.001, 0.002, 100.0, 7) == pytest.approx(-100 - 100 * 0.002 * 7)
-
-
-@pytest.mark.parametrize("task", m.TASKS)
-def test_tearing_the_band_returns_less_than_doing_nothing(task):
-    """The tear baseline drags the band until it overstretches: its return is below doing nothing's on
-    the same seed (a guard that only stopped the per-step CD paid it to break the band)."""
-    seed = {"sealing": 90_004, "installation": 90_004, "disentanglement": 90_001}[task]
-    (tear,), _ = m.run_episodes(task, m.TearPolicy, 1, CFG, seed=seed)
-    assert tear["truncation"].startswith("overstretch") and tear["steps"] < 60
-    (idle,), _ = m.run_episodes(task, m.do_nothing_policy, 1, CFG, seed=seed)
-    assert tear["return"] < idle["return"]
-
-
-@pytest.mark.parametrize("ending", ["success", "guard", "time limit"])
-def test_a_step_after_the_episode_ended_raises_until_reset(ending):
-    env = goal_state_env("sealing") if ending == "success" else m.make_env("sealing", CFG)
-    if ending != "success":
-        env.reset(seed=0)
-    env.t = CFG.max_episode_steps - 1 if ending == "time limit" else 0
-    if ending == "guard":
-        env.sim.truncation = "overstretch: planted"
-    idle = m.do_nothing_policy(env)(None)
-    env.step(idle)
-    reason = "overstretch" if ending == "guard" else ending
-    with pytest.raises(RuntimeError, match=f"ended \\({reason}\\).*reset"):
-        env.step(idle)
-    env.reset(seed=0)
-    assert env.step(idle)[2:4] == (False, False)
-
-
-def test_eikonal_term_is_the_mean_over_all_queries():
-    cfg = CFG.replace(sdf_w_eikonal=1.0)
-    unit = torch.tensor([[[1.0, 0.0, 0.0]] * 2])  # (1, 2, 3): |grad f| = 1 on the surface
-    triple = torch.tensor([[[0.0, 3.0, 0.0]] * 6])  # (1, 6, 3): |grad f| = 3 off it
-    terms = m.sdf_loss_terms(torch.zeros(1, 2, 1), unit, unit, torch.ones(1, 6, 1), triple, cfg)
-    assert terms["sdf_eikonal"].item() == pytest.approx((0 * 2 + 2 * 6) / 8)
-
-
-def test_dtw_breaks_ties_toward_the_diagonal():
-    _, path = dtw(np.zeros((3, 1)), np.zeros((2, 1)))
-    assert path == [(0, 0), (1, 0), (2, 1)]  # tslearn's rule
-    _, path = dtw(np.zeros((2, 1)), np.zeros((3, 1)))
-    assert path == [(0, 0), (0, 1), (1, 2)]
-
-
-def test_contrastive_and_no_contrastive_runs_see_the_same_rl_batches(tmp_path, monkeypatch, quick_demos):
-    """Item 5 of issue 16: key sampling has its own generator, so for one seed INR-DOM and -cl see
-    the same demonstrations and RL batches until their buffers differ (their first post-warm-up
-    episode ends at step 24: the 9 updates up to it sample the same two warm-up episodes)."""
-    seen = {}
-
-    def recording(ablation):
-        def sample(online, demos, batch, rng, fraction):
-            out = original(online, demos, batch, rng, fraction)
-            seen[ablation].append((len(online), out["actions"].copy(), out["points"].copy()))
-            return out
-        return sample
-
-    original = m.sample_mixed
-    for ablation in ("none", "no-contrastive"):
-        seen[ablation] = []
-        monkeypatch.setattr(m, "sample_mixed", recording(ablation))
-        cfg = smoke_cfg(max_episode_steps=8, ft_steps=24, ft_warmup=16, ft_demos=2, ft_bc_steps=0)
-        m.fine_tune("installation", cfg, ablation, str(tmp_path / ablation), log=lambda s: None,
-                    encoder_state=m.PointNetVAE(cfg).state_dict())
-    lines = [json.loads(x) for x in (tmp_path / "none" / "metrics.jsonl").read_text().splitlines()]
-    assert "infonce_loss" in lines[-1]  # INR-DOM ran contrastive steps in between
-    assert len(seen["none"]) == len(seen["no-contrastive"]) == 9
-    for (n1, a1, p1), (n2, a2, p2) in zip(seen["none"], seen["no-contrastive"]):
-        assert n1 == n2 and np.array_equal(a1, a2) and np.array_equal(p1, p2)
-
-
-def test_fine_tuning_logs_key_drift_gradient_ratio_and_q_on_demos(tmp_path, quick_demos):
-    """Items 1, 4 and 6 of issue 16: the fields metrics.jsonl carries per episode; the Monte-Carlo
-    return of the demos is the discounted sum of their rewards."""
-    cfg = smoke_cfg(max_episode_steps=8, ft_steps=32, ft_warmup=8, ft_demos=2, ft_bc_steps=0)
-    m.fine_tune("installation", cfg, "none", str(tmp_path / "run"), log=lambda s: None,
-                encoder_state=m.PointNetVAE(cfg).state_dict())
-    lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
-    assert np.isnan(lines[0]["key_drift"]) and all(0 <= x["key_drift"] <= 2 for x in lines[1:])
-    assert lines[1]["key_drift"] > 0  # the key encoder moved during an episode of updates
-    last = lines[-1]
-    assert last["grad_ratio"] > 0 and last["grad_rl"] > 0 and last["grad_nce"] > 0  # episode means
-    assert np.isfinite(last["q_demo"]) and np.isfinite(last["mc_demo"]) and last["mc_demo"] <= 100
-    np.testing.assert_allclose(m.discounted_returns(np.array([1.0, 0.0, 2.0]), 0.5), [1.5, 1.0, 2.0])
-
-
-def test_fine_tuning_stores_time_outs_as_not_terminal(tmp_path):
-    cfg = smoke_cfg(max_episode_steps=8, ft_steps=24, ft_warmup=24, ft_demos=0)
-    m.fine_tune("sealing", cfg, "no-pretrain", str(tmp_path / "run"), log=lambda s: None)
-    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
-    episodes = state["online"]["episodes"]
-    assert len(episodes) == 3 and all(len(e["terminated"]) == 8 for e in episodes)
-    assert not any(np.asarray(e["terminated"]).any() for e in episodes)
-
-
-def test_critic_target_is_the_soft_bellman_backup_by_hand():
-    cfg = CFG.replace(sac_hidden=(16,))
-    agent = m.SACAgent(3, 2, cfg, encoder_factory=None, seed=0)
-    rng = np.random.default_rng(0)
-    batch = {"proprio": rng.normal(size=(5, 3)), "actions": rng.uniform(-1, 1, (5, 2)),
-             "rewards": rng.normal(size=5), "terminated": np.array([0, 1, 0, 0, 1.0]),
-             "next_proprio": rng.normal(size=(5, 3))}
-    t = agent._tensors(batch)
-    state = agent.generator.get_state()
-    loss, _ = agent.critic_loss(t)
-    agent.generator.set_state(state)
-    with torch.no_grad():
-        a2, logp2 = agent.actor.sample(t["next_proprio"], agent.generator)  # the same noise
-        q1t, q2t = agent.critic_target(t["next_proprio"], a2)
-        soft = torch.min(q1t, q2t) - agent.alpha * logp2  # min Q'(s', a') - alpha log pi(a' | s')
-        y = t["rewards"] + cfg.sac_gamma * (1 - t["terminated"]) * soft
-        q1, q2 = agent.critic(t["proprio"], t["actions"])
-        expected = ((q1 - y) ** 2).mean() + ((q2 - y) ** 2).mean()
-    assert abs(agent.alpha * logp2).max() > 1e-3  # the entropy term matters here
-    assert loss.item() == pytest.approx(expected.item(), rel=1e-6)
-
-
-# --------------------------------------------------------------------------------------------------
 # The latent-space probe (`--experiment probe`)
 # --------------------------------------------------------------------------------------------------
 def test_ridge_fit_is_least_squares_at_zero_penalty_and_shrinks_with_it():
@@ -3887,7 +3884,7 @@ def test_stage2_diagnostics_summarise_the_episodes_after_warm_up(tmp_path):
 
 
 # --------------------------------------------------------------------------------------------------
-# Runtime: threads, workers and the device change no number (issue [3 of 4]).
+# Runtime: threads, workers and the device change no number
 # --------------------------------------------------------------------------------------------------
 
 def test_sac_and_stage1_steps_give_the_same_bits_on_one_and_two_torch_threads():

@@ -542,40 +542,14 @@ def test_hidden_band_and_too_few_pixels():
     assert np.array_equal(np.unique(p, axis=0), np.unique(seen, axis=0))
 
 
-def test_bad_input_raises_value_error_naming_the_problem():
-    cam = DepthCamera(CAM)
-    c = ring()
-    bad = c.copy()
-    bad[3, 1] = np.nan
-    with pytest.raises(ValueError, match=r"centres.*shape"):
-        cam.observe(c[:, :2], 0.005, [], 64)
-    with pytest.raises(ValueError, match=r"centres.*NaN"):
-        cam.observe(bad, 0.005, [], 64)
-    with pytest.raises(ValueError, match=r"centres.*at least 3"):
-        complete_cloud(c[:2], 0.005, 10, np.random.default_rng(0))
-    with pytest.raises(ValueError, match="radius"):
-        depth_image(cam, c, 0.0, [])
-    with pytest.raises(ValueError, match=r"points.*NaN"):
-        tube_sdf(bad, c, 0.005)
-    with pytest.raises(ValueError, match=r"centres.*NaN"):
-        medial_axis(bad, 128)
-    with pytest.raises(ValueError, match="kind"):
-        Obstacle("sphere", (0.0, 0.0), radius=0.01)
-    with pytest.raises(ValueError, match="z_top"):
-        Obstacle("box", (0.0, 0.0), z_bottom=0.1, z_top=0.0, half_size=(0.01, 0.01))
-
-
 # --------------------------------------------------------------------------------------------------
 # 3. Band simulator
 # --------------------------------------------------------------------------------------------------
 
-def test_band_types_and_bad_sizes():
+def test_band_types():
     assert len(m.BAND_TYPES) == 9
     assert {(b.d_id, b.d_csd) for b in m.BAND_TYPES} == set(itertools.product((0.06, 0.10, 0.14), (0.01, 0.02, 0.03)))
-    m.BandType(0.083, 0.017)  # any size inside the test range is constructible
-    for bad in ((0.05, 0.01), (0.10, 0.04), (0.20, 0.02)):
-        with pytest.raises(ValueError, match="unknown band size"):
-            m.BandType(*bad)
+    m.BandType(0.083, 0.017)  # any size inside the test range is constructible (outside: BAD_INPUT)
 
 
 def test_particle_spacing_rule():
@@ -1037,16 +1011,6 @@ def test_real_adapter_clamps_rate_and_watchdog():
     assert adapter.proprio().shape == (m.PROPRIO_DIM,)
 
 
-def test_bad_commands_raise_clear_errors():
-    sim = m.BandSim(m.BAND_TYPES[0], cfg=CFG)
-    with pytest.raises(ValueError, match="NaN"):
-        sim.gripper.command([np.nan, 0, 0], [0, 0, 0], False)
-    with pytest.raises(ValueError, match="twist is v"):
-        sim.gripper.command([0, 0], [0, 0, 0], False)
-    with pytest.raises(ValueError, match="centres must be"):
-        m.BandSim(m.BAND_TYPES[0], cfg=CFG, centres=np.full((36, 2), np.nan))
-
-
 # --------------------------------------------------------------------------------------------------
 # 3 + 5. Observations of simulated bands
 # --------------------------------------------------------------------------------------------------
@@ -1122,17 +1086,6 @@ def test_reward_is_eq5_by_hand():
     assert reward == pytest.approx(-CFG.reward_alpha * cd, rel=1e-6)
     assert m.reward_eq5(True, 0.003, 100.0) == pytest.approx(100 - 0.3)
     assert m.reward_eq5(False, 0.003, 100.0) == pytest.approx(-0.3)  # the indicator is success, not CD
-
-
-def test_bad_actions_and_tasks():
-    env = m.make_env("disentanglement")
-    env.reset(seed=0)
-    with pytest.raises(ValueError, match="shape"):
-        env.step(np.zeros(4))
-    with pytest.raises(ValueError, match="NaN"):
-        env.step(np.array([0, 0, np.nan, 0, 0]))
-    with pytest.raises(ValueError, match="valid tasks"):
-        m.make_env("folding")
 
 
 def test_cli_unknown_task_lists_valid_ones(capsys):
@@ -1522,32 +1475,6 @@ def test_encoder_samples_in_training_and_returns_mu_in_eval():
         torch.testing.assert_close(phi.mu_head(torch.stack(h).max(dim=0).values), mu[b])
 
 
-@pytest.mark.parametrize("bad, message", [
-    (torch.zeros(2, 10, 2), "shape"),
-    (torch.zeros(10, 3), "shape"),
-    (torch.zeros(2, 0, 3), "shape"),
-    (torch.tensor([[[0.0, float("nan"), 0.0]]]), "NaN"),
-    (torch.tensor([[[0.0, float("inf"), 0.0]]]), "NaN"),
-])
-def test_bad_point_cloud_raises_value_error(bad, message):
-    model = m.INR(tiny_cfg(), seed=0)
-    with pytest.raises(ValueError, match=message):
-        model.encode(bad)
-
-
-def test_bad_batch_raises_value_error():
-    cfg = tiny_cfg()
-    model = m.INR(cfg, seed=0)
-    opt = m.make_stage1_optimiser(model, cfg)
-    batch = torus_batch(np.random.default_rng(0), 16, 8, 8)
-    with pytest.raises(ValueError, match="missing"):
-        m.pretrain_step(model, opt, {k: v for k, v in batch.items() if k != "medial"}, cfg)
-    with pytest.raises(ValueError, match="NaN"):
-        m.pretrain_step(model, opt, {**batch, "surface": batch["surface"] * float("nan")}, cfg)
-    with pytest.raises(ValueError, match="normals"):
-        m.pretrain_step(model, opt, {**batch, "normals": batch["normals"][:, :3]}, cfg)
-
-
 # ------------------------------------------------------------------------------ SIREN
 def test_batched_siren_equals_per_shape_loop():
     cfg = tiny_cfg()
@@ -1915,17 +1842,6 @@ def test_dtw_time_map_takes_lower_median():
     assert m.dtw_time_map(path, 3).tolist() == [1, 3, 3]
 
 
-def test_dtw_rejects_bad_input():
-    with pytest.raises(ValueError, match="same dimension"):
-        dtw(np.zeros((3, 2)), np.zeros((3, 3)))
-    with pytest.raises(ValueError, match=r"\(T, D\)"):
-        dtw(np.zeros((3, 2, 1)), np.zeros((3, 2)))
-    with pytest.raises(ValueError, match=r"\(T, D\)"):
-        dtw(np.zeros((0, 2)), np.zeros((3, 2)))
-    with pytest.raises(ValueError, match="NaN"):
-        dtw(np.array([[np.nan, 0.0]]), np.zeros((3, 2)))
-
-
 def test_dtw_breaks_ties_toward_the_diagonal():
     _, path = dtw(np.zeros((3, 1)), np.zeros((2, 1)))
     assert path == [(0, 0), (1, 0), (2, 1)]  # tslearn's rule
@@ -1955,23 +1871,6 @@ def test_info_nce_lower_for_true_positive():
     q, kn = torch.randn(16, 8, generator=g), torch.randn(16, 10, 8, generator=g)
     random_pos = torch.randn(16, 8, generator=g)
     assert m.info_nce(q, q.clone(), kn, 0.1) < m.info_nce(q, random_pos, kn, 0.1)
-
-
-def test_info_nce_rejects_bad_shapes():
-    q = torch.zeros(4, 8)
-    with pytest.raises(ValueError, match="k_pos"):
-        m.info_nce(q, torch.zeros(4, 7), torch.zeros(4, 3, 8), 0.1)
-    with pytest.raises(ValueError, match="k_neg"):
-        m.info_nce(q, torch.zeros(4, 8), torch.zeros(4, 8), 0.1)
-    with pytest.raises(ValueError, match="k_neg"):
-        m.info_nce(q, torch.zeros(4, 8), torch.zeros(3, 2, 8), 0.1)
-    with pytest.raises(ValueError, match="q must be"):
-        m.info_nce(torch.zeros(8), torch.zeros(8), torch.zeros(1, 2, 8), 0.1)
-    with pytest.raises(ValueError, match="K >= 1"):  # no negatives: a loss of 0, silently
-        m.info_nce(q, torch.zeros(4, 8), torch.zeros(4, 0, 8), 0.1)
-    for tau in (0.0, -1.0):  # nan, or a loss with its sign flipped
-        with pytest.raises(ValueError, match="tau must be > 0"):
-            m.info_nce(q, torch.zeros(4, 8), torch.zeros(4, 3, 8), tau)
 
 
 def test_ema_moves_key_by_exactly_one_minus_m_of_gap():
@@ -2322,15 +2221,6 @@ def test_agent_is_deterministic_and_uses_mu_of_a_vae():
     with torch.no_grad():
         z = agent._z(agent.encoder, torch.as_tensor(batch["points"][:2]))
         torch.testing.assert_close(z, agent.encoder(torch.as_tensor(batch["points"][:2]))[1])
-
-
-def test_agent_rejects_bad_input():
-    rng = np.random.default_rng(17)
-    buf, _ = filled_buffer(rng, 2)
-    agent, _ = encoder_agent()
-    batch = buf.sample_transitions(8, rng)
-    with pytest.raises(ValueError, match="rewards"):  # a (B, 1) column would broadcast silently
-        agent.update({**batch, "rewards": batch["rewards"][:, None]})
 
 
 def perturbed(net, seed, scale=0.3):
@@ -3954,8 +3844,6 @@ def test_cli_checks_every_range_before_any_stage_starts(tmp_path, monkeypatch, c
     assert m.main(["--experiment", "figures", "--set", "fig_episodes=6"]) == 2  # before its Stage I
     assert "fig_episodes" in capsys.readouterr().err
     assert not (tmp_path / "runs").exists()  # nothing was generated or trained
-    with pytest.raises(ValueError, match="n_nodes must be >= 1"):
-        m.medial_axis(np.random.default_rng(0).normal(size=(8, 3)), 0)
 
 
 def test_device_setting_resolves_or_says_why_not():
@@ -3967,3 +3855,87 @@ def test_device_setting_resolves_or_says_why_not():
         with pytest.raises(ValueError, match="no CUDA device"):
             m.resolve_device(CFG.replace(device="cuda"))
     assert m.main(["--task", "sealing", "--expert", "1", "--set", "device=tpu"]) == 2
+
+
+# --------------------------------------------------------------------------------------------------
+# Bad input at the user's boundary: a ValueError that names the problem, never a deep traceback
+# --------------------------------------------------------------------------------------------------
+def nan_ring():
+    c = ring()
+    c[3, 1] = np.nan
+    return c
+
+
+def stage1_step_on(change):
+    """A Stage I step on a torus batch edited by `change` (batch -> batch)."""
+    cfg = tiny_cfg()
+    model = m.INR(cfg, seed=0)
+    batch = change(torus_batch(np.random.default_rng(0), 16, 8, 8))
+    m.pretrain_step(model, m.make_stage1_optimiser(model, cfg), batch, cfg)
+
+
+def update_with_column_rewards():
+    rng = np.random.default_rng(17)
+    batch = filled_buffer(rng, 2)[0].sample_transitions(8, rng)
+    encoder_agent()[0].update({**batch, "rewards": batch["rewards"][:, None]})  # (B, 1) would broadcast
+
+
+def stepped(task, action):
+    env = m.make_env(task)
+    env.reset(seed=0)
+    env.step(action)
+
+
+Q4 = torch.zeros(4, 8)
+BAD_INPUT = {  # case: (call, what its message must name)
+    "camera: 2-D centres": (lambda: DepthCamera(CAM).observe(ring()[:, :2], 0.005, [], 64), r"centres.*shape"),
+    "camera: NaN centres": (lambda: DepthCamera(CAM).observe(nan_ring(), 0.005, [], 64), r"centres.*NaN"),
+    "camera: zero radius": (lambda: depth_image(DepthCamera(CAM), ring(), 0.0, []), "radius"),
+    "complete cloud: 2 centres": (lambda: complete_cloud(ring()[:2], 0.005, 10, np.random.default_rng(0)),
+                                  r"centres.*at least 3"),
+    "tube SDF: NaN points": (lambda: tube_sdf(nan_ring(), ring(), 0.005), r"points.*NaN"),
+    "medial axis: NaN centres": (lambda: medial_axis(nan_ring(), 128), r"centres.*NaN"),
+    "medial axis: no nodes": (lambda: medial_axis(ring(), 0), "n_nodes must be >= 1"),
+    "obstacle: unknown kind": (lambda: Obstacle("sphere", (0.0, 0.0), radius=0.01), "kind"),
+    "obstacle: top below bottom": (lambda: Obstacle("box", (0.0, 0.0), z_bottom=0.1, z_top=0.0, half_size=(0.01, 0.01)),
+                                   "z_top"),
+    "band: too small": (lambda: m.BandType(0.05, 0.01), "unknown band size"),
+    "band: too thick": (lambda: m.BandType(0.10, 0.04), "unknown band size"),
+    "band: too large": (lambda: m.BandType(0.20, 0.02), "unknown band size"),
+    "gripper: NaN velocity": (lambda: m.BandSim(m.BAND_TYPES[0], cfg=CFG).gripper.command([np.nan, 0, 0], [0, 0, 0], False),
+                              "NaN"),
+    "gripper: 2-D velocity": (lambda: m.BandSim(m.BAND_TYPES[0], cfg=CFG).gripper.command([0, 0], [0, 0, 0], False),
+                              "twist is v"),
+    "simulator: NaN centres": (lambda: m.BandSim(m.BAND_TYPES[0], cfg=CFG, centres=np.full((36, 2), np.nan)),
+                               "centres must be"),
+    "env: action of another task": (lambda: stepped("disentanglement", np.zeros(4)), "shape"),
+    "env: NaN action": (lambda: stepped("disentanglement", np.array([0, 0, np.nan, 0, 0])), "NaN"),
+    "env: unknown task": (lambda: m.make_env("folding"), "valid tasks"),
+    "encoder: 2-D points": (lambda: m.INR(tiny_cfg(), seed=0).encode(torch.zeros(2, 10, 2)), "shape"),
+    "encoder: one cloud unbatched": (lambda: m.INR(tiny_cfg(), seed=0).encode(torch.zeros(10, 3)), "shape"),
+    "encoder: empty cloud": (lambda: m.INR(tiny_cfg(), seed=0).encode(torch.zeros(2, 0, 3)), "shape"),
+    "encoder: NaN point": (lambda: m.INR(tiny_cfg(), seed=0).encode(torch.tensor([[[0.0, float("nan"), 0.0]]])), "NaN"),
+    "encoder: inf point": (lambda: m.INR(tiny_cfg(), seed=0).encode(torch.tensor([[[0.0, float("inf"), 0.0]]])), "NaN"),
+    "Stage I batch: no medial nodes": (lambda: stage1_step_on(lambda b: {k: v for k, v in b.items() if k != "medial"}),
+                                       "missing"),
+    "Stage I batch: NaN surface": (lambda: stage1_step_on(lambda b: {**b, "surface": b["surface"] * float("nan")}), "NaN"),
+    "Stage I batch: normals cut": (lambda: stage1_step_on(lambda b: {**b, "normals": b["normals"][:, :3]}), "normals"),
+    "DTW: other dimensions": (lambda: dtw(np.zeros((3, 2)), np.zeros((3, 3))), "same dimension"),
+    "DTW: 3-D sequence": (lambda: dtw(np.zeros((3, 2, 1)), np.zeros((3, 2))), r"\(T, D\)"),
+    "DTW: empty sequence": (lambda: dtw(np.zeros((0, 2)), np.zeros((3, 2))), r"\(T, D\)"),
+    "DTW: NaN": (lambda: dtw(np.array([[np.nan, 0.0]]), np.zeros((3, 2))), "NaN"),
+    "InfoNCE: positive of another size": (lambda: m.info_nce(Q4, torch.zeros(4, 7), torch.zeros(4, 3, 8), 0.1), "k_pos"),
+    "InfoNCE: 2-D negatives": (lambda: m.info_nce(Q4, torch.zeros(4, 8), torch.zeros(4, 8), 0.1), "k_neg"),
+    "InfoNCE: negatives of another batch": (lambda: m.info_nce(Q4, torch.zeros(4, 8), torch.zeros(3, 2, 8), 0.1), "k_neg"),
+    "InfoNCE: unbatched query": (lambda: m.info_nce(torch.zeros(8), torch.zeros(8), torch.zeros(1, 2, 8), 0.1), "q must be"),
+    "InfoNCE: no negatives": (lambda: m.info_nce(Q4, torch.zeros(4, 8), torch.zeros(4, 0, 8), 0.1), "K >= 1"),
+    "InfoNCE: tau 0": (lambda: m.info_nce(Q4, torch.zeros(4, 8), torch.zeros(4, 3, 8), 0.0), "tau must be > 0"),
+    "InfoNCE: tau < 0": (lambda: m.info_nce(Q4, torch.zeros(4, 8), torch.zeros(4, 3, 8), -1.0), "tau must be > 0"),
+    "SAC: (B, 1) rewards": (update_with_column_rewards, "rewards"),
+}
+
+
+@pytest.mark.parametrize("call, match", BAD_INPUT.values(), ids=BAD_INPUT.keys())
+def test_bad_input_gets_a_value_error_naming_the_problem(call, match):
+    with pytest.raises(ValueError, match=match):
+        call()

@@ -344,6 +344,9 @@ def available_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
+_POOL_STOP = None  # in a worker process: the pool's shared stop event
+
+
 def resolve_workers(cfg: Config) -> int:
     """Processes for independent work: cfg.workers, 0 = one per core; 1 inside a worker (no nesting)."""
     return 1 if _POOL_STOP is not None else cfg.workers or available_cores()
@@ -365,6 +368,138 @@ def configure_runtime(cfg: Config) -> None:
     if cfg.threads < 0 or cfg.workers < 0:
         raise ValueError(f"threads and workers must be >= 0 (0 = the cores), got {cfg.threads}, {cfg.workers}")
     torch.set_num_threads(cfg.threads or available_cores())
+
+
+# --------------------------------------------------------------------------------------------------
+# Runtime: worker processes, progress lines, Ctrl-C and atomic checkpoints (every stage uses them)
+# --------------------------------------------------------------------------------------------------
+# Ctrl-C with workers: every process gets SIGINT and each worker saves its checkpoint. `_pool_call` turns
+# its KeyboardInterrupt into an `_Interrupted` result (escaping, it would kill the worker and hang the
+# parent) and sets the pool's stop flag; the parent lets running jobs finish saving, then re-raises.
+class _Interrupted:
+    """The result of a job that a Ctrl-C stopped (after it saved its checkpoint)."""
+
+
+def _pool_init(stop) -> None:
+    global _POOL_STOP
+    _POOL_STOP = stop
+    torch.set_num_threads(1)  # a worker's share of the cores
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # `kill PID` reaches a background job's workers
+
+
+def _pool_call(fn_and_job):
+    fn, job = fn_and_job
+    if _POOL_STOP.is_set():
+        return _Interrupted()
+    try:
+        return fn(job)
+    except KeyboardInterrupt:
+        _POOL_STOP.set()
+        return _Interrupted()
+
+
+def parallel_map(fn: Callable, jobs: list, workers: int):
+    """Yield fn(job) for each job, in order, on `workers` spawned processes (workers = 1: here).
+    A Ctrl-C lets the running jobs save, starts no other, and raises KeyboardInterrupt here."""
+    if workers <= 1:
+        yield from map(fn, jobs)
+        return
+    import multiprocessing
+
+    context = multiprocessing.get_context("spawn")
+    stop = context.Event()
+    pool = context.Pool(workers, initializer=_pool_init, initargs=(stop,))
+    try:
+        for result in pool.imap(_pool_call, [(fn, job) for job in jobs]):
+            if isinstance(result, _Interrupted):
+                raise KeyboardInterrupt
+            yield result
+    except KeyboardInterrupt:
+        stop.set()
+        pool.close()
+        try:
+            pool.join()  # the running jobs finish saving; the queued ones return at once
+        except KeyboardInterrupt:  # a second Ctrl-C: stop now
+            pool.terminate()
+        raise
+    except BaseException:  # an error in a job, or the caller stopped iterating
+        pool.terminate()
+        raise
+    pool.close()
+    pool.join()
+
+
+def run_logged(log_path: str, fn: Callable, *args):
+    """fn(*args, log=...) on one torch thread, its log lines appended to log_path."""
+    torch.set_num_threads(1)
+    os.makedirs(os.path.dirname(log_path), exist_ok=True)
+    with open(log_path, "a") as f:
+        def log(line):
+            f.write(line + "\n")
+            f.flush()
+        return fn(*args, log=log)
+
+
+class Progress:
+    """Progress lines (step, rate, ETA, metrics) at most every `every` s; a forced line: whole-run rate."""
+
+    def __init__(self, total: int, every: float, log: Callable = print, start: int = 0,
+                 unit: str = "step"):
+        self.total, self.every, self.log, self.unit = total, every, log, unit
+        self.last_time, self.last_step = time.perf_counter(), start
+        self.start_time, self.start_step = self.last_time, start
+
+    def __call__(self, step: int, force: bool = False, **metrics):
+        now = time.perf_counter()
+        if (not force and now - self.last_time < self.every) or (force and step == self.start_step):
+            return  # too soon, or a forced line with nothing done (a finished run resumed)
+        since_time, since_step = (self.start_time, self.start_step) if force else (self.last_time, self.last_step)
+        rate = (step - since_step) / max(now - since_time, 1e-9)
+        self.last_time, self.last_step = now, step
+        eta = (self.total - step) / rate if rate > 0 else float("inf")
+        shown = " ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in metrics.items())
+        self.log(f"{self.unit} {step}/{self.total} | {rate:.1f}/s | ETA {eta / 60:.1f} min | {shown}")
+
+
+def save_checkpoint(path: str, state: dict) -> None:
+    """Write atomically (a temporary file renamed over `path`), so a crash leaves no corrupt checkpoint."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}"
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+class _DeferredInterrupt:
+    """Within the block, the first SIGINT only sets `pending` (main thread only)."""
+
+    def __enter__(self):
+        self.pending, self._old = False, None
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def _handler(self, signum, frame):
+        if self.pending:  # second Ctrl-C: stop now
+            raise KeyboardInterrupt
+        self.pending = True
+
+    def __exit__(self, *exc):
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+        return False
+
+
+def _format_eta(seconds: float) -> str:
+    seconds = round(seconds)
+    return f"{seconds // 3600:d}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    if not path.exists():
+        return
+    keep = [line for line in path.read_text().splitlines()
+            if line.strip() and json.loads(line)["step"] <= step]
+    path.write_text("".join(line + "\n" for line in keep))
 
 
 # ==================================================================================================
@@ -3220,39 +3355,6 @@ def _band_list(band_types) -> list:
     return [[float(b.d_id), float(b.d_csd)] for b in band_types]
 
 
-class _DeferredInterrupt:
-    """Within the block, the first SIGINT only sets `pending` (main thread only)."""
-
-    def __enter__(self):
-        self.pending, self._old = False, None
-        if threading.current_thread() is threading.main_thread():
-            self._old = signal.signal(signal.SIGINT, self._handler)
-        return self
-
-    def _handler(self, signum, frame):
-        if self.pending:  # second Ctrl-C: stop now
-            raise KeyboardInterrupt
-        self.pending = True
-
-    def __exit__(self, *exc):
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
-        return False
-
-
-def _format_eta(seconds: float) -> str:
-    seconds = round(seconds)
-    return f"{seconds // 3600:d}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
-
-
-def _truncate_metrics(path: Path, step: int) -> None:
-    if not path.exists():
-        return
-    keep = [line for line in path.read_text().splitlines()
-            if line.strip() and json.loads(line)["step"] <= step]
-    path.write_text("".join(line + "\n" for line in keep))
-
-
 def check_stage1_config(cfg: Config) -> None:
     """ValueError naming a Stage I training field out of its range."""
     if cfg.pretrain_batch < 1 or cfg.pretrain_log_every < 1 or cfg.pretrain_ckpt_every < 1:
@@ -3473,76 +3575,6 @@ def loo_table_markdown(rows: list) -> str:
 
     means = [mean(c) for c in cols]
     return head + body + "| **mean** | " + " | ".join(_mm(v) for v in means) + " |\n"
-
-
-# Ctrl-C with workers: every process gets SIGINT and each worker saves its checkpoint. `_pool_call` turns
-# its KeyboardInterrupt into an `_Interrupted` result (escaping, it would kill the worker and hang the
-# parent) and sets the pool's stop flag; the parent lets running jobs finish saving, then re-raises.
-class _Interrupted:
-    """The result of a job that a Ctrl-C stopped (after it saved its checkpoint)."""
-
-
-_POOL_STOP = None  # in a worker process: the pool's shared stop event
-
-
-def _pool_init(stop) -> None:
-    global _POOL_STOP
-    _POOL_STOP = stop
-    torch.set_num_threads(1)  # a worker's share of the cores
-    signal.signal(signal.SIGINT, signal.default_int_handler)  # `kill PID` reaches a background job's workers
-
-
-def _pool_call(fn_and_job):
-    fn, job = fn_and_job
-    if _POOL_STOP.is_set():
-        return _Interrupted()
-    try:
-        return fn(job)
-    except KeyboardInterrupt:
-        _POOL_STOP.set()
-        return _Interrupted()
-
-
-def parallel_map(fn: Callable, jobs: list, workers: int):
-    """Yield fn(job) for each job, in order, on `workers` spawned processes (workers = 1: here).
-    A Ctrl-C lets the running jobs save, starts no other, and raises KeyboardInterrupt here."""
-    if workers <= 1:
-        yield from map(fn, jobs)
-        return
-    import multiprocessing
-
-    context = multiprocessing.get_context("spawn")
-    stop = context.Event()
-    pool = context.Pool(workers, initializer=_pool_init, initargs=(stop,))
-    try:
-        for result in pool.imap(_pool_call, [(fn, job) for job in jobs]):
-            if isinstance(result, _Interrupted):
-                raise KeyboardInterrupt
-            yield result
-    except KeyboardInterrupt:
-        stop.set()
-        pool.close()
-        try:
-            pool.join()  # the running jobs finish saving; the queued ones return at once
-        except KeyboardInterrupt:  # a second Ctrl-C: stop now
-            pool.terminate()
-        raise
-    except BaseException:  # an error in a job, or the caller stopped iterating
-        pool.terminate()
-        raise
-    pool.close()
-    pool.join()
-
-
-def run_logged(log_path: str, fn: Callable, *args):
-    """fn(*args, log=...) on one torch thread, its log lines appended to log_path."""
-    torch.set_num_threads(1)
-    os.makedirs(os.path.dirname(log_path), exist_ok=True)
-    with open(log_path, "a") as f:
-        def log(line):
-            f.write(line + "\n")
-            f.flush()
-        return fn(*args, log=log)
 
 
 LOO_VARIANTS = {"full": {}, "noskel": {"lambda_skel": 0.0}}  # INR-DOM and INR-DOM -skel (Sec. IV-A)
@@ -4213,6 +4245,8 @@ class SACAgent:
 
 ABLATIONS = ("none", "no-pretrain", "no-contrastive", "bc", "privileged")
 PRETRAINED = ("none", "no-contrastive", "bc")  # the variants whose encoder starts from Stage I
+VARIANTS = {"none": "INR-DOM", "no-contrastive": "INR-DOM -cl", "no-pretrain": "INR-DOM -p",
+            "bc": "BC only (reference)", "privileged": "SAC on the true state (reference)"}
 
 
 def cell_steps(ablation: str, cfg: Config) -> int:
@@ -4330,35 +4364,6 @@ def evaluate_policy(task: str, policy_factory: Callable, cfg: Config, episodes: 
     """Success rate, mean return and end state over `episodes` fresh seeded episodes (Sec. IV-A)."""
     results, _ = run_episodes(task, policy_factory, episodes, cfg, seed=seed, log=log)
     return summarise_rollouts(results)
-
-
-class Progress:
-    """Progress lines (step, rate, ETA, metrics) at most every `every` s; a forced line: whole-run rate."""
-
-    def __init__(self, total: int, every: float, log: Callable = print, start: int = 0,
-                 unit: str = "step"):
-        self.total, self.every, self.log, self.unit = total, every, log, unit
-        self.last_time, self.last_step = time.perf_counter(), start
-        self.start_time, self.start_step = self.last_time, start
-
-    def __call__(self, step: int, force: bool = False, **metrics):
-        now = time.perf_counter()
-        if (not force and now - self.last_time < self.every) or (force and step == self.start_step):
-            return  # too soon, or a forced line with nothing done (a finished run resumed)
-        since_time, since_step = (self.start_time, self.start_step) if force else (self.last_time, self.last_step)
-        rate = (step - since_step) / max(now - since_time, 1e-9)
-        self.last_time, self.last_step = now, step
-        eta = (self.total - step) / rate if rate > 0 else float("inf")
-        shown = " ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in metrics.items())
-        self.log(f"{self.unit} {step}/{self.total} | {rate:.1f}/s | ETA {eta / 60:.1f} min | {shown}")
-
-
-def save_checkpoint(path: str, state: dict) -> None:
-    """Write atomically (a temporary file renamed over `path`), so a crash leaves no corrupt checkpoint."""
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = f"{path}.tmp{os.getpid()}"
-    torch.save(state, tmp)
-    os.replace(tmp, path)
 
 
 def load_checkpoint(path: str, cfg: Config, kind: str, run: dict | None = None) -> dict:
@@ -5202,10 +5207,6 @@ def run_pipeline(task: str, cfg: Config, ablation: str, out_dir: str, resume: bo
         encoder_state = model.encoder.state_dict()
     log(f"[stage II] fine-tuning on {task} ({cfg.ft_steps} env steps, ablation {ablation})")
     return fine_tune(task, cfg, ablation, out_dir, encoder_state, resume=resume, log=log)
-
-
-VARIANTS = {"none": "INR-DOM", "no-contrastive": "INR-DOM -cl", "no-pretrain": "INR-DOM -p",
-            "bc": "BC only (reference)", "privileged": "SAC on the true state (reference)"}
 
 
 def _finished_cell(out: str, steps: int) -> dict | None:

@@ -2904,6 +2904,24 @@ def test_bc_and_privileged_rows_run_end_to_end(tmp_path, quick_demos):
     assert any("behaviour-cloned start: 4 steps on 2 demonstrations" in line for line in logs)
 
 
+def test_the_bc_row_is_inr_doms_start_bit_for_bit(tmp_path, monkeypatch, quick_demos):
+    """INR-DOM minus bc is what RL adds only if bc's networks are INR-DOM's at its first online step."""
+    cfg = smoke_cfg(max_episode_steps=20, ft_steps=30, ft_demos=2, ft_eval_episodes=1)
+    state = m.PointNetVAE(cfg).state_dict()
+    m.fine_tune("installation", cfg, "bc", str(tmp_path / "bc"), encoder_state=state, log=lambda s: None)
+
+    def interrupted(self, action):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(m.BandTaskEnv, "step", interrupted)  # INR-DOM saves its start and stops
+    with pytest.raises(KeyboardInterrupt):
+        m.fine_tune("installation", cfg, "none", str(tmp_path / "none"), encoder_state=state, log=lambda s: None)
+    bc, none = (torch.load(tmp_path / run / "checkpoint.pt", weights_only=False)["agent"]["modules"]
+                for run in ("bc", "none"))
+    assert none["actor"]["net.0.weight"].shape == bc["actor"]["net.0.weight"].shape
+    for net in ("actor", "critic", "critic_target", "encoder"):
+        assert all(torch.equal(bc[net][k], v) for k, v in none[net].items()), net
+
+
 def test_training_episodes_log_whether_they_grasped_the_band(tmp_path, monkeypatch, quick_demos):
     """By an agent that acts as the expert does (it grasps within 20 steps) and one that closes its jaws
     on nothing: closed jaws are no grasp."""

@@ -241,17 +241,17 @@ class StageII:  # Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A)
     sac_bc_weight: float = 0.4  # BC on demo rows x mean |Q| (TD3+BC: 1 / alpha, alpha 2.5); 0 = off
     sac_gamma: float = 0.99  # discount factor
     sac_tau: float = 0.005  # Polyak rate of the target Q heads
-    sac_lr_critic: float = 3e-4  # Adam learning rate of the Q heads and the encoder
+    sac_lr_critic: float = 3e-4  # Adam learning rate of the Q heads
+    sac_lr_encoder: float = 3e-5  # Adam rate of the encoder in its critic and InfoNCE steps: fine-tuned slower (README)
     sac_lr_actor: float = 3e-4  # Adam learning rate of the actor
     sac_lr_alpha: float = 3e-4  # Adam learning rate of log(alpha)
-    sac_init_alpha: float = 0.1  # initial entropy temperature alpha (CURL)
+    sac_init_alpha: float = 1e-3  # initial entropy temperature alpha: small beside Eq. (5)'s 100 (README)
     sac_log_std_min: float = -5.0  # lower bound of the actor's log standard deviation
     sac_log_std_max: float = 2.0  # upper bound of the actor's log standard deviation
     sac_batch_size: int = 64  # transitions per SAC update (CPU budget; CURL: 512, SAC: 256)
     sac_utd_ratio: int = 1  # gradient updates per environment step (paper's real robot: 4)
     cl_tau: float = 0.1  # InfoNCE temperature tau (Eq. 6)
     cl_momentum: float = 0.95  # EMA momentum m of the key / target encoder (CURL: 1 - 0.05)
-    cl_lr: float = 3e-4  # Adam rate of the encoder's own InfoNCE step (CURL: the critic's rate)
     cl_batch: int = 16  # contrastive queries per update
     cl_negatives: int = 8  # K negative keys per query (Eq. 6)
     cl_top_m: int = 5  # M episodes kept by d_sg before the DTW search (Sec. III-C)
@@ -265,6 +265,7 @@ class StageII:  # Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A)
     ft_demo_seed: int = 50_000  # first seed of the demonstration episodes
     ft_bc_steps: int = 20_000  # behaviour-cloned start: steps on the demos before acting (0: warm-up)
     ft_bc_batch: int = 256  # demo transitions per clone step (fixed features: cheap)
+    ft_actor_delay: int = 1_000  # after a cloned start, online updates in which the actor only clones (README)
     privileged_nodes: int = 16  # the privileged row's state: centres resampled along the band
 
 
@@ -4060,14 +4061,15 @@ class SACAgent:
         self.encoder_target = copy.deepcopy(self.encoder).requires_grad_(False) if self.has_encoder else None
         self.log_alpha = torch.tensor(math.log(cfg.sac_init_alpha), requires_grad=True, device=device)
         if optimisers:  # an agent that only acts skips them (torch's first Adam imports its compiler)
-            critic_params = list(self.critic.parameters()) + (list(self.encoder.parameters()) if self.has_encoder else [])
-            self.critic_opt = torch.optim.Adam(critic_params, lr=cfg.sac_lr_critic)
-            self.cl_opt = torch.optim.Adam(self.encoder.parameters(), lr=cfg.cl_lr) if self.has_encoder else None
+            encoder = [{"params": list(self.encoder.parameters()), "lr": cfg.sac_lr_encoder}] if self.has_encoder else []
+            self.critic_opt = torch.optim.Adam([{"params": list(self.critic.parameters())}, *encoder], lr=cfg.sac_lr_critic)
+            self.cl_opt = torch.optim.Adam(self.encoder.parameters(), lr=cfg.sac_lr_encoder) if self.has_encoder else None
             self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.sac_lr_actor)
             self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.sac_lr_alpha)
         self.target_entropy = -float(action_dim)  # -|A|
         self.generator = torch.Generator().manual_seed(seed)  # on the CPU: a checkpoint loads on any device
         self.n_updates = 0
+        self.clone_only_updates = 0  # the first updates in which the actor only clones (fine_tune sets it)
 
     def tensor(self, a) -> torch.Tensor:
         """An array as a float32 tensor on the agent's device."""
@@ -4137,23 +4139,24 @@ class SACAgent:
         return F.mse_loss(q1, y) + F.mse_loss(q2, y)
 
     def actor_loss(self, proprio: torch.Tensor, z: torch.Tensor | None, demo_actions: torch.Tensor | None = None,
-                   demo: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                   demo: torch.Tensor | None = None, clone_only: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """E[alpha log pi - min Q] on a detached z, plus on demonstration rows (demo = 1) TD3+BC's
-        sac_bc_weight x mean|Q| x mean_A (tanh(mean) - a_demo)^2 (README, Deviations)."""
+        sac_bc_weight x mean|Q| x mean_A (tanh(mean) - a_demo)^2 (README, Deviations); clone_only:
+        that mean squared error alone."""
         x = proprio if z is None else torch.cat([proprio, z.detach()], dim=-1)
         a, logp = self.actor.sample(x, self.generator)
         q = torch.min(*self.critic(x, a))
         loss = (self.alpha * logp - q).mean()
-        if demo is not None and self.cfg.sac_bc_weight > 0 and demo.sum() > 0:
+        if demo is not None and (self.cfg.sac_bc_weight > 0 or clone_only) and demo.sum() > 0:
             error = (torch.tanh(self.actor(x)[0]) - demo_actions).pow(2).mean(-1)  # (B,) TD3+BC's mse
             bc = (error * demo).sum() / demo.sum()
-            loss = loss + self.cfg.sac_bc_weight * q.abs().mean().detach() * bc
+            loss = bc if clone_only else loss + self.cfg.sac_bc_weight * q.abs().mean().detach() * bc
         return loss, logp
 
     @torch.no_grad()
     def demo_features(self, demos: EpisodeReplay, chunk: int = 256) -> dict:
         """Every demo transition's x = (s^p, z), z by the online encoder as it is now, and x' of the
-        next observation, with a, r and done: the cloned start's fixed inputs. (T_all, P + N_z) each."""
+        next observation, with a, r, done and the Monte-Carlo return G: the cloned start's fixed inputs."""
         xs, x2s = [], []
         for e in demos.episodes:
             proprio = self.tensor(e["proprio"])  # (T + 1, P)
@@ -4164,14 +4167,16 @@ class SACAgent:
             xs.append(proprio[:-1])
             x2s.append(proprio[1:])
         rows = {k: self.tensor(np.concatenate([e[k] for e in demos.episodes])) for k in ("actions", "rewards", "terminated")}
-        return {"x": torch.cat(xs), "next_x": torch.cat(x2s), **rows}
+        returns = self.tensor(np.concatenate([discounted_returns(e["rewards"], self.cfg.sac_gamma) for e in demos.episodes]))
+        return {"x": torch.cat(xs), "next_x": torch.cat(x2s), **rows, "returns": returns}  # (T_all, .)
 
     def clone_step(self, f: dict) -> dict:
-        """One step of the behaviour-cloned start on demo rows of fixed features (demo_features): the
-        critic learns the demos by offline TD, so that its first online targets agree with the actor,
-        and the actor's tanh(mean) regresses the demo actions, mean_A (tanh(mean) - a)^2."""
-        c = {k: v[:self.cfg.sac_batch_size] for k, v in f.items()}  # the critic's TD at the online batch size
-        critic_loss = self.bellman_loss(c["x"], c["actions"], c["rewards"], c["terminated"], c["next_x"], c["next_x"])
+        """One step of the behaviour-cloned start on demo rows of fixed features (demo_features): each
+        Q head regresses the demos' Monte-Carlo return G (no bootstrap, so no drift from actions the demos
+        never took), and the actor's tanh(mean) regresses the demo actions, mean_A (tanh(mean) - a)^2."""
+        c = {k: v[:self.cfg.sac_batch_size] for k, v in f.items()}  # the critic at the online batch size
+        q1, q2 = self.critic(c["x"], c["actions"])
+        critic_loss = F.mse_loss(q1, c["returns"]) + F.mse_loss(q2, c["returns"])
         self.critic_opt.zero_grad()
         critic_loss.backward()
         self.critic_opt.step()
@@ -4204,7 +4209,8 @@ class SACAgent:
             logs["grad_rl"] = self._encoder_grad_norm()
         self.critic_opt.step()
 
-        actor_loss, logp = self.actor_loss(t["proprio"], z, t["actions"], t.get("demo"))
+        actor_loss, logp = self.actor_loss(t["proprio"], z, t["actions"], t.get("demo"),
+                                           clone_only=self.n_updates < self.clone_only_updates)
         self.actor_opt.zero_grad()
         actor_loss.backward()
         self.actor_opt.step()
@@ -4451,8 +4457,10 @@ def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
 
 def check_stage2_config(cfg: Config) -> None:
     """ValueError naming a Stage II field out of its range."""
-    if min(cfg.ft_steps, cfg.ft_eval_episodes, cfg.sac_utd_ratio, cfg.ft_bc_batch) < 1 or min(cfg.ft_demos, cfg.ft_bc_steps) < 0:
-        raise ValueError("ft_steps, ft_eval_episodes, sac_utd_ratio and ft_bc_batch must be >= 1, ft_demos and ft_bc_steps >= 0")
+    if min(cfg.ft_steps, cfg.ft_eval_episodes, cfg.sac_utd_ratio, cfg.ft_bc_batch) < 1 \
+            or min(cfg.ft_demos, cfg.ft_bc_steps, cfg.ft_actor_delay) < 0:
+        raise ValueError("ft_steps, ft_eval_episodes, sac_utd_ratio and ft_bc_batch must be >= 1, ft_demos, "
+                         "ft_bc_steps and ft_actor_delay >= 0")
     if cfg.checkpoint_every_episodes < 1 or cfg.max_episode_steps < 1 or not cfg.sac_hidden or min(cfg.sac_hidden) < 1:
         raise ValueError("checkpoint_every_episodes and max_episode_steps must be >= 1, sac_hidden non-empty and >= 1")
     if min(cfg.cl_batch, cfg.cl_negatives, cfg.cl_top_m, cfg.cl_episodes) < 1 or cfg.cl_frames < 2 \
@@ -4527,6 +4535,7 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
     key_rng = np.random.default_rng([cfg.seed, 1])  # key assignment only: -cl sees the same RL batches
     watch = DemoWatch(demos, cfg) if len(demos) and not privileged else None
     cloned = bool(cfg.ft_bc_steps and len(demos))
+    agent.clone_only_updates = cfg.ft_actor_delay if cloned else 0  # the critic first learns online data
     steps = cell_steps(ablation, cfg)
     step, episode = 0, 0
     logs, recent = {}, []  # recent: (success, return, grasped) of each finished training episode
@@ -5188,7 +5197,8 @@ SMOKE = {  # `--smoke`: every stage at a tiny size, end to end
     "data_pairs_per_type": 2, "data_n_surface": 32, "data_n_near": 32, "data_n_uniform": 32,
     "encoder_widths": (16, 32), "hyper_hidden": 32, "siren_width": 16, "pretrain_steps": 4,
     "pretrain_batch": 2, "pretrain_log_every": 2, "pretrain_ckpt_every": 2, "eval_points": 32,
-    "eval_samples": 2, "probe_pairs": 10, "ft_steps": 100, "ft_warmup": 20, "ft_demos": 2, "ft_bc_steps": 4, "ft_eval_episodes": 2,
+    "eval_samples": 2, "probe_pairs": 10, "ft_steps": 100, "ft_warmup": 20, "ft_demos": 2, "ft_bc_steps": 4,
+    "ft_actor_delay": 20, "ft_eval_episodes": 2,
     "max_episode_steps": 80, "sac_batch_size": 16, "cl_batch": 4, "cl_negatives": 2, "cl_top_m": 2,
     "cl_pool": 4, "cl_frames": 4, "replay_capacity_episodes": 10, "log_every_s": 1.0, "data_cache_dir": "runs/smoke/data",
     "demo_cache_dir": "runs/smoke/demos",

@@ -1962,6 +1962,22 @@ def test_bc_term_matches_hand_computation_on_demo_rows():
     agent.generator.set_state(state)
     no_demo, _ = agent.actor_loss(x, None, a_demo, torch.zeros(6))
     assert no_demo.item() == pytest.approx((agent.alpha * logp - q).mean().item(), rel=1e-6)
+    clone_only, _ = agent.actor_loss(x, None, a_demo, demo, clone_only=True)
+    assert clone_only.item() == pytest.approx(err[demo > 0].mean().item(), rel=1e-6)  # no Q, no entropy
+
+
+def test_the_actor_only_clones_in_its_first_updates(monkeypatch):
+    """update() asks actor_loss for the clone-only loss while n_updates < clone_only_updates, then SAC's."""
+    rng = np.random.default_rng(3)
+    buf, _ = filled_buffer(rng, 2)
+    agent, _ = encoder_agent()
+    agent.clone_only_updates, asked, real = 2, [], agent.actor_loss
+    monkeypatch.setattr(agent, "actor_loss", lambda *a, clone_only: asked.append(clone_only) or real(*a, clone_only=clone_only))
+    batch = m.sample_mixed(buf, buf, 8, rng, 0.5)
+    for _ in range(3):
+        agent.update(batch)
+    assert asked == [True, True, False]
+
 
 
 # ----------------------------------------------------------------------------
@@ -2142,7 +2158,7 @@ def rollout_final_distance(policy, seed, n_episodes=20):
 
 
 def test_sac_solves_point_mass():
-    cfg = replace(m.Config(), sac_hidden=(64, 64), sac_batch_size=64)
+    cfg = replace(m.Config(), sac_hidden=(64, 64), sac_batch_size=64, sac_init_alpha=0.1)  # SAC from scratch: CURL's alpha
     agent = m.SACAgent(2, 2, cfg, encoder_factory=None, seed=0)
     env, rng = PointMass(0), np.random.default_rng(0)
     buf = m.EpisodeReplay(1000, 2, 2, None)
@@ -2174,6 +2190,14 @@ def encoder_agent(seed=0, vae=False, **overrides):
     return m.SACAgent(14, 2, cfg, encoder_factory=lambda: TinyPointNet(8, vae=vae), seed=seed), cfg
 
 
+def test_the_encoder_steps_at_its_own_rate_in_both_of_its_losses():
+    agent, cfg = encoder_agent(sac_lr_encoder=1e-5)
+    heads, encoder = agent.critic_opt.param_groups
+    assert heads["lr"] == cfg.sac_lr_critic and encoder["lr"] == agent.cl_opt.param_groups[0]["lr"] == 1e-5
+    assert [id(p) for p in encoder["params"]] == [id(p) for p in agent.encoder.parameters()]
+    assert [id(p) for p in heads["params"]] == [id(p) for p in agent.critic.parameters()]
+
+
 def test_actor_loss_never_reaches_encoder_but_critic_loss_does():
     rng = np.random.default_rng(14)
     buf, _ = filled_buffer(rng, 3)
@@ -2190,7 +2214,7 @@ def test_actor_loss_never_reaches_encoder_but_critic_loss_does():
 def test_update_trains_infonce_and_keeps_key_encoder_an_ema():
     rng = np.random.default_rng(15)
     buf, _ = filled_buffer(rng, 6)
-    agent, cfg = encoder_agent(cl_lr=1e-3)
+    agent, cfg = encoder_agent(sac_lr_encoder=1e-3)
     keys = m.assign_keys(buf, m.EpisodeReplay(5, 14, 2, 16), agent.key_embeddings, rng, cfg)
     batch = buf.sample_transitions(32, rng)
     losses = []
@@ -2830,13 +2854,15 @@ def test_real_demonstrations_are_expert_successes_alike_for_any_workers(tmp_path
 
 
 def linear_demos(rng, n=8, length=20, proprio_dim=3):
-    """A replay of 'demonstrations' whose actions are a fixed tanh-linear function of s^p."""
+    """A replay of 'demonstrations' whose actions are a fixed tanh-linear function of s^p, s^p's first
+    entry the time fraction, and a reward of 1 at the last, terminal step."""
     buf = m.EpisodeReplay(n, proprio_dim, 2, None)
     w = np.array([[0.8, -0.4], [0.3, 0.6], [-0.5, 0.2]])
     for _ in range(n):
         s = rng.normal(size=(length + 1, proprio_dim)).astype(np.float32)
-        buf.add_episode(proprio=s, actions=np.tanh(s[:-1] @ w), rewards=np.zeros(length),
-                        terminated=np.zeros(length, dtype=bool))
+        s[:, 0] = np.arange(length + 1) / length
+        buf.add_episode(proprio=s, actions=np.tanh(s[:-1] @ w), rewards=np.eye(length)[-1],
+                        terminated=np.eye(length, dtype=bool)[-1])
     return buf
 
 
@@ -2849,15 +2875,19 @@ def clone_batches(agent, demos, rng, steps, batch=64):
     return logs
 
 
-def test_cloned_start_learns_the_demo_actions_and_its_critic_learns_them_too():
-    cfg = CFG.replace(sac_hidden=(32, 32))
+def test_cloned_start_learns_the_demo_actions_and_its_critic_their_monte_carlo_returns():
+    cfg = CFG.replace(sac_hidden=(32, 32), sac_gamma=0.9)
     agent = m.SACAgent(3, 2, cfg, None, seed=0)
     demos, rng = linear_demos(np.random.default_rng(0)), np.random.default_rng(1)
-    critic0 = [p.detach().clone() for p in agent.critic.parameters()]
-    first = clone_batches(agent, demos, rng, 1)["bc_loss"]
-    logs = clone_batches(agent, demos, rng, 300)
-    assert logs["bc_loss"] < 0.05 * first and "critic_loss" in logs
-    assert any(not torch.equal(a, b) for a, b in zip(critic0, agent.critic.parameters()))  # offline TD ran
+    f = agent.demo_features(demos)
+    t = torch.arange(20, dtype=torch.float32)
+    torch.testing.assert_close(f["returns"][:20], 0.9 ** (19 - t))  # G_t by hand: the reward at t = 19
+    first = clone_batches(agent, demos, rng, 1)
+    logs = clone_batches(agent, demos, rng, 600)
+    assert logs["bc_loss"] < 0.05 * first["bc_loss"] and logs["critic_loss"] < 0.05 * first["critic_loss"]
+    with torch.no_grad():
+        q = torch.min(*agent.critic(f["x"], f["actions"]))
+    assert (q - f["returns"]).abs().mean() < 0.05  # no bootstrap: Q(x, a_demo) is the demos' return
 
 
 def test_demo_features_are_the_online_encoders_z_beside_s_p_and_cloning_leaves_the_encoder():
@@ -3765,8 +3795,8 @@ def test_no_success_once_a_guard_has_fired():
 
 
 def test_set_overrides_are_parsed_by_field_type_and_checked():
-    got = m.parse_overrides(["pretrain_resample_queries=false", "sac_hidden=(64, 32)", "cl_lr=1e-3", "cl_pool=7"])
-    assert got == {"pretrain_resample_queries": False, "sac_hidden": (64, 32), "cl_lr": 1e-3, "cl_pool": 7}
+    got = m.parse_overrides(["pretrain_resample_queries=false", "sac_hidden=(64, 32)", "sac_lr_encoder=1e-3", "cl_pool=7"])
+    assert got == {"pretrain_resample_queries": False, "sac_hidden": (64, 32), "sac_lr_encoder": 1e-3, "cl_pool": 7}
     for bad, match in (("nofield=1", "not FIELD=VALUE"), ("cl_pool", "not FIELD=VALUE"),
                        ("cl_pool=1.5", "takes a int"), ("pretrain_resample_queries=yes", "takes a bool"),
                        ("cam_position=(1, 2)", "tuple of 3 numbers"), ("encoder_widths=()", "non-empty tuple"),

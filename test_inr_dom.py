@@ -546,6 +546,23 @@ def test_hidden_band_and_too_few_pixels():
 # 3. Band simulator
 # --------------------------------------------------------------------------------------------------
 
+def test_a_simulation_does_not_depend_on_what_else_the_process_simulates():
+    """Two expert episodes stepped alternately in one process leave each band where it would be alone."""
+    def run(tasks_and_seeds, steps=40):
+        envs = [m.make_env(task, CFG) for task, _ in tasks_and_seeds]
+        obs = [env.reset(seed=seed)[0] for env, (_, seed) in zip(envs, tasks_and_seeds)]
+        experts = [m.expert_policy(env) for env in envs]
+        xy = [[] for _ in envs]
+        for _ in range(steps):
+            for k, env in enumerate(envs):
+                obs[k] = env.step(experts[k](obs[k]))[0]
+                xy[k].append(env.unwrapped.sim.xy().copy())
+        return xy
+    both = run([("disentanglement", 3), ("sealing", 4)])
+    assert np.array_equal(both[0], run([("disentanglement", 3)])[0])
+    assert np.array_equal(both[1], run([("sealing", 4)])[0])
+
+
 def test_band_types():
     assert len(m.BAND_TYPES) == 9
     assert {(b.d_id, b.d_csd) for b in m.BAND_TYPES} == set(itertools.product((0.06, 0.10, 0.14), (0.01, 0.02, 0.03)))

@@ -271,7 +271,7 @@ class StageII:  # Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A)
 
 @dataclass
 class StageIIBudget:  # Stage II's budget and reporting: a resumed run may change these
-    ft_steps: int = 8_000  # environment steps of Stage II fine-tuning (CPU budget: README, Deviations)
+    ft_steps: int = 3_000  # environment steps of Stage II fine-tuning (CPU budget; longer erodes the clone: README)
     ft_eval_episodes: int = 100  # fresh seeded test episodes (paper: 100)
     checkpoint_every_episodes: int = 10  # Stage II checkpoint period
     log_every_s: float = 10.0  # seconds between progress lines

@@ -41,7 +41,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
-from functools import partial
+from functools import lru_cache, partial
 from pathlib import Path
 from typing import ClassVar
 
@@ -680,19 +680,31 @@ def complete_cloud(centres, r, n_points, rng):
 
 
 def cyclic_distance(i, j, n: int):
-    """Index distance along a closed ring of n particles."""
-    d = np.abs(np.asarray(i) - np.asarray(j)) % n
-    return np.minimum(d, n - d)
+    """Index distance along a closed ring of n particles (ints or integer arrays)."""
+    d = abs(i - j) % n
+    return np.minimum(d, n - d) if isinstance(d, np.ndarray) else min(d, n - d)  # ints: the callbacks'
 
 
-def segment_intersections(xy: np.ndarray):
+@lru_cache(maxsize=8)
+def non_adjacent_segment_pairs(n: int) -> np.ndarray:
+    """(n, n) bool: segments a < b of a closed polyline of n that share no end."""
+    a, b = np.indices((n, n))
+    return (a < b) & (cyclic_distance(a, b, n) > 1)
+
+
+def segment_intersections(xy: np.ndarray, pairs=None):
     """All self-intersections (a, b, ta, tb) of the closed polyline xy (n, 2) in x-y: segment
-    (a, a+1) meets (b, b+1) at parameters ta, tb in [0, 1), a < b, the segments not adjacent."""
-    n = len(xy)
-    p, d = xy, np.roll(xy, -1, axis=0) - xy  # segment starts (n, 2) and directions (n, 2)
-    a, b = np.triu_indices(n, k=2)
-    keep = cyclic_distance(a, b, n) > 1
-    a, b = a[keep], b[keep]
+    (a, a+1) meets (b, b+1) at parameters ta, tb in [0, 1), a < b, the segments not adjacent;
+    only among the candidate segment pairs `pairs` (2, m) if given."""
+    p, d = xy, np.concatenate([xy[1:], xy[:1]]) - xy  # segment starts (n, 2) and directions (n, 2)
+    if pairs is None:  # candidates: the pairs whose bounding boxes meet
+        lo, hi = (np.minimum(p, p + d) - 1e-12).T, (np.maximum(p, p + d) + 1e-12).T  # (2, n) each
+        pairs = np.nonzero(non_adjacent_segment_pairs(len(xy)) & (lo[0][:, None] <= hi[0]) & (lo[0] <= hi[0][:, None])
+                           & (lo[1][:, None] <= hi[1]) & (lo[1] <= hi[1][:, None]))  # in row order, as triu's
+    else:
+        pairs = np.sort(pairs, axis=0)  # (2, m), a <= b
+        pairs = pairs[:, non_adjacent_segment_pairs(len(xy))[pairs[0], pairs[1]]]
+    a, b = pairs
     r, s = d[a], d[b]
     denom = r[:, 0] * s[:, 1] - r[:, 1] * s[:, 0]  # cross(r, s)
     qp = p[b] - p[a]
@@ -749,6 +761,8 @@ def cross2(u, v):
 
 BAND, CATEGORY_BITS = 1, 15  # shape-filter bit of band particles; obstacle height classes < 15
 MIN_LOOP = 5  # rule 4: band pairs fewer particles apart than this never cross
+# The segment pairs (i + da, j + db), da, db in -2..1, whose `_segment_order` reads entry (i, j). (2, 16)
+NEIGHBOUR_SEGMENTS = np.stack([np.repeat(np.arange(-2, 2), 4), np.tile(np.arange(-2, 2), 4)])
 
 
 @dataclass(frozen=True)
@@ -819,22 +833,25 @@ class Footprints:
     radius: np.ndarray  # (k,) cylinders
     half_size: np.ndarray  # (k, 2) boxes
     is_cylinder: np.ndarray  # (k,) bool
+    kinds: frozenset  # which formulas a distance needs
 
     @classmethod
     def of(cls, obstacles) -> Footprints:
         return cls(np.array([o.center for o in obstacles], dtype=float).reshape(-1, 2),
                    np.array([o.radius for o in obstacles], dtype=float),
                    np.array([o.half_size for o in obstacles], dtype=float).reshape(-1, 2),
-                   np.array([o.kind == "cylinder" for o in obstacles], dtype=bool))
+                   np.array([o.kind == "cylinder" for o in obstacles], dtype=bool),
+                   frozenset(o.kind for o in obstacles))
 
 
 def footprint_distances(xy: np.ndarray, f: Footprints) -> np.ndarray:
     """Signed x-y distance (n, k) from points xy (n, 2) to each footprint (negative inside)."""
     d = xy[:, None, :] - f.center[None]  # (n, k, 2)
-    circle = np.sqrt((d * d).sum(axis=2)) - f.radius
+    if "box" not in f.kinds:  # poles only (or nothing)
+        return np.sqrt((d * d).sum(axis=2)) - f.radius
     q = np.abs(d) - f.half_size
     box = np.sqrt((np.maximum(q, 0.0) ** 2).sum(axis=2)) + np.minimum(q.max(axis=2), 0.0)
-    return np.where(f.is_cylinder, circle, box)
+    return np.where(f.is_cylinder, np.sqrt((d * d).sum(axis=2)) - f.radius, box) if "cylinder" in f.kinds else box
 
 
 def particle_count(band: BandType, cfg: Config, r_min_obstacle: float = 0.01) -> int:
@@ -929,6 +946,7 @@ class BandSim:
         damp = 2 * cfg.damping_ratio * math.sqrt(k * m)
         self.bodies, self.shapes = [], []
         self._next = np.r_[1 : self.n, 0]  # index of each particle's successor on the ring
+        self._within_two = (cyclic_distance(*np.indices((self.n, self.n)), self.n) <= 2).tolist()  # rules 2-3
         self._buffer = pymunk.batch.Buffer()
         for i in range(self.n):
             body = pymunk.Body(m, float("inf"))
@@ -950,7 +968,7 @@ class BandSim:
         # Per-particle state of the half dimension.
         self.z = np.full(self.n, self.r)
         self.high = np.zeros((self.n, len(heights)), dtype=bool)  # HIGH per obstacle height class
-        self._filter_key = np.full(self.n, -1)
+        self._filter_key, self._filter_high = np.full(self.n, -1), None  # HIGH/LOW the filters show
         self.crossings: dict = {}  # (lo, hi) particle pair -> index of the particle on top
         self._lingering: set = set()  # rule 5: entries kept past `separate` for the crossing they order
         space.on_collision(BAND, BAND, begin=self._band_contact, separate=self._band_separate)
@@ -975,25 +993,27 @@ class BandSim:
             raise ValueError("the starting state has a strand crossing another with no over/under")
 
     # --- state ------------------------------------------------------------------------------------
-    def xy(self) -> np.ndarray:
-        """Particle centres in the table plane (n, 2), read from pymunk in one batch call."""
+    def _read_bodies(self, fields, width: int = 2) -> np.ndarray:
+        """The particles' vector `fields` (n, width), read from pymunk in one batch call."""
         self._buffer.clear()
-        pymunk.batch.get_space_bodies(self.space, pymunk.batch.BodyFields.POSITION, self._buffer)
-        return np.frombuffer(self._buffer.float_buf(), dtype=np.float64).reshape(-1, 2)[: self.n].copy()
+        pymunk.batch.get_space_bodies(self.space, fields, self._buffer)
+        return np.frombuffer(self._buffer.float_buf(), dtype=np.float64).reshape(-1, width)[: self.n].copy()
+
+    def xy(self) -> np.ndarray:
+        """Particle centres in the table plane (n, 2)."""
+        return self._read_bodies(pymunk.batch.BodyFields.POSITION)
 
     def centres(self) -> np.ndarray:
         """Particle centres with their derived heights (n, 3)."""
         return np.column_stack([self.xy(), self.z])
 
     def velocities(self) -> np.ndarray:
-        """Particle velocities in the table plane (n, 2), read from pymunk in one batch call."""
-        self._buffer.clear()
-        pymunk.batch.get_space_bodies(self.space, pymunk.batch.BodyFields.VELOCITY, self._buffer)
-        return np.frombuffer(self._buffer.float_buf(), dtype=np.float64).reshape(-1, 2)[: self.n].copy()
+        """Particle velocities in the table plane (n, 2)."""
+        return self._read_bodies(pymunk.batch.BodyFields.VELOCITY)
 
     def max_speed(self) -> float:
         """The fastest particle's speed now [m/s]."""
-        return float(np.sqrt((self.velocities() ** 2).sum(axis=1)).max())
+        return float(np.sqrt((self.velocities() ** 2).sum(axis=1).max()))
 
     def at_rest(self, speed: float) -> bool:
         """No particle faster than `speed` [m/s], now or at any physics step of the last control step."""
@@ -1029,11 +1049,11 @@ class BandSim:
 
     def _inherited_order(self, i: int, j: int):
         """Rules 2-3: the over particle (i, j) inherits from neighbouring entries, None, or "conflict"."""
-        votes = set()
+        votes, near = set(), self._within_two
         for (a, b), over in self.crossings.items():
             under = b if over == a else a
             for p, q in ((i, j), (j, i)):
-                if cyclic_distance(over, p, self.n) <= 2 and cyclic_distance(under, q, self.n) <= 2:
+                if near[over][p] and near[under][q]:
                     votes.add(p)
         if not votes:
             return None
@@ -1047,8 +1067,8 @@ class BandSim:
             self._lingering.discard((i, j))  # in contact again: `separate` decides it afresh
             arbiter.process_collision = False
             return
-        jaws = (self._in_jaws(i) and self._lifted_with_grasp(j)) or \
-               (self._in_jaws(j) and self._lifted_with_grasp(i))
+        jaws = (self._lifted_with_grasp(j) and self._in_jaws(i)) or \
+               (self._lifted_with_grasp(i) and self._in_jaws(j))
         if jaws or cyclic_distance(i, j, self.n) < MIN_LOOP:  # rule 4
             return
         order = self._inherited_order(i, j)
@@ -1074,10 +1094,12 @@ class BandSim:
             del self.crossings[key]  # rule 5
 
     def _needed(self, key, xy) -> bool:
-        """Entry `key` decides an intersection of the diagram: without it, that one's order changes."""
+        """Entry `key` decides an intersection of the diagram: without it, that one's order changes.
+        Only intersections of segments next to its particles consult it (`_segment_order`)."""
         rest = {k: v for k, v in self.crossings.items() if k != key}
+        pairs = (np.array(key)[:, None] + NEIGHBOUR_SEGMENTS) % self.n  # (2, 16)
         return any(self._segment_order(sa, sb, rest) != self._segment_order(sa, sb, self.crossings)
-                   for sa, sb in zip(*self._diagram_intersections(xy)))
+                   for sa, sb in zip(*self._diagram_intersections(xy, pairs)))
 
     def _drop_lingering(self, xy):
         """Rule 5: a lingering entry goes once no intersection's order rests on it."""
@@ -1092,12 +1114,11 @@ class BandSim:
         d = xy[self._next] - xy
         return np.sqrt((d * d).sum(axis=1))
 
-    def _arc_from(self, seg: np.ndarray, sources: np.ndarray) -> np.ndarray:
-        """Arc-length distance along the ring from every particle to each source (n, n_sources),
-        given the segment lengths seg (n,)."""
-        s = np.concatenate([[0.0], np.cumsum(seg)[:-1]])
+    def _arc_from(self, s: np.ndarray, length: float, sources: np.ndarray) -> np.ndarray:
+        """Arc-length distance along the ring from every particle to each source (n, n_sources), given
+        the particles' arc positions s (n,) and the ring's length."""
         d = np.abs(s[:, None] - s[None, sources])
-        d = np.minimum(d, seg.sum() - d)
+        d = np.minimum(d, length - d)
         d[sources, np.arange(len(sources))] = np.inf  # a particle does not tent itself
         return d
 
@@ -1127,23 +1148,29 @@ class BandSim:
         self._floor = floor
         pairs = np.array([(over, b if over == a else a) for (a, b), over in self.crossings.items()],
                          dtype=int).reshape(-1, 2)
+        o, u = pairs[:, 0], pairs[:, 1]  # over and under particle of each entry
+        gap = np.sqrt(np.maximum((2 * self.r) ** 2 - ((xy[o] - xy[u]) ** 2).sum(1), 0))
+        s = np.zeros(self.n)  # arc position of each particle (n,)
+        np.cumsum(seg[:-1], out=s[1:])
+        length, lifted = seg.sum(), floor + 1e-9
         z = floor.copy()
         for _ in range(self.cfg.height_iters if len(pairs) else 1):  # stacks need a few passes
             support = floor.copy()
             if len(pairs):
-                o, u = pairs[:, 0], pairs[:, 1]
-                gap = np.sqrt(np.maximum((2 * self.r) ** 2 - ((xy[o] - xy[u]) ** 2).sum(1), 0))
                 np.maximum.at(support, o, z[u] + gap)  # sphere resting on sphere
             held_at = np.maximum(held_z, support[held])  # held, but never below its support
             support[held] = held_at
-            raised = np.flatnonzero(support > floor + 1e-9)  # the tent hangs from raised ones
+            raised = np.flatnonzero(support > lifted)  # the tent hangs from raised ones
             if len(raised):
-                tent = support[raised][None, :] - self.cfg.tent_slope * self._arc_from(seg, raised)
+                tent = support[raised][None, :] - self.cfg.tent_slope * self._arc_from(s, length, raised)
                 support = np.maximum(support, tent.max(axis=1))
                 support[held] = held_at
-            if np.array_equal(support, z):
+            if (support == z).all():
                 break
+            settled = (support[u] == z[u]).all()  # the next pass would stack the same: a fixed point
             z = support
+            if settled:
+                break
         self.z = z
         # HIGH/LOW with hysteresis, per obstacle height class.
         if len(self.class_top):
@@ -1153,6 +1180,9 @@ class BandSim:
 
     def _update_filters(self):
         """Shape filters from HIGH/LOW: a LOW particle collides with that height class."""
+        if self._filter_high is not None and (self.high == self._filter_high).all():
+            return
+        self._filter_high = self.high
         low_bits = (~self.high).astype(np.int64) @ (2 << np.arange(self.high.shape[1], dtype=np.int64))
         for i in np.flatnonzero(low_bits != self._filter_key):
             self.shapes[i].filter = pymunk.ShapeFilter(
@@ -1177,9 +1207,10 @@ class BandSim:
             out.append((sa, sb, over, int(np.sign(cross2(t[over], t[under])))))
         return out
 
-    def _diagram_intersections(self, xy):
-        """Segment pairs (a, b) of the knot diagram: the x-y intersections, sharp bends left out."""
-        a, b, _, _ = segment_intersections(xy)
+    def _diagram_intersections(self, xy, pairs=None):
+        """Segment pairs (a, b) of the knot diagram (among `pairs` if given): the x-y intersections,
+        sharp bends left out."""
+        a, b, _, _ = segment_intersections(xy, pairs)
         curl = cyclic_distance(a, b, self.n) < MIN_LOOP - 1  # rule 4: a sharp bend, not a crossing
         return a[~curl], b[~curl]
 
@@ -1209,7 +1240,6 @@ class BandSim:
             self.physics_step()
             if self.truncation:
                 return self.truncation
-            self.peak_speed = max(self.peak_speed, self.max_speed())
         self._check_topology()
         return self.truncation
 
@@ -1217,14 +1247,16 @@ class BandSim:
         """One physics step: gripper kinematics, pymunk, then the derived half dimension."""
         if self.truncation:
             return
-        self.gripper.integrate(self.cfg.dt)
+        self.gripper.integrate()
         self.space.step(self.cfg.dt)
-        xy = self.xy()
+        state = self._read_bodies(pymunk.batch.BodyFields.POSITION | pymunk.batch.BodyFields.VELOCITY, 4)
+        xy, velocity = state[:, :2], state[:, 2:]  # (n, 2) each
         if not np.isfinite(xy).all():
             self.truncation = "nan: the physics produced a non-finite particle position"
             return
         if self._lingering:
             self._drop_lingering(xy)
+        self.peak_speed = max(self.peak_speed, float(np.sqrt((velocity * velocity).sum(axis=1).max())))
         seg = self._segment_lengths(xy)
         self._update_heights(xy, seg)
         self._update_filters()
@@ -1444,7 +1476,9 @@ class SimGripper(VelocityInterface):
         self.sim, self.cfg = sim, sim.cfg
         self.position = np.array(position, dtype=float)
         self.rotation = Rotation.identity()
-        self.v, self.w = np.zeros(3), np.zeros(3)
+        self.v, self.w, self._spin = np.zeros(3), np.zeros(3), None
+        self._velocity, self._mask = (0.0, 0.0), 0  # what pymunk holds, so as to set only changes
+        self._workspace = np.array(self.cfg.workspace_lo), np.array(self.cfg.workspace_hi)
         self.closed = False
         self.body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
         self.body.position = tuple(self.position[:2])
@@ -1463,6 +1497,7 @@ class SimGripper(VelocityInterface):
     # --- VelocityInterface --------------------------------------------------------------------------
     def command(self, v, w, close: bool) -> None:
         self.v, self.w = clamp_twist(v, w, self.cfg)
+        self._spin = Rotation.from_rotvec(self.w * self.cfg.dt) if self.w.any() else None  # a step's turn
         self.yaw_status = self.yaw_status if self.pending_passages else None
         if bool(close) != self.closed:
             self.grasp() if close else self.release()
@@ -1472,16 +1507,18 @@ class SimGripper(VelocityInterface):
                                [float(self.closed)]]).astype(np.float32)
 
     # --- kinematics ---------------------------------------------------------------------------------
-    def integrate(self, dt: float):
+    def integrate(self):
         """Advance the pose by the clamped twist for one physics step."""
-        lo, hi = np.array(self.cfg.workspace_lo), np.array(self.cfg.workspace_hi)
-        target = self.stop_at_obstacles(np.clip(self.position + self.v * dt, lo, hi))
-        self.body.velocity = tuple((target[:2] - self.position[:2]) / dt)
+        dt = self.cfg.dt
+        target = self.stop_at_obstacles(np.clip(self.position + self.v * dt, *self._workspace))
+        velocity = tuple((target[:2] - self.position[:2]) / dt)
+        if velocity != self._velocity:  # pymunk's setter is the costly part
+            self.body.velocity = self._velocity = velocity
         self.position = target
-        if self.w.any():
-            self.rotation = Rotation.from_rotvec(self.w * dt) * self.rotation
+        if self._spin is not None:
+            self.rotation = self._spin * self.rotation
             self._tilt = None  # pitch/roll since the grasp changed: recompute on demand
-        if self.closed:
+        if self.closed and self.w[2]:
             before = self.yaw_since_grasp
             self.yaw_since_grasp += self.w[2] * dt
             k0, k1 = half_turns(before), half_turns(self.yaw_since_grasp)
@@ -1493,20 +1530,27 @@ class SimGripper(VelocityInterface):
         # Open jaws lowered below r/2 push the band like a finger; otherwise they straddle it or hold it.
         low = self.position[2] < 0.5 * self.sim.r
         mask = BAND if (low and not self.closed) else 0
-        if self.shape.filter.mask != mask:
+        if self._mask != mask:
             self.shape.filter = pymunk.ShapeFilter(categories=self.GRIPPER_BIT, mask=mask)
+            self._mask = mask
 
     def obstacle_depths(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """How deep the jaws at tip p (3,) are in each obstacle: (into its footprint, below its top),
         each (k,) and positive only inside; the closed jaws reach r beyond the tip."""
         reach = self.sim.r if self.closed else 0.0
         into = self.cfg.gripper_radius + reach - footprint_distances(p[None, :2], self.sim.footprints)[0]
-        return into, self.sim._tops - (p[2] - reach)
+        return into, self.below_tops(p)
+
+    def below_tops(self, p: np.ndarray) -> np.ndarray:
+        """How far the jaws at tip p (3,) reach below each obstacle's top (k,)."""
+        return self.sim._tops - (p[2] - (self.sim.r if self.closed else 0.0))
 
     def stop_at_obstacles(self, target: np.ndarray) -> np.ndarray:
         """The jaws stop on an obstacle's top or at its side, never move into it below its top: the
         commanded move, else it stopped in z, else in x-y, else none (so never faster than v_max)."""
         here, eps = self.position, 1e-12
+        if not (self.below_tops(target) > eps).any():
+            return target  # above every top: no footprint to measure
         into, below = self.obstacle_depths(target)
         if not ((into > eps) & (below > eps)).any():
             return target

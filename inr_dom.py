@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import ast
 import copy
+import ctypes
 import hashlib
 import itertools
 import json
@@ -369,6 +370,18 @@ def configure_runtime(cfg: Config) -> None:
     if cfg.threads < 0 or cfg.workers < 0:
         raise ValueError(f"threads and workers must be >= 0 (0 = the cores), got {cfg.threads}, {cfg.workers}")
     torch.set_num_threads(cfg.threads or available_cores())
+    keep_freed_memory_mapped()
+
+
+def keep_freed_memory_mapped() -> None:
+    """glibc's malloc returns a freed tensor buffer to the OS and page-faults it back on the next
+    update; keeping it mapped (mallopt) changes no number. Elsewhere (no glibc) a no-op."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return
+    libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD: keep up to 1 GiB of freed heap
+    libc.mallopt(-3, 1 << 25)  # M_MMAP_THRESHOLD: buffers up to 32 MiB (glibc's maximum) from the heap
 
 
 # --------------------------------------------------------------------------------------------------
@@ -555,12 +568,11 @@ def farthest_point_sampling(points, n, start=0):
     idx = np.empty(n, dtype=np.intp)
     idx[0] = start
     d = sq - 2.0 * (q @ q[start]) + sq[start]  # squared distance to the chosen set, (M,)
-    tmp = np.empty_like(d)
+    tmp, q_m2 = np.empty_like(d), -2.0 * q  # scaling by -2 is exact: the same bits as -2 (q . q_i)
     for k in range(1, n):
         i = int(d.argmax())
         idx[k] = i
-        np.dot(q, q[i], out=tmp)
-        tmp *= -2.0
+        np.dot(q_m2, q[i], out=tmp)
         tmp += sq
         tmp += sq[i]
         np.minimum(d, tmp, out=d)
@@ -2661,10 +2673,12 @@ class PointNetVAE(nn.Module):
         """Posterior mean and log-variance, (B, N_z) each, of a cloud (B, N, 3)."""
         check_points(points, "point cloud")
         h = points
-        for layer in self.shared:  # shared per-point MLP, (B, N, C)
-            h = torch.relu_(layer(h))
-        # symmetric max-pool, (B, C): amax has the cheaper forward, max the cheaper backward (a scatter)
-        g = h.max(dim=1).values if h.requires_grad else h.amax(dim=1)
+        for layer in self.shared[:-1]:  # shared per-point MLP, (B, N, C)
+            h = torch.relu(layer(h))  # out of place: in-place ReLU costs copies in the backward
+        h = self.shared[-1](h)
+        # symmetric max-pool, (B, C), then the last ReLU (max of ReLU = ReLU of max, on C values, not N C);
+        # amax has the cheaper forward, max the cheaper backward (a scatter)
+        g = torch.relu(h.max(dim=1).values if h.requires_grad else h.amax(dim=1))
         mu = self.mu_head(g)  # (B, N_z)
         logvar = self.logvar_head(g).clamp(-self.logvar_bound, self.logvar_bound)  # (B, N_z)
         return mu, logvar

@@ -935,6 +935,7 @@ class BandSim:
         self.class_top = np.array(heights)
         self._class_onehot = (self.obstacle_class[:, None] == np.arange(len(heights))).astype(float)
         self._rounded = np.array([o.rounded_rim for o in self.obstacles], dtype=bool)
+        self._any_rounded = bool(self._rounded.any())
         self.footprints = Footprints.of(self.obstacles)
         self._tops = np.array([o.z_top for o in self.obstacles])
         all_obstacle_bits = 0
@@ -1142,7 +1143,7 @@ class BandSim:
         """Derive z for every particle (support, held, tent) and update HIGH/LOW."""
         distance = footprint_distances(xy, self.footprints)  # (n, n_obstacles)
         overlap = distance < self.r
-        if self._rounded.any():
+        if self._any_rounded:
             # A rounded rim holds no particle whose centre passed its edge: LOW with its centre
             # outside, the re-enabled contact pushes it outward, never through (README, Deviations).
             overlap &= ~(self._rounded[None, :] & (distance > 0.0))
@@ -1155,8 +1156,7 @@ class BandSim:
         floor = np.full(self.n, self.r)  # resting on the table
         if self.obstacles:
             high_over = overlap & self.high[:, self.obstacle_class]  # HIGH over an obstacle
-            tops = np.where(high_over, self._tops, 0.0)
-            floor = np.maximum(floor, tops.max(axis=1) + self.r)
+            floor = np.maximum(np.where(high_over, self._tops, 0.0).max(axis=1) + self.r, self.r)
         self._floor = floor
         pairs = np.array([(over, b if over == a else a) for (a, b), over in self.crossings.items()],
                          dtype=int).reshape(-1, 2)

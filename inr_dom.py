@@ -1323,93 +1323,16 @@ class BandSim:
         Returns False, the reason in `jaw_wait`, while a lobe particle rests on the table or an
         obstacle, if the lobe would land inside an obstacle, or if T would not change by `direction`.
         """
-        n, xy = self.n, self.xy()
-        h0, h1 = self._strand_offsets()
-        A = lambda k: (h1 + k) % n
-        B = lambda k: (h0 - k) % n
-        x = self._nearest_crossing(h0, h1)
-        cancel = x is not None and x[2] == -direction
-        free = (n - int(self.held.sum())) // 2 - self.cfg.ramp_particles - 2
-        if cancel:
-            ka, kb, _, group = x
-            lobe_a, lobe_b = range(1, ka + 1), range(1, kb + 1)
-            axis_end = (xy[A(ka)] + xy[B(kb)]) / 2
-        elif x is not None:
-            # X has this turn's sign: the new crossing goes `twist_spacing` beyond X, so rule 3 keeps both.
-            k = max(x[0], x[1]) + self.cfg.twist_spacing
-            if k > free:
-                return self._defer("no room: the twist's second crossing would pass the band's middle")
-            lobe_a = lobe_b = range(1, k + 1)
-            axis_end = (xy[A(k)] + xy[B(k)]) / 2
-        else:
-            sep = lambda k: np.linalg.norm(xy[A(k)] - xy[B(k)])
-            first = self.cfg.jaw_margin + 1  # root at the lobe's narrowest neck past the jaws
-            k = min(range(first, max(first, min(self.cfg.lobe_particles, free)) + 1), key=sep)
-            if k > free:
-                return self._defer("no room: the band is too short for a lobe beside the jaws")
-            lobe_a = lobe_b = range(1, k + 1)
-            axis_end = (xy[A(k)] + xy[B(k)]) / 2
-        lobe = np.array([A(k) for k in lobe_a] + [B(k) for k in lobe_b] + list(np.flatnonzero(self.held)))
-        # Axis from X (or the root) through the centroid: around a pole, its centre; the lobe stays outside.
-        g = xy[lobe].mean(axis=0)
-        u = axis_end - g
-        if np.linalg.norm(u) < 1e-6:
-            return self._defer("no turn axis: the lobe's centroid is at its root")
-        u = u / np.linalg.norm(u)
-        new = xy.copy()
-        rel = xy[lobe] - g
-        new[lobe] = g + 2 * (rel @ u)[:, None] * u - rel  # mirror across the axis (n_lobe, 2)
-        w = np.array([-u[1], u[0]])  # unit normal of the axis
-        k = len(lobe_a)
-        # Ramp long enough that its springs stay below 1.5x rest across the lobe's width.
-        width = np.linalg.norm(xy[A(k)] - xy[B(k)])
-        R = max(self.cfg.ramp_particles, math.ceil(width / (1.5 * self.spring_rest)) - 1)
-        if not cancel and k + R + 1 > free + self.cfg.ramp_particles:
-            return self._defer("no room: the ramp back to the band would pass the band's middle")
-        ramp_a = [A(k + m) for m in range(R + 2)]
-        ramp_b = [B(k + m) for m in range(R + 2)]
-        if cancel:  # each strand's particles near X move at least r + 1 mm to their new side
-            for strand, ks in ((A, lobe_a), (B, lobe_b)):
-                side = np.sign(np.mean((new[[strand(k) for k in ks]] - g) @ w)) or 1.0
-                for k in list(ks)[-3:]:
-                    i = strand(k)
-                    off = (new[i] - g) @ w
-                    new[i] += (side * max(abs(off), self.r + 1e-3) - off) * w
-        else:  # the ramp: straight from the turned lobe back to the band, the strands crossing
-            for strand in (A, B):
-                p0, p1 = new[strand(k)], new[strand(k + R + 1)]
-                for m in range(1, R + 1):
-                    new[strand(k + m)] = p0 + (p1 - p0) * m / (R + 1)
-            lobe = np.concatenate([lobe, ramp_a, ramp_b])
-        moved = np.unique(lobe)
-        resting = moved[~self.held[moved] & (self.z[moved] <= self._floor[moved] + 1e-4)]
-        if len(resting):  # the rest of the band never jumps: only a lifted lobe turns
-            return self._defer(f"{len(resting)} particle(s) of the lobe still rest on the table or "
-                               "an obstacle: lift it higher")
-        # A moved LOW particle may not land inside an obstacle (deeper than r/2: resting contact is fine).
-        for o, c in zip(self.obstacles, self.obstacle_class):
-            inside = o.footprint_distance(new[lobe]) < 0.5 * self.r
-            if (inside & ~self.high[lobe, c]).any():
-                return self._defer("the turned lobe would land inside an obstacle")
-        table = dict(self.crossings)
-        if cancel:
-            for key in group:
-                table.pop(key, None)
-        else:
-            turned = {int(i) for i in lobe[: len(lobe_a) + len(lobe_b) + int(self.held.sum())]}
-            for key in list(table):
-                a, b = key
-                if a in turned and b in turned:  # a 3-D half turn swaps over and under
-                    table[key] = b if table[key] == a else a
-                elif a in turned or b in turned or a in ramp_a + ramp_b or b in ramp_a + ramp_b:
-                    del table[key]  # straddles the root
-            ta = new[A(k + R + 1)] - new[A(k)]  # strand A runs with the particle index ...
-            tb = new[B(k)] - new[B(k + R + 1)]  # ... strand B against it, so reverse
-            a_on_top = np.sign(cross2(ta, tb)) == direction
-            for i in ramp_a:
-                for j in ramp_b:
-                    if np.linalg.norm(new[i] - new[j]) < 2 * self.r + 1e-3:
-                        table[(min(i, j), max(i, j))] = i if a_on_top else j
+        xy = self.xy()
+        plan = self._plan_lobe(xy, direction)
+        if isinstance(plan, str):
+            return self._defer(plan)
+        new, lobe, ramp, reason = self._turned_positions(xy, plan)
+        if reason is None:
+            reason = self._landing_problem(new, lobe)
+        if reason is not None:
+            return self._defer(reason)
+        table = self._turned_table(new, plan, lobe, ramp, direction)
         # The contract (rule 6): an event changes T by exactly `direction`, or it waits.
         before = sum(c[3] for c in self.crossing_list())
         after = sum(c[3] for c in self.crossing_list(new, table))
@@ -1428,6 +1351,115 @@ class BandSim:
         self.events += 1
         self.jaw_wait = None
         return True
+
+    def _strands(self):
+        """Particle k along strand A (leaving the jaws with the index) and strand B (against it)."""
+        h0, h1 = self._strand_offsets()
+        return (lambda k: (h1 + k) % self.n), (lambda k: (h0 - k) % self.n), h0, h1
+
+    def _plan_lobe(self, xy: np.ndarray, direction: int):
+        """Which lobe turns: dict(cancel, lobe_a, lobe_b, axis_end, group, lobe), or why none can."""
+        A, B, h0, h1 = self._strands()
+        x = self._nearest_crossing(h0, h1)
+        cancel = x is not None and x[2] == -direction
+        free = (self.n - int(self.held.sum())) // 2 - self.cfg.ramp_particles - 2
+        group = ()
+        if cancel:
+            ka, kb, _, group = x
+            lobe_a, lobe_b = range(1, ka + 1), range(1, kb + 1)
+        elif x is not None:
+            # X has this turn's sign: the new crossing goes `twist_spacing` beyond X, so rule 3 keeps both.
+            k = max(x[0], x[1]) + self.cfg.twist_spacing
+            if k > free:
+                return "no room: the twist's second crossing would pass the band's middle"
+            lobe_a = lobe_b = range(1, k + 1)
+        else:
+            sep = lambda k: np.linalg.norm(xy[A(k)] - xy[B(k)])
+            first = self.cfg.jaw_margin + 1  # root at the lobe's narrowest neck past the jaws
+            k = min(range(first, max(first, min(self.cfg.lobe_particles, free)) + 1), key=sep)
+            if k > free:
+                return "no room: the band is too short for a lobe beside the jaws"
+            lobe_a = lobe_b = range(1, k + 1)
+        axis_end = (xy[A(len(lobe_a))] + xy[B(len(lobe_b))]) / 2
+        lobe = np.array([A(k) for k in lobe_a] + [B(k) for k in lobe_b] + list(np.flatnonzero(self.held)))
+        return {"cancel": cancel, "lobe_a": lobe_a, "lobe_b": lobe_b, "axis_end": axis_end, "group": group,
+                "lobe": lobe, "free": free}
+
+    def _turned_positions(self, xy: np.ndarray, plan: dict):
+        """The band after the turn (new (n, 2), moved lobe, ramp particles), or a reason it waits."""
+        A, B, _, _ = self._strands()
+        cancel, lobe_a, lobe_b, lobe = plan["cancel"], plan["lobe_a"], plan["lobe_b"], plan["lobe"]
+        # Axis from X (or the root) through the centroid: around a pole, its centre; the lobe stays outside.
+        g = xy[lobe].mean(axis=0)
+        u = plan["axis_end"] - g
+        if np.linalg.norm(u) < 1e-6:
+            return None, lobe, [], "no turn axis: the lobe's centroid is at its root"
+        u = u / np.linalg.norm(u)
+        new = xy.copy()
+        rel = xy[lobe] - g
+        new[lobe] = g + 2 * (rel @ u)[:, None] * u - rel  # mirror across the axis (n_lobe, 2)
+        w = np.array([-u[1], u[0]])  # unit normal of the axis
+        k = len(lobe_a)
+        # Ramp long enough that its springs stay below 1.5x rest across the lobe's width.
+        width = np.linalg.norm(xy[A(k)] - xy[B(k)])
+        R = max(self.cfg.ramp_particles, math.ceil(width / (1.5 * self.spring_rest)) - 1)
+        if not cancel and k + R + 1 > plan["free"] + self.cfg.ramp_particles:
+            return None, lobe, [], "no room: the ramp back to the band would pass the band's middle"
+        ramp = ([A(k + m) for m in range(R + 2)], [B(k + m) for m in range(R + 2)])
+        if cancel:  # each strand's particles near X move at least r + 1 mm to their new side
+            for strand, ks in ((A, lobe_a), (B, lobe_b)):
+                side = np.sign(np.mean((new[[strand(k) for k in ks]] - g) @ w)) or 1.0
+                for k in list(ks)[-3:]:
+                    i = strand(k)
+                    off = (new[i] - g) @ w
+                    new[i] += (side * max(abs(off), self.r + 1e-3) - off) * w
+        else:  # the ramp: straight from the turned lobe back to the band, the strands crossing
+            for strand in (A, B):
+                p0, p1 = new[strand(k)], new[strand(k + R + 1)]
+                for m in range(1, R + 1):
+                    new[strand(k + m)] = p0 + (p1 - p0) * m / (R + 1)
+            lobe = np.concatenate([lobe, *ramp])
+        return new, lobe, ramp, None
+
+    def _landing_problem(self, new: np.ndarray, lobe: np.ndarray) -> str | None:
+        """Why the turned lobe may not land (resting particles, an obstacle in the way), or None."""
+        moved = np.unique(lobe)
+        resting = moved[~self.held[moved] & (self.z[moved] <= self._floor[moved] + 1e-4)]
+        if len(resting):  # the rest of the band never jumps: only a lifted lobe turns
+            return f"{len(resting)} particle(s) of the lobe still rest on the table or an obstacle: lift it higher"
+        # A moved LOW particle may not land inside an obstacle (deeper than r/2: resting contact is fine).
+        for o, c in zip(self.obstacles, self.obstacle_class):
+            inside = o.footprint_distance(new[lobe]) < 0.5 * self.r
+            if (inside & ~self.high[lobe, c]).any():
+                return "the turned lobe would land inside an obstacle"
+        return None
+
+    def _turned_table(self, new: np.ndarray, plan: dict, lobe: np.ndarray, ramp, direction: int) -> dict:
+        """The crossing table after the turn: cancel drops X's entries; create swaps over/under inside
+        the lobe, drops entries straddling its root and enters the ramp's crossing."""
+        table = dict(self.crossings)
+        if plan["cancel"]:
+            for key in plan["group"]:
+                table.pop(key, None)
+            return table
+        A, B, _, _ = self._strands()
+        k, (ramp_a, ramp_b) = len(plan["lobe_a"]), ramp
+        R = len(ramp_a) - 2
+        turned = {int(i) for i in lobe[: len(plan["lobe_a"]) + len(plan["lobe_b"]) + int(self.held.sum())]}
+        for key in list(table):
+            a, b = key
+            if a in turned and b in turned:  # a 3-D half turn swaps over and under
+                table[key] = b if table[key] == a else a
+            elif a in turned or b in turned or a in ramp_a + ramp_b or b in ramp_a + ramp_b:
+                del table[key]  # straddles the root
+        ta = new[A(k + R + 1)] - new[A(k)]  # strand A runs with the particle index ...
+        tb = new[B(k)] - new[B(k + R + 1)]  # ... strand B against it, so reverse
+        a_on_top = np.sign(cross2(ta, tb)) == direction
+        for i in ramp_a:
+            for j in ramp_b:
+                if np.linalg.norm(new[i] - new[j]) < 2 * self.r + 1e-3:
+                    table[(min(i, j), max(i, j))] = i if a_on_top else j
+        return table
 
     def _defer(self, reason: str) -> bool:
         self.jaw_wait = reason

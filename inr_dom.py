@@ -398,6 +398,7 @@ def _pool_init(stop) -> None:
     global _POOL_STOP
     _POOL_STOP = stop
     torch.set_num_threads(1)  # a worker's share of the cores
+    keep_freed_memory_mapped()
     signal.signal(signal.SIGINT, signal.default_int_handler)  # `kill PID` reaches a background job's workers
 
 

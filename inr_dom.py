@@ -928,60 +928,11 @@ class BandSim:
         self.space = space = pymunk.Space()
         space.collision_slop = cfg.collision_slop
         space.damping = cfg.space_damping
-        # Obstacles: one shape-filter bit pair per distinct height (LOW particles collide with it).
-        heights = sorted({o.z_top for o in self.obstacles})
-        if len(heights) > CATEGORY_BITS - 1:
-            raise ValueError(f"at most {CATEGORY_BITS - 1} distinct obstacle heights")
-        self.obstacle_class = np.array([heights.index(o.z_top) for o in self.obstacles], dtype=int)
-        self.class_top = np.array(heights)
-        self._class_onehot = (self.obstacle_class[:, None] == np.arange(len(heights))).astype(float)
-        self._rounded = np.array([o.rounded_rim for o in self.obstacles], dtype=bool)
-        self._any_rounded = bool(self._rounded.any())
-        self.footprints = Footprints.of(self.obstacles)
-        self._tops = np.array([o.z_top for o in self.obstacles])
-        all_obstacle_bits = 0
-        for o, c in zip(self.obstacles, self.obstacle_class):
-            body = space.static_body
-            if o.kind == "cylinder":
-                shape = pymunk.Circle(body, o.radius, tuple(o.center))
-            else:
-                hx, hy = o.half_size
-                cx, cy = o.center
-                shape = pymunk.Poly(body, [(cx - hx, cy - hy), (cx + hx, cy - hy),
-                                           (cx + hx, cy + hy), (cx - hx, cy + hy)])
-            shape.friction = 0.0
-            shape.filter = pymunk.ShapeFilter(categories=1 << (16 + c), mask=1 << (1 + c))
-            all_obstacle_bits |= 1 << (16 + c)
-            space.add(shape)
-        self._obstacle_bits = all_obstacle_bits
-        # Band particles and springs.
-        m = cfg.particle_mass
-        k = m * cfg.spring_omega ** 2
-        damp = 2 * cfg.damping_ratio * math.sqrt(k * m)
-        self.bodies, self.shapes = [], []
-        self._next = np.r_[1 : self.n, 0]  # index of each particle's successor on the ring
-        self._within_two = (cyclic_distance(*np.indices((self.n, self.n)), self.n) <= 2).tolist()  # rules 2-3
-        self._buffer = pymunk.batch.Buffer()
-        for i in range(self.n):
-            body = pymunk.Body(m, float("inf"))
-            body.position = tuple(centres[i, :2])
-            shape = pymunk.Circle(body, self.r)
-            shape.friction, shape.collision_type, shape.idx = 0.0, BAND, i
-            self.bodies.append(body)
-            self.shapes.append(shape)
-            space.add(body, shape)
-        rest_radius = band.rest_length / (2 * np.pi)
-        for offset, stiffness in ((1, k), (2, k * cfg.bend_ratio)):
-            rest = 2 * rest_radius * math.sin(math.pi * offset / self.n)
-            for i in range(self.n):
-                s = pymunk.DampedSpring(self.bodies[i], self.bodies[(i + offset) % self.n],
-                                        (0, 0), (0, 0), rest, stiffness, damp * stiffness / k)
-                s.collide_bodies = False  # chain neighbours never self-collide (in C, at no cost)
-                space.add(s)
-        self.spring_rest = 2 * rest_radius * math.sin(math.pi / self.n)
+        self._add_obstacles(space)
+        self._add_band(space, centres)
         # Per-particle state of the half dimension.
         self.z = np.full(self.n, self.r)
-        self.high = np.zeros((self.n, len(heights)), dtype=bool)  # HIGH per obstacle height class
+        self.high = np.zeros((self.n, len(self.class_top)), dtype=bool)  # HIGH per obstacle height class
         self._filter_key, self._filter_high = np.full(self.n, -1), None  # HIGH/LOW the filters show
         self.crossings: dict = {}  # (lo, hi) particle pair -> index of the particle on top
         self._lingering: set = set()  # rule 5: entries kept past `separate` for the crossing they order
@@ -994,7 +945,7 @@ class BandSim:
         self.truncation: str | None = None  # why the episode must end, once it must
         if centres.shape[1] == 3:
             self._record_initial_crossings(centres)
-            if len(heights):  # a particle placed on an obstacle's top starts HIGH for it
+            if len(self.class_top):  # a particle placed on an obstacle's top starts HIGH for it
                 self.high = (centres[:, 2] - self.r)[:, None] >= self.class_top[None, :] - 1e-9
         overlap = self._obstacle_overlap(centres[:, :2])
         if (overlap & ~self.high[:, self.obstacle_class]).any():
@@ -1005,6 +956,59 @@ class BandSim:
         self.twist_count = self.twist()
         if self.truncation is None and self._leak:
             raise ValueError("the starting state has a strand crossing another with no over/under")
+
+    def _add_obstacles(self, space: pymunk.Space):
+        """Static obstacle shapes, one shape-filter bit pair per distinct height (LOW particles collide
+        with it), and the per-obstacle arrays the height rules read."""
+        heights = sorted({o.z_top for o in self.obstacles})
+        if len(heights) > CATEGORY_BITS - 1:
+            raise ValueError(f"at most {CATEGORY_BITS - 1} distinct obstacle heights")
+        self.obstacle_class = np.array([heights.index(o.z_top) for o in self.obstacles], dtype=int)
+        self.class_top = np.array(heights)
+        self._class_onehot = (self.obstacle_class[:, None] == np.arange(len(heights))).astype(float)
+        self._rounded = np.array([o.rounded_rim for o in self.obstacles], dtype=bool)
+        self._any_rounded = bool(self._rounded.any())
+        self.footprints = Footprints.of(self.obstacles)
+        self._tops = np.array([o.z_top for o in self.obstacles])
+        self._obstacle_bits = 0
+        for o, c in zip(self.obstacles, self.obstacle_class):
+            if o.kind == "cylinder":
+                shape = pymunk.Circle(space.static_body, o.radius, tuple(o.center))
+            else:
+                (hx, hy), (cx, cy) = o.half_size, o.center
+                shape = pymunk.Poly(space.static_body, [(cx - hx, cy - hy), (cx + hx, cy - hy),
+                                                        (cx + hx, cy + hy), (cx - hx, cy + hy)])
+            shape.friction = 0.0
+            shape.filter = pymunk.ShapeFilter(categories=1 << (16 + c), mask=1 << (1 + c))
+            self._obstacle_bits |= 1 << (16 + c)
+            space.add(shape)
+
+    def _add_band(self, space: pymunk.Space, centres: np.ndarray):
+        """The band: n particles (massive, no rotation) and the stretch and bend springs."""
+        m = self.cfg.particle_mass
+        k = m * self.cfg.spring_omega ** 2
+        damp = 2 * self.cfg.damping_ratio * math.sqrt(k * m)
+        self.bodies, self.shapes = [], []
+        self._next = np.r_[1 : self.n, 0]  # index of each particle's successor on the ring
+        self._within_two = (cyclic_distance(*np.indices((self.n, self.n)), self.n) <= 2).tolist()  # rules 2-3
+        self._buffer = pymunk.batch.Buffer()
+        for i in range(self.n):
+            body = pymunk.Body(m, float("inf"))
+            body.position = tuple(centres[i, :2])
+            shape = pymunk.Circle(body, self.r)
+            shape.friction, shape.collision_type, shape.idx = 0.0, BAND, i
+            self.bodies.append(body)
+            self.shapes.append(shape)
+            space.add(body, shape)
+        rest_radius = self.band.rest_length / (2 * np.pi)
+        for offset, stiffness in ((1, k), (2, k * self.cfg.bend_ratio)):
+            rest = 2 * rest_radius * math.sin(math.pi * offset / self.n)
+            for i in range(self.n):
+                spring = pymunk.DampedSpring(self.bodies[i], self.bodies[(i + offset) % self.n],
+                                             (0, 0), (0, 0), rest, stiffness, damp * stiffness / k)
+                spring.collide_bodies = False  # chain neighbours never self-collide (in C, at no cost)
+                space.add(spring)
+        self.spring_rest = 2 * rest_radius * math.sin(math.pi / self.n)
 
     # --- state ------------------------------------------------------------------------------------
     def _read_bodies(self, fields, width: int = 2) -> np.ndarray:

@@ -4563,11 +4563,10 @@ def clone_demos(agent: SACAgent, demos: EpisodeReplay, cfg: Config, rng: np.rand
     return logs
 
 
-def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "runs",
-              encoder_state: dict | None = None, resume: bool = False, log: Callable = print) -> dict:
-    """Stage II: the behaviour-cloned start, then SAC + InfoNCE fine-tuning on `task` for cfg.ft_steps
-    environment steps (none for the `bc` row), then the evaluation. Returns the metrics; writes
-    metrics.jsonl, checkpoint.pt, result.json and a test episode's animation under out_dir."""
+def stage2_learner(task: str, cfg: Config, ablation: str, encoder_state: dict | None, log: Callable):
+    """Stage II's env, the agent's view of its observations, SAC agent, online replay and demonstration
+    replay (Sec. III-C); a ValueError for a bad ablation or config, or a pre-trained variant without
+    its Stage I encoder state."""
     if ablation not in ABLATIONS:
         raise ValueError(f"unknown ablation {ablation!r}; valid: {', '.join(ABLATIONS)}")
     check_stage2_config(cfg)
@@ -4576,7 +4575,6 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
     torch.manual_seed(cfg.seed)
     env = make_env(task, cfg)
     action_dim, privileged = env.action_space.shape[0], ablation == "privileged"
-    view = privileged_view(env) if privileged else (lambda obs: obs)
 
     def encoder_factory():
         encoder = FramedEncoder(cfg)
@@ -4587,102 +4585,71 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
     demos = demo_replay(load_or_collect_demos(task, cfg, log), cfg, privileged, action_dim)
     agent = SACAgent(demos.proprio_dim, action_dim, cfg, None if privileged else encoder_factory, seed=cfg.seed)
     online = EpisodeReplay.from_config(cfg, demos.proprio_dim, action_dim, demos.n_points)
-    if not cfg.ft_demos:
-        demos = EpisodeReplay.from_config(cfg, demos.proprio_dim, action_dim, demos.n_points)
-    rng = np.random.default_rng(cfg.seed)  # clone batches, warm-up actions and RL batches
-    key_rng = np.random.default_rng([cfg.seed, 1])  # key assignment only: -cl sees the same RL batches
-    watch = DemoWatch(demos, cfg) if len(demos) and not privileged else None
-    cloned = bool(cfg.ft_bc_steps and len(demos))
-    agent.clone_only_updates = cfg.ft_actor_delay if cloned else 0  # the critic first learns online data
-    steps = cell_steps(ablation, cfg)
-    step, episode = 0, 0
-    logs, recent = {}, []  # recent: (success, return, grasped) of each finished training episode
-    kind = f"stage2-{task}-{ablation}"
-    os.makedirs(out_dir, exist_ok=True)
-    ckpt_path, metrics_path = os.path.join(out_dir, "checkpoint.pt"), os.path.join(out_dir, "metrics.jsonl")
-    if resume and os.path.exists(ckpt_path):
-        state = load_checkpoint(ckpt_path, cfg, kind=kind)
-        load_agent_state(agent, state["agent"])
-        online.load_state_dict(state["online"])
-        rng.bit_generator.state, key_rng.bit_generator.state = state["rng"], state["key_rng"]
-        step, episode = state["step"], state["episode"]
-        logs, recent = dict(state.get("logs", {})), list(state.get("recent", []))
-        if watch and episode > 0:
-            watch(agent)  # its reference: the key encoder at the checkpoint's boundary
-        _truncate_metrics(Path(metrics_path), step)  # lines of episodes after the checkpoint go
-        log(f"resumed from {ckpt_path} at step {step}, episode {episode}")
-    else:
-        if os.path.exists(metrics_path):
-            os.remove(metrics_path)
-        if cloned:
-            log(f"[stage II] behaviour-cloned start: {cfg.ft_bc_steps} steps on {len(demos)} demonstrations "
-                f"({demos.n_transitions} transitions){', then no RL' if ablation == 'bc' else ''}")
-            logs = clone_demos(agent, demos, cfg, rng, log)
+    return env, privileged_view(env) if privileged else (lambda obs: obs), agent, online, demos
 
-    def boundary_state() -> dict:
-        """Everything a resume needs, copied at an episode boundary (what a checkpoint holds)."""
-        return {"kind": kind, "config": asdict(cfg), "agent": copy.deepcopy(agent_state(agent)),
-                "online": online.state_dict(), "rng": rng.bit_generator.state,
-                "key_rng": key_rng.bit_generator.state, "step": step, "episode": episode,
-                "logs": dict(logs), "recent": list(recent)}
 
-    progress = Progress(steps, cfg.log_every_s, log, start=step)
-    use_cl = ablation in ("none", "no-pretrain")
-    warmup = 0 if cloned else cfg.ft_warmup  # a cloned actor acts from the first step
+def stage2_checkpoint(kind: str, cfg: Config, agent: SACAgent, online: EpisodeReplay, rngs: tuple,
+                      step: int, episode: int, logs: dict, recent: list) -> dict:
+    """Everything a resume needs, copied at an episode boundary: the checkpoint, one dict."""
+    return {"kind": kind, "config": asdict(cfg), "agent": copy.deepcopy(agent_state(agent)),
+            "online": online.state_dict(), "rng": rngs[0].bit_generator.state,
+            "key_rng": rngs[1].bit_generator.state, "step": step, "episode": episode,
+            "logs": dict(logs), "recent": list(recent)}
 
-    def recent_metrics():  # shown in the progress lines: the last 10 training episodes
-        last = np.array(recent[-10:]).reshape(-1, 3)
-        return {"success": float(last[:, 0].mean()) if len(last) else 0.0,
-                "return": float(last[:, 1].mean()) if len(last) else float("nan"),
-                "grasped": float(last[:, 2].mean()) if len(last) else 0.0}
 
-    boundary = boundary_state()
-    save_checkpoint(ckpt_path, boundary)
-    try:
-        while step < steps:
-            obs, info = env.reset(seed=cfg.seed * 100_000 + episode)
-            obs = view(obs)
-            rec, ret, grasped, update_logs = EpisodeRecorder(obs), 0.0, False, []
-            while True:
-                if step < warmup:
-                    action = rng.uniform(-1, 1, action_dim).astype(np.float32)
-                else:
-                    action = agent.act(obs, deterministic=False)
-                obs, reward, terminated, truncated, info = env.step(action)
-                obs = view(obs)
-                rec.add(action, reward, terminated, obs)
-                ret, step, grasped = ret + reward, step + 1, grasped or bool(env.sim.held.any())
-                if step >= warmup and len(online) >= 1:
-                    for _ in range(cfg.sac_utd_ratio):
-                        batch = (sample_mixed(online, demos, cfg.sac_batch_size, rng, cfg.rlpd_demo_fraction)
-                                 if len(demos) else online.sample_transitions(cfg.sac_batch_size, rng))
-                        keys = (assign_keys(online, demos, agent.key_embeddings, key_rng, cfg)
-                                if use_cl and len(online) + len(demos) >= 3 else None)
-                        logs = agent.update(batch, keys)
-                        update_logs.append(logs)
-                progress(step, **recent_metrics(), **logs)
-                if terminated or truncated or step >= steps:
-                    break
-            online.add_episode(**rec.arrays())
-            recent.append((float(info["success"]), ret, float(grasped)))
-            episode += 1
-            with open(metrics_path, "a") as f:
-                f.write(json.dumps({"step": step, "episode": episode, "return": ret,
-                                    "success": bool(info["success"]), "cd_check": bool(info["cd_check"]),
-                                    "cd": info["cd"], "grasped": grasped, **mean_logs(update_logs),
-                                    **(watch(agent) if watch else {})}) + "\n")
-            boundary = boundary_state()
-            if episode % cfg.checkpoint_every_episodes == 0:
-                save_checkpoint(ckpt_path, boundary)
-    except KeyboardInterrupt:  # the unfinished episode is dropped: the run restarts it on --resume
-        save_checkpoint(ckpt_path, boundary)
-        log(f"interrupted: checkpoint saved at step {boundary['step']}, the end of episode "
-            f"{boundary['episode']} ({ckpt_path}); rerun with --resume")
-        raise
-    save_checkpoint(ckpt_path, boundary)
-    progress(step, force=True, **recent_metrics(), **logs)
+def resume_stage2(path: str, metrics_path: str, kind: str, cfg: Config, agent: SACAgent, online: EpisodeReplay,
+                  rngs: tuple, watch, log: Callable) -> tuple[int, int, dict, list]:
+    """Load `stage2_checkpoint`'s dict into agent, replay and generators, and cut the metrics lines of
+    episodes after it; returns (step, episode, logs, recent)."""
+    state = load_checkpoint(path, cfg, kind=kind)
+    load_agent_state(agent, state["agent"])
+    online.load_state_dict(state["online"])
+    rngs[0].bit_generator.state, rngs[1].bit_generator.state = state["rng"], state["key_rng"]
+    if watch and state["episode"] > 0:
+        watch(agent)  # its reference: the key encoder at the checkpoint's boundary
+    _truncate_metrics(Path(metrics_path), state["step"])
+    log(f"resumed from {path} at step {state['step']}, episode {state['episode']}")
+    return state["step"], state["episode"], dict(state.get("logs", {})), list(state.get("recent", []))
+
+
+def sac_updates(agent: SACAgent, online: EpisodeReplay, demos: EpisodeReplay, rngs: tuple, cfg: Config,
+                use_cl: bool) -> list[dict]:
+    """cfg.sac_utd_ratio SAC updates on RLPD batches (Sec. IV-B), with InfoNCE keys (Sec. III-C) when
+    use_cl and B holds three episodes; their logs."""
+    logs = []
+    for _ in range(cfg.sac_utd_ratio):
+        batch = (sample_mixed(online, demos, cfg.sac_batch_size, rngs[0], cfg.rlpd_demo_fraction)
+                 if len(demos) else online.sample_transitions(cfg.sac_batch_size, rngs[0]))
+        keys = (assign_keys(online, demos, agent.key_embeddings, rngs[1], cfg)
+                if use_cl and len(online) + len(demos) >= 3 else None)
+        logs.append(agent.update(batch, keys))
+    return logs
+
+
+def recent_metrics(recent: list) -> dict:
+    """The progress lines' success, return and grasp rate: the last 10 training episodes."""
+    last = np.array(recent[-10:]).reshape(-1, 3)
+    return {"success": float(last[:, 0].mean()) if len(last) else 0.0,
+            "return": float(last[:, 1].mean()) if len(last) else float("nan"),
+            "grasped": float(last[:, 2].mean()) if len(last) else 0.0}
+
+
+def write_episode_metrics(path: str, step: int, episode: int, ret: float, info: dict, grasped: bool,
+                          update_logs: list, watch, agent: SACAgent) -> None:
+    """One metrics.jsonl line per finished training episode: its outcome, its updates' mean logs, the demo watch."""
+    with open(path, "a") as f:
+        f.write(json.dumps({"step": step, "episode": episode, "return": ret,
+                            "success": bool(info["success"]), "cd_check": bool(info["cd_check"]),
+                            "cd": info["cd"], "grasped": grasped, **mean_logs(update_logs),
+                            **(watch(agent) if watch else {})}) + "\n")
+
+
+def evaluate_stage2(task: str, cfg: Config, ablation: str, agent: SACAgent, step: int, recent: list,
+                    out_dir: str, log: Callable) -> dict:
+    """The deterministic policy on cfg.ft_eval_episodes fresh seeded episodes (Sec. IV-A): result.json
+    and a test episode's animation under out_dir."""
     log(f"[evaluation] the deterministic policy on {cfg.ft_eval_episodes} fresh seeded episodes")
-    policy = GreedyPolicy(agent, privileged)
+    policy = GreedyPolicy(agent, ablation == "privileged")
     result = evaluate_policy(task, policy, cfg, cfg.ft_eval_episodes, seed=cfg.eval_seed, log=log)
     result.update(task=task, ablation=ablation, steps=step, updates=agent.n_updates,
                   grasped=float(np.mean([r[2] for r in recent])) if recent else 0.0)
@@ -4692,6 +4659,68 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
         f"{cfg.eval_seed}..): {rollout_summary_line(result)}")
     log(f"a test episode (seed {cfg.eval_seed}), animated: {write_episode_animation(task, policy, cfg, out_dir)}")
     return result
+
+
+def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "runs",
+              encoder_state: dict | None = None, resume: bool = False, log: Callable = print) -> dict:
+    """Stage II: the behaviour-cloned start, then SAC + InfoNCE fine-tuning on `task` for cfg.ft_steps
+    environment steps (none for the `bc` row), then the evaluation. Returns the metrics; writes
+    metrics.jsonl, checkpoint.pt, result.json and a test episode's animation under out_dir."""
+    env, view, agent, online, demos = stage2_learner(task, cfg, ablation, encoder_state, log)
+    rngs = (np.random.default_rng(cfg.seed),  # clone batches, warm-up actions and RL batches
+            np.random.default_rng([cfg.seed, 1]))  # key assignment only: -cl sees the same RL batches
+    watch = DemoWatch(demos, cfg) if len(demos) and ablation != "privileged" else None
+    cloned = bool(cfg.ft_bc_steps and len(demos))
+    agent.clone_only_updates = cfg.ft_actor_delay if cloned else 0  # the critic first learns online data
+    steps, warmup = cell_steps(ablation, cfg), 0 if cloned else cfg.ft_warmup  # a cloned actor acts at once
+    use_cl = ablation in ("none", "no-pretrain")  # InfoNCE on DTW-assigned keys (Sec. III-C)
+    step, episode, logs, recent = 0, 0, {}, []  # recent: (success, return, grasped) of each training episode
+    kind = f"stage2-{task}-{ablation}"  # save_checkpoint makes out_dir, the first file written there
+    ckpt_path, metrics_path = os.path.join(out_dir, "checkpoint.pt"), os.path.join(out_dir, "metrics.jsonl")
+    if resume and os.path.exists(ckpt_path):
+        step, episode, logs, recent = resume_stage2(ckpt_path, metrics_path, kind, cfg, agent, online, rngs,
+                                                    watch, log)
+    else:
+        Path(metrics_path).unlink(missing_ok=True)
+        if cloned:  # the warm start (README, Deviations)
+            log(f"[stage II] behaviour-cloned start: {cfg.ft_bc_steps} steps on {len(demos)} demonstrations "
+                f"({demos.n_transitions} transitions){', then no RL' if ablation == 'bc' else ''}")
+            logs = clone_demos(agent, demos, cfg, rngs[0], log)
+    progress = Progress(steps, cfg.log_every_s, log, start=step)
+    boundary = stage2_checkpoint(kind, cfg, agent, online, rngs, step, episode, logs, recent)
+    save_checkpoint(ckpt_path, boundary)
+    try:
+        while step < steps:  # one seeded training episode (seeded by index: a resume replays it)
+            obs = view(env.reset(seed=cfg.seed * 100_000 + episode)[0])
+            rec, ret, grasped, update_logs = EpisodeRecorder(obs), 0.0, False, []
+            while True:
+                action = (rngs[0].uniform(-1, 1, agent.action_dim).astype(np.float32) if step < warmup
+                          else agent.act(obs, deterministic=False))
+                obs, reward, terminated, truncated, info = env.step(action)
+                obs = view(obs)
+                rec.add(action, reward, terminated, obs)
+                ret, step, grasped = ret + reward, step + 1, grasped or bool(env.sim.held.any())
+                if step >= warmup and len(online) >= 1:
+                    update_logs += sac_updates(agent, online, demos, rngs, cfg, use_cl)
+                    logs = update_logs[-1]
+                progress(step, **recent_metrics(recent), **logs)
+                if terminated or truncated or step >= steps:
+                    break
+            online.add_episode(**rec.arrays())
+            recent.append((float(info["success"]), ret, float(grasped)))
+            episode += 1
+            write_episode_metrics(metrics_path, step, episode, ret, info, grasped, update_logs, watch, agent)
+            boundary = stage2_checkpoint(kind, cfg, agent, online, rngs, step, episode, logs, recent)
+            if episode % cfg.checkpoint_every_episodes == 0:
+                save_checkpoint(ckpt_path, boundary)
+    except KeyboardInterrupt:  # the unfinished episode is dropped: the run restarts it on --resume
+        save_checkpoint(ckpt_path, boundary)
+        log(f"interrupted: checkpoint saved at step {boundary['step']}, the end of episode "
+            f"{boundary['episode']} ({ckpt_path}); rerun with --resume")
+        raise
+    save_checkpoint(ckpt_path, boundary)
+    progress(step, force=True, **recent_metrics(recent), **logs)
+    return evaluate_stage2(task, cfg, ablation, agent, step, recent, out_dir, log)
 
 
 # ==================================================================================================

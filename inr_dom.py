@@ -3426,6 +3426,85 @@ def check_stage1_config(cfg: Config) -> None:
         raise ValueError("n_z, n_medial, n_complete, encoder_widths (non-empty), siren_width and hyper_hidden must be >= 1")
 
 
+def stage1_data(cfg: Config, band_types: list, out_dir, steps: int, log: Callable) -> tuple[dict, Path, Path]:
+    """Stage I's training data and out_dir's checkpoint and metrics paths, after the checks: a ValueError
+    for a negative step count, a field out of its range, or a batch larger than the data set."""
+    if steps < 0:
+        raise ValueError(f"steps must be >= 0, got {steps}")
+    check_stage1_config(cfg)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    data = stage1_training_data(cfg, band_types, log=log)
+    if cfg.pretrain_batch > len(data["partial"]):
+        raise ValueError(f"pretrain_batch ({cfg.pretrain_batch}) exceeds the data set ({len(data['partial'])} pairs)")
+    return data, out / CHECKPOINT_NAME, out / METRICS_NAME
+
+
+def stage1_learner(cfg: Config, seed: int):
+    """The INR on its device, its Adam, and the two generators a step draws from (Sec. III-B)."""
+    device = resolve_device(cfg)
+    model = INR(cfg, seed).to(device)
+    optimiser = make_stage1_optimiser(model, cfg)
+    rng = np.random.default_rng(seed)  # batches and their queries
+    generator = torch.Generator().manual_seed(seed)  # on the CPU: a checkpoint loads on any device
+    return model, optimiser, rng, generator, device
+
+
+def stage1_checkpoint(cfg: Config, band_types: list, seed: int, step: int, model: INR, optimiser, rng, generator,
+                      window: dict, horizon: int) -> dict:
+    """Everything a resume needs after `step` steps: the checkpoint, one dict."""
+    return {"kind": STAGE1_KIND, "config": asdict(cfg), "band_types": _band_list(band_types), "seed": int(seed),
+            "step": int(step), "model": model.state_dict(), "optimiser": optimiser.state_dict(),
+            "numpy_rng": rng.bit_generator.state, "torch_rng": generator.get_state(),
+            "window": dict(window), "lr_horizon": int(horizon)}  # the window: a resumed run averages the same steps
+
+
+def resume_stage1(ckpt_path: Path, metrics_path: Path, cfg: Config, band_types: list, seed: int, steps: int,
+                  model: INR, optimiser, rng, generator, log: Callable) -> tuple[int, dict, int]:
+    """Load `stage1_checkpoint`'s dict into model, Adam and generators, and cut the metrics records after
+    it; returns (step, window, horizon). A ValueError for another run's checkpoint, or a cosine
+    schedule that would have to be extended."""
+    ckpt = load_checkpoint(str(ckpt_path), cfg, STAGE1_KIND, run={"band_types": _band_list(band_types), "seed": seed})
+    model.load_state_dict(ckpt["model"])
+    optimiser.load_state_dict(ckpt["optimiser"])
+    rng.bit_generator.state = ckpt["numpy_rng"]
+    generator.set_state(ckpt["torch_rng"])
+    step, window = ckpt["step"], {k: list(v) for k, v in ckpt.get("window", {}).items()}
+    horizon = int(ckpt.get("lr_horizon", steps))
+    if cfg.stage1_lr_schedule != "constant" and step < steps != horizon:
+        raise ValueError(f"checkpoint {ckpt_path} was planned for {horizon} steps and its "
+                         f"{cfg.stage1_lr_schedule} learning rate ends there; continuing it to "
+                         f"{steps} would change the schedule: resume with {horizon} steps, or "
+                         f"use another out_dir or resume=False")
+    _truncate_metrics(metrics_path, step)
+    log(f"[stage1] resumed from {ckpt_path} at step {step}")
+    if step > steps:
+        log(f"[stage1] checkpoint is at step {step} > requested {steps}: returning it as is")
+    return step, window, horizon
+
+
+def sample_stage1_batch(data: dict, cfg: Config, rng: np.random.Generator, device: torch.device) -> dict:
+    """pretrain_batch pairs drawn without replacement, as a `make_batch` on the model's device."""
+    idx = rng.choice(len(data["partial"]), size=cfg.pretrain_batch, replace=False)
+    batch = make_batch(data, idx, cfg, rng, resample=cfg.pretrain_resample_queries)
+    return {k: v.to(device) for k, v in batch.items()}
+
+
+def write_stage1_record(metrics, step: int, steps: int, window: dict, t_start: float, step0: int,
+                        log: Callable) -> None:
+    """One stage1_metrics.jsonl record, the window's mean losses since the last one, and its progress line."""
+    elapsed = time.perf_counter() - t_start
+    rate = (step - step0) / max(elapsed, 1e-9)
+    rec = {"step": step, "elapsed_s": round(elapsed, 3), "it_per_s": round(rate, 3),
+           **{k: float(np.mean(v)) for k, v in window.items()}}
+    metrics.write(json.dumps(rec) + "\n")
+    metrics.flush()
+    log(f"[stage1] step {step}/{steps}  {rate:.2f} it/s  ETA "
+        f"{_format_eta((steps - step) / max(rate, 1e-9))}  loss {rec['total']:.2f} "
+        f"(sdf {rec['sdf']:.2f} skel {rec['skel']:.3f} kl {rec['kl']:.2f} "
+        f"weight {rec['weight']:.4f} cns {rec['cns']:.4f})")
+
+
 def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: int | None = None,
              seed: int | None = None, resume: bool = True, log=print):
     """Stage I pre-training (Sec. III-B) on the data sets of `band_types`.
@@ -3434,78 +3513,34 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
     records of the whole run (out_dir/stage1_metrics.jsonl). With resume, continues out_dir/stage1.pt;
     a checkpoint of another run, or an unreadable one, raises a ValueError. Deterministic given seed."""
     steps = cfg.pretrain_steps if steps is None else int(steps)
-    seed = cfg.seed if seed is None else int(seed)
-    band_types = list(band_types)
-    if steps < 0:
-        raise ValueError(f"steps must be >= 0, got {steps}")
-    check_stage1_config(cfg)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    ckpt_path, metrics_path = out / CHECKPOINT_NAME, out / METRICS_NAME
-    data = stage1_training_data(cfg, band_types, log=log)
-    n_data = len(data["partial"])
-    if cfg.pretrain_batch > n_data:
-        raise ValueError(f"pretrain_batch ({cfg.pretrain_batch}) exceeds the data set ({n_data} pairs)")
-    device = resolve_device(cfg)
-    model = INR(cfg, seed).to(device)
-    optimiser = make_stage1_optimiser(model, cfg)
-    rng = np.random.default_rng(seed)
-    generator = torch.Generator().manual_seed(seed)  # on the CPU: a checkpoint loads on any device
+    seed, band_types = cfg.seed if seed is None else int(seed), list(band_types)
+    data, ckpt_path, metrics_path = stage1_data(cfg, band_types, out_dir, steps, log)
+    model, optimiser, rng, generator, device = stage1_learner(cfg, seed)
     step, window, horizon = 0, {}, steps  # horizon: the steps the learning-rate schedule spans
     if resume and ckpt_path.exists():
-        ckpt = load_checkpoint(str(ckpt_path), cfg, STAGE1_KIND, run={"band_types": _band_list(band_types), "seed": seed})
-        model.load_state_dict(ckpt["model"])
-        optimiser.load_state_dict(ckpt["optimiser"])
-        rng.bit_generator.state = ckpt["numpy_rng"]
-        generator.set_state(ckpt["torch_rng"])
-        step, window = ckpt["step"], {k: list(v) for k, v in ckpt.get("window", {}).items()}
-        horizon = int(ckpt.get("lr_horizon", steps))
-        if cfg.stage1_lr_schedule != "constant" and step < steps != horizon:
-            raise ValueError(f"checkpoint {ckpt_path} was planned for {horizon} steps and its "
-                             f"{cfg.stage1_lr_schedule} learning rate ends there; continuing it to "
-                             f"{steps} would change the schedule: resume with {horizon} steps, or "
-                             f"use another out_dir or resume=False")
-        _truncate_metrics(metrics_path, step)
-        log(f"[stage1] resumed from {ckpt_path} at step {step}")
+        step, window, horizon = resume_stage1(ckpt_path, metrics_path, cfg, band_types, seed, steps, model,
+                                              optimiser, rng, generator, log)
     elif metrics_path.exists():
         metrics_path.unlink()
-    if step > steps:
-        log(f"[stage1] checkpoint is at step {step} > requested {steps}: returning it as is")
-
     def save():
-        save_checkpoint(str(ckpt_path), {
-            "kind": STAGE1_KIND, "config": asdict(cfg), "band_types": _band_list(band_types), "seed": int(seed),
-            "step": int(step), "model": model.state_dict(), "optimiser": optimiser.state_dict(),
-            "numpy_rng": rng.bit_generator.state, "torch_rng": generator.get_state(),
-            "window": dict(window), "lr_horizon": int(horizon)})  # the window: a resumed run averages the same steps
+        save_checkpoint(str(ckpt_path), stage1_checkpoint(cfg, band_types, seed, step, model, optimiser, rng,
+                                                          generator, window, horizon))
 
     t_start, step0, in_step = time.perf_counter(), step, False
-    try:
+    try:  # Ctrl-C waits for the end of the step (section 10)
         with _DeferredInterrupt() as interrupt, open(metrics_path, "a") as metrics:
             while step < steps:
                 in_step = True
-                idx = rng.choice(n_data, size=cfg.pretrain_batch, replace=False)
-                batch = make_batch(data, idx, cfg, rng, resample=cfg.pretrain_resample_queries)
-                batch = {k: v.to(device) for k, v in batch.items()}
+                batch = sample_stage1_batch(data, cfg, rng, device)
                 for group in optimiser.param_groups:
                     group["lr"] = stage1_learning_rate(cfg, step, horizon)
-                losses = pretrain_step(model, optimiser, batch, cfg, generator)
-                step += 1
-                in_step = False
+                losses = pretrain_step(model, optimiser, batch, cfg, generator)  # Eq. (2)
+                step, in_step = step + 1, False
                 for k, v in losses.items():
                     window.setdefault(k, []).append(v)
                 if step % cfg.pretrain_log_every == 0 or step == steps:
-                    elapsed = time.perf_counter() - t_start
-                    rate = (step - step0) / max(elapsed, 1e-9)
-                    rec = {"step": step, "elapsed_s": round(elapsed, 3), "it_per_s": round(rate, 3),
-                           **{k: float(np.mean(v)) for k, v in window.items()}}
-                    metrics.write(json.dumps(rec) + "\n")
-                    metrics.flush()
+                    write_stage1_record(metrics, step, steps, window, t_start, step0, log)
                     window = {}
-                    log(f"[stage1] step {step}/{steps}  {rate:.2f} it/s  ETA "
-                        f"{_format_eta((steps - step) / max(rate, 1e-9))}  loss {rec['total']:.2f} "
-                        f"(sdf {rec['sdf']:.2f} skel {rec['skel']:.3f} kl {rec['kl']:.2f} "
-                        f"weight {rec['weight']:.4f} cns {rec['cns']:.4f})")
                 if step % cfg.pretrain_ckpt_every == 0 or step == steps:
                     save()
                 if interrupt.pending:
@@ -3513,15 +3548,13 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
             if step == step0 and not ckpt_path.exists():
                 save()
     except KeyboardInterrupt:
-        if in_step:
-            log(f"[stage1] interrupted inside step {step + 1}; the last checkpoint is kept")
-        else:
+        if not in_step:  # a half-applied step is never saved
             save()
-            log(f"[stage1] interrupted: checkpoint at step {step} in {ckpt_path}; rerun to resume")
+        log(f"[stage1] interrupted inside step {step + 1}; the last checkpoint is kept" if in_step
+            else f"[stage1] interrupted: checkpoint at step {step} in {ckpt_path}; rerun to resume")
         raise
     model.cpu().eval()  # surface extraction and Stage II's loading run from CPU tensors
-    records = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
-    return model, records
+    return model, [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
 
 
 # =====================================================================================

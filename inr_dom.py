@@ -3578,6 +3578,21 @@ def spread_subset(points: np.ndarray, n: int) -> np.ndarray:
     return points[farthest_point_sampling(points, n)]
 
 
+def reconstruct(model: INR, partial: np.ndarray, cfg: Config, m: int, rng: np.random.Generator):
+    """The INR's reconstruction (m, 3) of the cloud `partial` in metres, FPS-reduced to m points, or None
+    if each of cfg.eval_extract_attempts extractions found too few zero-level points on the observed
+    component (a failure)."""
+    p_n = normalise_frame(partial, cfg.frame_center, cfg.frame_half_size)
+    for attempt in range(cfg.eval_extract_attempts):  # 4x the candidates on each retry
+        c = cfg.replace(extract_candidates=cfg.extract_candidates * 4 ** attempt)
+        try:
+            rec = extract_surface_points(model, p_n, c, m * cfg.eval_dense_factor, rng)
+        except ValueError:
+            continue
+        return spread_subset(denormalise_frame(rec, cfg.frame_center, cfg.frame_half_size), m)
+    return None
+
+
 def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int | None = None,
                             seed: int | None = None, keep_points: bool = False) -> dict:
     """Mean CD / EMD (metres) of the INR reconstruction and of the copy-input floor on `data`.
@@ -3619,20 +3634,9 @@ def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int 
         out["copy_emd_each"][i] = earth_movers_distance(copy, target)
         kept["targets"].append(target)
         kept["reconstructions"].append(None)
-        if model is None:
-            continue
-        p_n = normalise_frame(partial, cfg.frame_center, cfg.frame_half_size)
-        rec = None
-        for attempt in range(cfg.eval_extract_attempts):  # 4x the candidates on each retry
-            c = cfg.replace(extract_candidates=cfg.extract_candidates * 4 ** attempt)
-            try:
-                rec = extract_surface_points(model, p_n, c, m * cfg.eval_dense_factor, rng)
-                break
-            except ValueError:
-                continue
+        rec = None if model is None else reconstruct(model, partial, cfg, m, rng)
         if rec is None:
-            continue  # too few zero-level points on the observed component: a failure
-        rec = spread_subset(denormalise_frame(rec, cfg.frame_center, cfg.frame_half_size), m)
+            continue
         kept["reconstructions"][-1] = rec
         out["cd_each"][i] = chamfer_distance(rec, target)
         out["emd_each"][i] = earth_movers_distance(rec, target)

@@ -5184,16 +5184,9 @@ def untouched_episodes(reference: dict, run: dict) -> tuple[int, int]:
     return sum(same(i, "points") for i in acted), len(acted)
 
 
-def experiment_probe(task: str, cfg: Config, root: str = "runs", log: Callable = print) -> dict:
-    """`--experiment probe`: probe_scores of each encoder on held-out expert episodes of `task`, beside
-    two references (i.i.d. noise, cloud_statistics); prints one table, writes root/probe-<task>.json."""
-    check_fig_episodes(cfg)
-    log(f"[probe] {cfg.fig_episodes} scripted {task} episodes (test seeds {cfg.eval_seed}..)")
-    states = expert_states(task, cfg, cfg.fig_episodes)
-    twisted = task == "disentanglement"
-    if twisted:
-        log(f"[probe] {cfg.probe_pairs} pairs of mirror starts (+k and -k half twists, test seeds {cfg.eval_seed}..)")
-        pairs = paired_starts(cfg, cfg.probe_pairs)
+def probe_rows(task: str, cfg: Config, root: str, states: dict, pairs: dict | None) -> dict:
+    """probe_scores of the two references and of each encoder probe_encoders finds (a string: why it is
+    missing), with the paired twist-sign read-out when `pairs` are given."""
     noise = np.random.default_rng(cfg.seed)
     references = {"noise (reference)": lambda pts: noise.normal(size=(len(pts), cfg.n_z)),
                   "cloud statistics (reference)": lambda pts: cloud_statistics(pts.astype(np.float64))}
@@ -5206,9 +5199,14 @@ def experiment_probe(task: str, cfg: Config, root: str = "runs", log: Callable =
             encoder = partial(embed_numpy, encoder.eval())
         rows[name] = probe_scores(encoder(states["points"]), states, cfg.fig_probe_ridge, cfg.cl_top_m,
                                   cfg.cl_frames, cfg.seed)
-        if twisted:
+        if pairs is not None:
             paired = paired_sign_accuracy(encoder(pairs["points"]), pairs["sign"], pairs["pair"], cfg.fig_probe_ridge)
             rows[name].update({f"paired_sign_{k}": v for k, v in paired.items()})
+    return rows
+
+
+def probe_table(rows: dict, cfg: Config, twisted: bool) -> str:
+    """The probe's markdown table: one row per encoder, the chance levels in the header."""
     first = rows["noise (reference)"]
 
     def cell(x: float, sd: float | None = None, d: int = 2) -> str:
@@ -5228,8 +5226,12 @@ def experiment_probe(task: str, cfg: Config, root: str = "runs", log: Callable =
         else:
             lines.append(f"| {name} | {sign(r)} | {cell(r['progress_r2'], r['progress_r2_sd'])} | "
                          f"{cell(r['alignment_error'], d=3)} | {cell(r['key_same_sign'])} |")
-    table = "\n".join(lines)
-    log(table)
+    return "\n".join(lines)
+
+
+def probe_runs(task: str, cfg: Config, root: str, log: Callable) -> dict:
+    """stage2_diagnostics of each Stage II run of `task` found under root, logged, with the episodes each
+    variant acted otherwise than INR-DOM in and left its clouds untouched."""
     diagnostics, online = {}, {}
     for ablation, name in VARIANTS.items():
         path = Path(root) / f"{task}-{ablation}-s{cfg.seed}"
@@ -5248,6 +5250,23 @@ def experiment_probe(task: str, cfg: Config, root: str = "runs", log: Callable =
             log(f"[probe] {name} run: key drift per episode {d.get('drift_median', float('nan')):.3f} "
                 f"(max {d.get('drift_max', float('nan')):.2f}), {ratio}, Q on demos {d['q_demo']:.1f} "
                 f"vs MC return {d['mc_demo']:.1f}{untouched}")
+    return diagnostics
+
+
+def experiment_probe(task: str, cfg: Config, root: str = "runs", log: Callable = print) -> dict:
+    """`--experiment probe`: probe_scores of each encoder on held-out expert episodes of `task`, beside
+    two references (i.i.d. noise, cloud_statistics); prints one table, writes root/probe-<task>.json."""
+    check_fig_episodes(cfg)
+    log(f"[probe] {cfg.fig_episodes} scripted {task} episodes (test seeds {cfg.eval_seed}..)")
+    states = expert_states(task, cfg, cfg.fig_episodes)
+    twisted, pairs = task == "disentanglement", None
+    if twisted:
+        log(f"[probe] {cfg.probe_pairs} pairs of mirror starts (+k and -k half twists, test seeds {cfg.eval_seed}..)")
+        pairs = paired_starts(cfg, cfg.probe_pairs)
+    rows = probe_rows(task, cfg, root, states, pairs)
+    table = probe_table(rows, cfg, twisted)
+    log(table)
+    diagnostics = probe_runs(task, cfg, root, log)
     Path(root).mkdir(parents=True, exist_ok=True)
     (Path(root) / f"probe-{task}.json").write_text(json.dumps({"task": task, "states": len(states["t"]),
                                                                 "rows": rows, "runs": diagnostics}, indent=1))

@@ -5561,19 +5561,48 @@ def main(argv=None) -> int:
         signal.signal(signal.SIGTERM, previous)
 
 
+def cli_config(args: argparse.Namespace) -> Config:
+    """The run's Config: --seed, then --smoke, then each --set; every range checked before any stage
+    starts, threads and device set up. A ValueError names a bad field or value."""
+    cfg = Config(seed=args.seed).replace(**(SMOKE if args.smoke else {}))
+    cfg = cfg.replace(**parse_overrides(args.set))
+    if any(item.partition("=")[0] == "seed" for item in args.set):
+        raise ValueError("set the seed with --seed N (it also names the run's directory)")
+    check_config(cfg, args.task)
+    configure_runtime(cfg)
+    resolve_device(cfg)
+    return cfg
+
+
+def run_experiment(args: argparse.Namespace, cfg: Config) -> None:
+    """`--experiment recon | probe | figures | table1`; a smoke run writes beside the real results."""
+    if args.experiment == "recon":
+        result = leave_one_out(cfg, BAND_TYPES, workers=resolve_workers(cfg))
+        name = "runs/smoke-recon" if args.smoke else "runs/recon"
+        os.makedirs("runs", exist_ok=True)
+        with open(f"{name}.md", "w") as f:
+            f.write(result["table"] + "\n")
+        with open(f"{name}.json", "w") as f:
+            json.dump(result["rows"], f, indent=1)
+        print(f"wrote {name}.md and {name}.json")
+    elif args.experiment == "probe":
+        experiment_probe(args.task or "disentanglement", cfg, "runs/smoke" if args.smoke else "runs")
+    elif args.experiment == "figures":
+        experiment_figures(cfg, "runs/smoke-table1" if args.smoke else "runs/table1")
+    elif args.experiment == "table1":
+        experiment_table1(cfg, tuple(range(args.seed, args.seed + args.seeds)),
+                          tasks=TASKS if args.task is None else (args.task,), workers=resolve_workers(cfg),
+                          root="runs/smoke-table1" if args.smoke else "runs/table1")
+
+
 def run_cli(argv=None) -> int:
+    """The command line (`--help`); returns the exit code: 0, 2 for bad input, 130 after Ctrl-C."""
     args = build_parser().parse_args(argv)
     if args.seeds < 1:
         print(f"error: --seeds must be >= 1, got {args.seeds}", file=sys.stderr)
         return 2
-    cfg = Config(seed=args.seed).replace(**(SMOKE if args.smoke else {}))
     try:
-        cfg = cfg.replace(**parse_overrides(args.set))
-        if any(item.partition("=")[0] == "seed" for item in args.set):
-            raise ValueError("set the seed with --seed N (it also names the run's directory)")
-        check_config(cfg, args.task)
-        configure_runtime(cfg)
-        resolve_device(cfg)
+        cfg = cli_config(args)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
@@ -5592,27 +5621,8 @@ def run_cli(argv=None) -> int:
         if args.stage == "pretrain":
             pretrain(cfg, BAND_TYPES, stage1_dir(cfg), resume=True)
             return 0
-        if args.experiment == "recon":
-            result = leave_one_out(cfg, BAND_TYPES, workers=resolve_workers(cfg))
-            name = "runs/smoke-recon" if args.smoke else "runs/recon"  # a smoke run keeps the real table
-            os.makedirs("runs", exist_ok=True)
-            with open(f"{name}.md", "w") as f:
-                f.write(result["table"] + "\n")
-            with open(f"{name}.json", "w") as f:
-                json.dump(result["rows"], f, indent=1)
-            print(f"wrote {name}.md and {name}.json")
-            return 0
-        if args.experiment == "probe":
-            experiment_probe(args.task or "disentanglement", cfg, "runs/smoke" if args.smoke else "runs")
-            return 0
-        if args.experiment == "figures":
-            experiment_figures(cfg, "runs/smoke-table1" if args.smoke else "runs/table1")
-            return 0
-        if args.experiment == "table1":
-            root = "runs/smoke-table1" if args.smoke else "runs/table1"
-            experiment_table1(cfg, tuple(range(args.seed, args.seed + args.seeds)),
-                              tasks=TASKS if args.task is None else (args.task,), workers=resolve_workers(cfg),
-                              root=root)
+        if args.experiment is not None:
+            run_experiment(args, cfg)
             return 0
         if args.task is not None:
             out = args.out or os.path.join("runs", ("smoke-" if args.smoke else "")

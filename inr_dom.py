@@ -4712,7 +4712,7 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
     steps, warmup = cell_steps(ablation, cfg), 0 if cloned else cfg.ft_warmup  # a cloned actor acts at once
     use_cl = ablation in ("none", "no-pretrain")  # InfoNCE on DTW-assigned keys (Sec. III-C)
     step, episode, logs, recent = 0, 0, {}, []  # recent: (success, return, grasped) of each training episode
-    kind = f"stage2-{task}-{ablation}"  # save_checkpoint makes out_dir, the first file written there
+    kind = f"stage2-{task}-{ablation}"
     ckpt_path, metrics_path = os.path.join(out_dir, "checkpoint.pt"), os.path.join(out_dir, "metrics.jsonl")
     if resume and os.path.exists(ckpt_path):
         step, episode, logs, recent = resume_stage2(ckpt_path, metrics_path, kind, cfg, agent, online, rngs,
@@ -4725,7 +4725,7 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
             logs = clone_demos(agent, demos, cfg, rngs[0], log)
     progress = Progress(steps, cfg.log_every_s, log, start=step)
     boundary = stage2_checkpoint(kind, cfg, agent, online, rngs, step, episode, logs, recent)
-    save_checkpoint(ckpt_path, boundary)
+    save_checkpoint(ckpt_path, boundary)  # the first file in out_dir: save_checkpoint makes the directory
     try:
         while step < steps:  # one seeded training episode (seeded by index: a resume replays it)
             obs = view(env.reset(seed=cfg.seed * 100_000 + episode)[0])

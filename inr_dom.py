@@ -3463,6 +3463,85 @@ def check_stage1_config(cfg: Config) -> None:
         raise ValueError("n_z, n_medial, n_complete, encoder_widths (non-empty), siren_width and hyper_hidden must be >= 1")
 
 
+def stage1_data(cfg: Config, band_types: list, out_dir, steps: int, log: Callable) -> tuple[dict, Path, Path]:
+    """Stage I's training data and out_dir's checkpoint and metrics paths, after the checks: a ValueError
+    for a negative step count, a field out of its range, or a batch larger than the data set."""
+    if steps < 0:
+        raise ValueError(f"steps must be >= 0, got {steps}")
+    check_stage1_config(cfg)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    data = stage1_training_data(cfg, band_types, log=log)
+    if cfg.pretrain_batch > len(data["partial"]):
+        raise ValueError(f"pretrain_batch ({cfg.pretrain_batch}) exceeds the data set ({len(data['partial'])} pairs)")
+    return data, out / CHECKPOINT_NAME, out / METRICS_NAME
+
+
+def stage1_learner(cfg: Config, seed: int):
+    """The INR on its device, its Adam, and the two generators a step draws from (Sec. III-B)."""
+    device = resolve_device(cfg)
+    model = INR(cfg, seed).to(device)
+    optimiser = make_stage1_optimiser(model, cfg)
+    rng = np.random.default_rng(seed)  # batches and their queries
+    generator = torch.Generator().manual_seed(seed)  # on the CPU: a checkpoint loads on any device
+    return model, optimiser, rng, generator, device
+
+
+def stage1_checkpoint(cfg: Config, band_types: list, seed: int, step: int, model: INR, optimiser, rng, generator,
+                      window: dict, horizon: int) -> dict:
+    """Everything a resume needs after `step` steps: the checkpoint, one dict."""
+    return {"kind": STAGE1_KIND, "config": asdict(cfg), "band_types": _band_list(band_types), "seed": int(seed),
+            "step": int(step), "model": model.state_dict(), "optimiser": optimiser.state_dict(),
+            "numpy_rng": rng.bit_generator.state, "torch_rng": generator.get_state(),
+            "window": dict(window), "lr_horizon": int(horizon)}  # the window: a resumed run averages the same steps
+
+
+def resume_stage1(ckpt_path: Path, metrics_path: Path, cfg: Config, band_types: list, seed: int, steps: int,
+                  model: INR, optimiser, rng, generator, log: Callable) -> tuple[int, dict, int]:
+    """Load `stage1_checkpoint`'s dict into model, Adam and generators, and cut the metrics records after
+    it; returns (step, window, horizon). A ValueError for another run's checkpoint, or a cosine
+    schedule that would have to be extended."""
+    ckpt = load_checkpoint(str(ckpt_path), cfg, STAGE1_KIND, run={"band_types": _band_list(band_types), "seed": seed})
+    model.load_state_dict(ckpt["model"])
+    optimiser.load_state_dict(ckpt["optimiser"])
+    rng.bit_generator.state = ckpt["numpy_rng"]
+    generator.set_state(ckpt["torch_rng"])
+    step, window = ckpt["step"], {k: list(v) for k, v in ckpt.get("window", {}).items()}
+    horizon = int(ckpt.get("lr_horizon", steps))
+    if cfg.stage1_lr_schedule != "constant" and step < steps != horizon:
+        raise ValueError(f"checkpoint {ckpt_path} was planned for {horizon} steps and its "
+                         f"{cfg.stage1_lr_schedule} learning rate ends there; continuing it to "
+                         f"{steps} would change the schedule: resume with {horizon} steps, or "
+                         f"use another out_dir or resume=False")
+    _truncate_metrics(metrics_path, step)
+    log(f"[stage1] resumed from {ckpt_path} at step {step}")
+    if step > steps:
+        log(f"[stage1] checkpoint is at step {step} > requested {steps}: returning it as is")
+    return step, window, horizon
+
+
+def sample_stage1_batch(data: dict, cfg: Config, rng: np.random.Generator, device: torch.device) -> dict:
+    """pretrain_batch pairs drawn without replacement, as a `make_batch` on the model's device."""
+    idx = rng.choice(len(data["partial"]), size=cfg.pretrain_batch, replace=False)
+    batch = make_batch(data, idx, cfg, rng, resample=cfg.pretrain_resample_queries)
+    return {k: v.to(device) for k, v in batch.items()}
+
+
+def write_stage1_record(metrics, step: int, steps: int, window: dict, t_start: float, step0: int,
+                        log: Callable) -> None:
+    """One stage1_metrics.jsonl record, the window's mean losses since the last one, and its progress line."""
+    elapsed = time.perf_counter() - t_start
+    rate = (step - step0) / max(elapsed, 1e-9)
+    rec = {"step": step, "elapsed_s": round(elapsed, 3), "it_per_s": round(rate, 3),
+           **{k: float(np.mean(v)) for k, v in window.items()}}
+    metrics.write(json.dumps(rec) + "\n")
+    metrics.flush()
+    log(f"[stage1] step {step}/{steps}  {rate:.2f} it/s  ETA "
+        f"{_format_eta((steps - step) / max(rate, 1e-9))}  loss {rec['total']:.2f} "
+        f"(sdf {rec['sdf']:.2f} skel {rec['skel']:.3f} kl {rec['kl']:.2f} "
+        f"weight {rec['weight']:.4f} cns {rec['cns']:.4f})")
+
+
 def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: int | None = None,
              seed: int | None = None, resume: bool = True, log=print):
     """Stage I pre-training (Sec. III-B) on the data sets of `band_types`.
@@ -3471,78 +3550,34 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
     records of the whole run (out_dir/stage1_metrics.jsonl). With resume, continues out_dir/stage1.pt;
     a checkpoint of another run, or an unreadable one, raises a ValueError. Deterministic given seed."""
     steps = cfg.pretrain_steps if steps is None else int(steps)
-    seed = cfg.seed if seed is None else int(seed)
-    band_types = list(band_types)
-    if steps < 0:
-        raise ValueError(f"steps must be >= 0, got {steps}")
-    check_stage1_config(cfg)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    ckpt_path, metrics_path = out / CHECKPOINT_NAME, out / METRICS_NAME
-    data = stage1_training_data(cfg, band_types, log=log)
-    n_data = len(data["partial"])
-    if cfg.pretrain_batch > n_data:
-        raise ValueError(f"pretrain_batch ({cfg.pretrain_batch}) exceeds the data set ({n_data} pairs)")
-    device = resolve_device(cfg)
-    model = INR(cfg, seed).to(device)
-    optimiser = make_stage1_optimiser(model, cfg)
-    rng = np.random.default_rng(seed)
-    generator = torch.Generator().manual_seed(seed)  # on the CPU: a checkpoint loads on any device
+    seed, band_types = cfg.seed if seed is None else int(seed), list(band_types)
+    data, ckpt_path, metrics_path = stage1_data(cfg, band_types, out_dir, steps, log)
+    model, optimiser, rng, generator, device = stage1_learner(cfg, seed)
     step, window, horizon = 0, {}, steps  # horizon: the steps the learning-rate schedule spans
     if resume and ckpt_path.exists():
-        ckpt = load_checkpoint(str(ckpt_path), cfg, STAGE1_KIND, run={"band_types": _band_list(band_types), "seed": seed})
-        model.load_state_dict(ckpt["model"])
-        optimiser.load_state_dict(ckpt["optimiser"])
-        rng.bit_generator.state = ckpt["numpy_rng"]
-        generator.set_state(ckpt["torch_rng"])
-        step, window = ckpt["step"], {k: list(v) for k, v in ckpt.get("window", {}).items()}
-        horizon = int(ckpt.get("lr_horizon", steps))
-        if cfg.stage1_lr_schedule != "constant" and step < steps != horizon:
-            raise ValueError(f"checkpoint {ckpt_path} was planned for {horizon} steps and its "
-                             f"{cfg.stage1_lr_schedule} learning rate ends there; continuing it to "
-                             f"{steps} would change the schedule: resume with {horizon} steps, or "
-                             f"use another out_dir or resume=False")
-        _truncate_metrics(metrics_path, step)
-        log(f"[stage1] resumed from {ckpt_path} at step {step}")
+        step, window, horizon = resume_stage1(ckpt_path, metrics_path, cfg, band_types, seed, steps, model,
+                                              optimiser, rng, generator, log)
     elif metrics_path.exists():
         metrics_path.unlink()
-    if step > steps:
-        log(f"[stage1] checkpoint is at step {step} > requested {steps}: returning it as is")
-
     def save():
-        save_checkpoint(str(ckpt_path), {
-            "kind": STAGE1_KIND, "config": asdict(cfg), "band_types": _band_list(band_types), "seed": int(seed),
-            "step": int(step), "model": model.state_dict(), "optimiser": optimiser.state_dict(),
-            "numpy_rng": rng.bit_generator.state, "torch_rng": generator.get_state(),
-            "window": dict(window), "lr_horizon": int(horizon)})  # the window: a resumed run averages the same steps
+        save_checkpoint(str(ckpt_path), stage1_checkpoint(cfg, band_types, seed, step, model, optimiser, rng,
+                                                          generator, window, horizon))
 
     t_start, step0, in_step = time.perf_counter(), step, False
-    try:
+    try:  # Ctrl-C waits for the end of the step (section 10)
         with _DeferredInterrupt() as interrupt, open(metrics_path, "a") as metrics:
             while step < steps:
                 in_step = True
-                idx = rng.choice(n_data, size=cfg.pretrain_batch, replace=False)
-                batch = make_batch(data, idx, cfg, rng, resample=cfg.pretrain_resample_queries)
-                batch = {k: v.to(device) for k, v in batch.items()}
+                batch = sample_stage1_batch(data, cfg, rng, device)
                 for group in optimiser.param_groups:
                     group["lr"] = stage1_learning_rate(cfg, step, horizon)
-                losses = pretrain_step(model, optimiser, batch, cfg, generator)
-                step += 1
-                in_step = False
+                losses = pretrain_step(model, optimiser, batch, cfg, generator)  # Eq. (2)
+                step, in_step = step + 1, False
                 for k, v in losses.items():
                     window.setdefault(k, []).append(v)
                 if step % cfg.pretrain_log_every == 0 or step == steps:
-                    elapsed = time.perf_counter() - t_start
-                    rate = (step - step0) / max(elapsed, 1e-9)
-                    rec = {"step": step, "elapsed_s": round(elapsed, 3), "it_per_s": round(rate, 3),
-                           **{k: float(np.mean(v)) for k, v in window.items()}}
-                    metrics.write(json.dumps(rec) + "\n")
-                    metrics.flush()
+                    write_stage1_record(metrics, step, steps, window, t_start, step0, log)
                     window = {}
-                    log(f"[stage1] step {step}/{steps}  {rate:.2f} it/s  ETA "
-                        f"{_format_eta((steps - step) / max(rate, 1e-9))}  loss {rec['total']:.2f} "
-                        f"(sdf {rec['sdf']:.2f} skel {rec['skel']:.3f} kl {rec['kl']:.2f} "
-                        f"weight {rec['weight']:.4f} cns {rec['cns']:.4f})")
                 if step % cfg.pretrain_ckpt_every == 0 or step == steps:
                     save()
                 if interrupt.pending:
@@ -3550,15 +3585,13 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
             if step == step0 and not ckpt_path.exists():
                 save()
     except KeyboardInterrupt:
-        if in_step:
-            log(f"[stage1] interrupted inside step {step + 1}; the last checkpoint is kept")
-        else:
+        if not in_step:  # a half-applied step is never saved
             save()
-            log(f"[stage1] interrupted: checkpoint at step {step} in {ckpt_path}; rerun to resume")
+        log(f"[stage1] interrupted inside step {step + 1}; the last checkpoint is kept" if in_step
+            else f"[stage1] interrupted: checkpoint at step {step} in {ckpt_path}; rerun to resume")
         raise
     model.cpu().eval()  # surface extraction and Stage II's loading run from CPU tensors
-    records = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
-    return model, records
+    return model, [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
 
 
 # =====================================================================================
@@ -3580,6 +3613,21 @@ def pretrain(cfg: Config, band_types=BAND_TYPES, out_dir="runs/stage1", steps: i
 def spread_subset(points: np.ndarray, n: int) -> np.ndarray:
     """The n points (n, 3) of `points` chosen by farthest point sampling (how every scored set is reduced)."""
     return points[farthest_point_sampling(points, n)]
+
+
+def reconstruct(model: INR, partial: np.ndarray, cfg: Config, m: int, rng: np.random.Generator):
+    """The INR's reconstruction (m, 3) of the cloud `partial` in metres, FPS-reduced to m points, or None
+    if each of cfg.eval_extract_attempts extractions found too few zero-level points on the observed
+    component (a failure)."""
+    p_n = normalise_frame(partial, cfg.frame_center, cfg.frame_half_size)
+    for attempt in range(cfg.eval_extract_attempts):  # 4x the candidates on each retry
+        c = cfg.replace(extract_candidates=cfg.extract_candidates * 4 ** attempt)
+        try:
+            rec = extract_surface_points(model, p_n, c, m * cfg.eval_dense_factor, rng)
+        except ValueError:
+            continue
+        return spread_subset(denormalise_frame(rec, cfg.frame_center, cfg.frame_half_size), m)
+    return None
 
 
 def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int | None = None,
@@ -3623,20 +3671,9 @@ def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int 
         out["copy_emd_each"][i] = earth_movers_distance(copy, target)
         kept["targets"].append(target)
         kept["reconstructions"].append(None)
-        if model is None:
-            continue
-        p_n = normalise_frame(partial, cfg.frame_center, cfg.frame_half_size)
-        rec = None
-        for attempt in range(cfg.eval_extract_attempts):  # 4x the candidates on each retry
-            c = cfg.replace(extract_candidates=cfg.extract_candidates * 4 ** attempt)
-            try:
-                rec = extract_surface_points(model, p_n, c, m * cfg.eval_dense_factor, rng)
-                break
-            except ValueError:
-                continue
+        rec = None if model is None else reconstruct(model, partial, cfg, m, rng)
         if rec is None:
-            continue  # too few zero-level points on the observed component: a failure
-        rec = spread_subset(denormalise_frame(rec, cfg.frame_center, cfg.frame_half_size), m)
+            continue
         kept["reconstructions"][-1] = rec
         out["cd_each"][i] = chamfer_distance(rec, target)
         out["emd_each"][i] = earth_movers_distance(rec, target)
@@ -4600,11 +4637,10 @@ def clone_demos(agent: SACAgent, demos: EpisodeReplay, cfg: Config, rng: np.rand
     return logs
 
 
-def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "runs",
-              encoder_state: dict | None = None, resume: bool = False, log: Callable = print) -> dict:
-    """Stage II: the behaviour-cloned start, then SAC + InfoNCE fine-tuning on `task` for cfg.ft_steps
-    environment steps (none for the `bc` row), then the evaluation. Returns the metrics; writes
-    metrics.jsonl, checkpoint.pt, result.json and a test episode's animation under out_dir."""
+def stage2_learner(task: str, cfg: Config, ablation: str, encoder_state: dict | None, log: Callable):
+    """Stage II's env, the agent's view of its observations, SAC agent, online replay and demonstration
+    replay (Sec. III-C); a ValueError for a bad ablation or config, or a pre-trained variant without
+    its Stage I encoder state."""
     if ablation not in ABLATIONS:
         raise ValueError(f"unknown ablation {ablation!r}; valid: {', '.join(ABLATIONS)}")
     check_stage2_config(cfg)
@@ -4613,7 +4649,6 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
     torch.manual_seed(cfg.seed)
     env = make_env(task, cfg)
     action_dim, privileged = env.action_space.shape[0], ablation == "privileged"
-    view = privileged_view(env) if privileged else (lambda obs: obs)
 
     def encoder_factory():
         encoder = FramedEncoder(cfg)
@@ -4624,102 +4659,71 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
     demos = demo_replay(load_or_collect_demos(task, cfg, log), cfg, privileged, action_dim)
     agent = SACAgent(demos.proprio_dim, action_dim, cfg, None if privileged else encoder_factory, seed=cfg.seed)
     online = EpisodeReplay.from_config(cfg, demos.proprio_dim, action_dim, demos.n_points)
-    if not cfg.ft_demos:
-        demos = EpisodeReplay.from_config(cfg, demos.proprio_dim, action_dim, demos.n_points)
-    rng = np.random.default_rng(cfg.seed)  # clone batches, warm-up actions and RL batches
-    key_rng = np.random.default_rng([cfg.seed, 1])  # key assignment only: -cl sees the same RL batches
-    watch = DemoWatch(demos, cfg) if len(demos) and not privileged else None
-    cloned = bool(cfg.ft_bc_steps and len(demos))
-    agent.clone_only_updates = cfg.ft_actor_delay if cloned else 0  # the critic first learns online data
-    steps = cell_steps(ablation, cfg)
-    step, episode = 0, 0
-    logs, recent = {}, []  # recent: (success, return, grasped) of each finished training episode
-    kind = f"stage2-{task}-{ablation}"
-    os.makedirs(out_dir, exist_ok=True)
-    ckpt_path, metrics_path = os.path.join(out_dir, "checkpoint.pt"), os.path.join(out_dir, "metrics.jsonl")
-    if resume and os.path.exists(ckpt_path):
-        state = load_checkpoint(ckpt_path, cfg, kind=kind)
-        load_agent_state(agent, state["agent"])
-        online.load_state_dict(state["online"])
-        rng.bit_generator.state, key_rng.bit_generator.state = state["rng"], state["key_rng"]
-        step, episode = state["step"], state["episode"]
-        logs, recent = dict(state.get("logs", {})), list(state.get("recent", []))
-        if watch and episode > 0:
-            watch(agent)  # its reference: the key encoder at the checkpoint's boundary
-        _truncate_metrics(Path(metrics_path), step)  # lines of episodes after the checkpoint go
-        log(f"resumed from {ckpt_path} at step {step}, episode {episode}")
-    else:
-        if os.path.exists(metrics_path):
-            os.remove(metrics_path)
-        if cloned:
-            log(f"[stage II] behaviour-cloned start: {cfg.ft_bc_steps} steps on {len(demos)} demonstrations "
-                f"({demos.n_transitions} transitions){', then no RL' if ablation == 'bc' else ''}")
-            logs = clone_demos(agent, demos, cfg, rng, log)
+    return env, privileged_view(env) if privileged else (lambda obs: obs), agent, online, demos
 
-    def boundary_state() -> dict:
-        """Everything a resume needs, copied at an episode boundary (what a checkpoint holds)."""
-        return {"kind": kind, "config": asdict(cfg), "agent": copy.deepcopy(agent_state(agent)),
-                "online": online.state_dict(), "rng": rng.bit_generator.state,
-                "key_rng": key_rng.bit_generator.state, "step": step, "episode": episode,
-                "logs": dict(logs), "recent": list(recent)}
 
-    progress = Progress(steps, cfg.log_every_s, log, start=step)
-    use_cl = ablation in ("none", "no-pretrain")
-    warmup = 0 if cloned else cfg.ft_warmup  # a cloned actor acts from the first step
+def stage2_checkpoint(kind: str, cfg: Config, agent: SACAgent, online: EpisodeReplay, rngs: tuple,
+                      step: int, episode: int, logs: dict, recent: list) -> dict:
+    """Everything a resume needs, copied at an episode boundary: the checkpoint, one dict."""
+    return {"kind": kind, "config": asdict(cfg), "agent": copy.deepcopy(agent_state(agent)),
+            "online": online.state_dict(), "rng": rngs[0].bit_generator.state,
+            "key_rng": rngs[1].bit_generator.state, "step": step, "episode": episode,
+            "logs": dict(logs), "recent": list(recent)}
 
-    def recent_metrics():  # shown in the progress lines: the last 10 training episodes
-        last = np.array(recent[-10:]).reshape(-1, 3)
-        return {"success": float(last[:, 0].mean()) if len(last) else 0.0,
-                "return": float(last[:, 1].mean()) if len(last) else float("nan"),
-                "grasped": float(last[:, 2].mean()) if len(last) else 0.0}
 
-    boundary = boundary_state()
-    save_checkpoint(ckpt_path, boundary)
-    try:
-        while step < steps:
-            obs, info = env.reset(seed=cfg.seed * 100_000 + episode)
-            obs = view(obs)
-            rec, ret, grasped, update_logs = EpisodeRecorder(obs), 0.0, False, []
-            while True:
-                if step < warmup:
-                    action = rng.uniform(-1, 1, action_dim).astype(np.float32)
-                else:
-                    action = agent.act(obs, deterministic=False)
-                obs, reward, terminated, truncated, info = env.step(action)
-                obs = view(obs)
-                rec.add(action, reward, terminated, obs)
-                ret, step, grasped = ret + reward, step + 1, grasped or bool(env.sim.held.any())
-                if step >= warmup and len(online) >= 1:
-                    for _ in range(cfg.sac_utd_ratio):
-                        batch = (sample_mixed(online, demos, cfg.sac_batch_size, rng, cfg.rlpd_demo_fraction)
-                                 if len(demos) else online.sample_transitions(cfg.sac_batch_size, rng))
-                        keys = (assign_keys(online, demos, agent.key_embeddings, key_rng, cfg)
-                                if use_cl and len(online) + len(demos) >= 3 else None)
-                        logs = agent.update(batch, keys)
-                        update_logs.append(logs)
-                progress(step, **recent_metrics(), **logs)
-                if terminated or truncated or step >= steps:
-                    break
-            online.add_episode(**rec.arrays())
-            recent.append((float(info["success"]), ret, float(grasped)))
-            episode += 1
-            with open(metrics_path, "a") as f:
-                f.write(json.dumps({"step": step, "episode": episode, "return": ret,
-                                    "success": bool(info["success"]), "cd_check": bool(info["cd_check"]),
-                                    "cd": info["cd"], "grasped": grasped, **mean_logs(update_logs),
-                                    **(watch(agent) if watch else {})}) + "\n")
-            boundary = boundary_state()
-            if episode % cfg.checkpoint_every_episodes == 0:
-                save_checkpoint(ckpt_path, boundary)
-    except KeyboardInterrupt:  # the unfinished episode is dropped: the run restarts it on --resume
-        save_checkpoint(ckpt_path, boundary)
-        log(f"interrupted: checkpoint saved at step {boundary['step']}, the end of episode "
-            f"{boundary['episode']} ({ckpt_path}); rerun with --resume")
-        raise
-    save_checkpoint(ckpt_path, boundary)
-    progress(step, force=True, **recent_metrics(), **logs)
+def resume_stage2(path: str, metrics_path: str, kind: str, cfg: Config, agent: SACAgent, online: EpisodeReplay,
+                  rngs: tuple, watch, log: Callable) -> tuple[int, int, dict, list]:
+    """Load `stage2_checkpoint`'s dict into agent, replay and generators, and cut the metrics lines of
+    episodes after it; returns (step, episode, logs, recent)."""
+    state = load_checkpoint(path, cfg, kind=kind)
+    load_agent_state(agent, state["agent"])
+    online.load_state_dict(state["online"])
+    rngs[0].bit_generator.state, rngs[1].bit_generator.state = state["rng"], state["key_rng"]
+    if watch and state["episode"] > 0:
+        watch(agent)  # its reference: the key encoder at the checkpoint's boundary
+    _truncate_metrics(Path(metrics_path), state["step"])
+    log(f"resumed from {path} at step {state['step']}, episode {state['episode']}")
+    return state["step"], state["episode"], dict(state.get("logs", {})), list(state.get("recent", []))
+
+
+def sac_updates(agent: SACAgent, online: EpisodeReplay, demos: EpisodeReplay, rngs: tuple, cfg: Config,
+                use_cl: bool) -> list[dict]:
+    """cfg.sac_utd_ratio SAC updates on RLPD batches (Sec. IV-B), with InfoNCE keys (Sec. III-C) when
+    use_cl and B holds three episodes; their logs."""
+    logs = []
+    for _ in range(cfg.sac_utd_ratio):
+        batch = (sample_mixed(online, demos, cfg.sac_batch_size, rngs[0], cfg.rlpd_demo_fraction)
+                 if len(demos) else online.sample_transitions(cfg.sac_batch_size, rngs[0]))
+        keys = (assign_keys(online, demos, agent.key_embeddings, rngs[1], cfg)
+                if use_cl and len(online) + len(demos) >= 3 else None)
+        logs.append(agent.update(batch, keys))
+    return logs
+
+
+def recent_metrics(recent: list) -> dict:
+    """The progress lines' success, return and grasp rate: the last 10 training episodes."""
+    last = np.array(recent[-10:]).reshape(-1, 3)
+    return {"success": float(last[:, 0].mean()) if len(last) else 0.0,
+            "return": float(last[:, 1].mean()) if len(last) else float("nan"),
+            "grasped": float(last[:, 2].mean()) if len(last) else 0.0}
+
+
+def write_episode_metrics(path: str, step: int, episode: int, ret: float, info: dict, grasped: bool,
+                          update_logs: list, watch, agent: SACAgent) -> None:
+    """One metrics.jsonl line per finished training episode: its outcome, its updates' mean logs, the demo watch."""
+    with open(path, "a") as f:
+        f.write(json.dumps({"step": step, "episode": episode, "return": ret,
+                            "success": bool(info["success"]), "cd_check": bool(info["cd_check"]),
+                            "cd": info["cd"], "grasped": grasped, **mean_logs(update_logs),
+                            **(watch(agent) if watch else {})}) + "\n")
+
+
+def evaluate_stage2(task: str, cfg: Config, ablation: str, agent: SACAgent, step: int, recent: list,
+                    out_dir: str, log: Callable) -> dict:
+    """The deterministic policy on cfg.ft_eval_episodes fresh seeded episodes (Sec. IV-A): result.json
+    and a test episode's animation under out_dir."""
     log(f"[evaluation] the deterministic policy on {cfg.ft_eval_episodes} fresh seeded episodes")
-    policy = GreedyPolicy(agent, privileged)
+    policy = GreedyPolicy(agent, ablation == "privileged")
     result = evaluate_policy(task, policy, cfg, cfg.ft_eval_episodes, seed=cfg.eval_seed, log=log)
     result.update(task=task, ablation=ablation, steps=step, updates=agent.n_updates,
                   grasped=float(np.mean([r[2] for r in recent])) if recent else 0.0)
@@ -4729,6 +4733,68 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
         f"{cfg.eval_seed}..): {rollout_summary_line(result)}")
     log(f"a test episode (seed {cfg.eval_seed}), animated: {write_episode_animation(task, policy, cfg, out_dir)}")
     return result
+
+
+def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "runs",
+              encoder_state: dict | None = None, resume: bool = False, log: Callable = print) -> dict:
+    """Stage II: the behaviour-cloned start, then SAC + InfoNCE fine-tuning on `task` for cfg.ft_steps
+    environment steps (none for the `bc` row), then the evaluation. Returns the metrics; writes
+    metrics.jsonl, checkpoint.pt, result.json and a test episode's animation under out_dir."""
+    env, view, agent, online, demos = stage2_learner(task, cfg, ablation, encoder_state, log)
+    rngs = (np.random.default_rng(cfg.seed),  # clone batches, warm-up actions and RL batches
+            np.random.default_rng([cfg.seed, 1]))  # key assignment only: -cl sees the same RL batches
+    watch = DemoWatch(demos, cfg) if len(demos) and ablation != "privileged" else None
+    cloned = bool(cfg.ft_bc_steps and len(demos))
+    agent.clone_only_updates = cfg.ft_actor_delay if cloned else 0  # the critic first learns online data
+    steps, warmup = cell_steps(ablation, cfg), 0 if cloned else cfg.ft_warmup  # a cloned actor acts at once
+    use_cl = ablation in ("none", "no-pretrain")  # InfoNCE on DTW-assigned keys (Sec. III-C)
+    step, episode, logs, recent = 0, 0, {}, []  # recent: (success, return, grasped) of each training episode
+    kind = f"stage2-{task}-{ablation}"
+    ckpt_path, metrics_path = os.path.join(out_dir, "checkpoint.pt"), os.path.join(out_dir, "metrics.jsonl")
+    if resume and os.path.exists(ckpt_path):
+        step, episode, logs, recent = resume_stage2(ckpt_path, metrics_path, kind, cfg, agent, online, rngs,
+                                                    watch, log)
+    else:
+        Path(metrics_path).unlink(missing_ok=True)
+        if cloned:  # the warm start (README, Deviations)
+            log(f"[stage II] behaviour-cloned start: {cfg.ft_bc_steps} steps on {len(demos)} demonstrations "
+                f"({demos.n_transitions} transitions){', then no RL' if ablation == 'bc' else ''}")
+            logs = clone_demos(agent, demos, cfg, rngs[0], log)
+    progress = Progress(steps, cfg.log_every_s, log, start=step)
+    boundary = stage2_checkpoint(kind, cfg, agent, online, rngs, step, episode, logs, recent)
+    save_checkpoint(ckpt_path, boundary)  # the first file in out_dir: save_checkpoint makes the directory
+    try:
+        while step < steps:  # one seeded training episode (seeded by index: a resume replays it)
+            obs = view(env.reset(seed=cfg.seed * 100_000 + episode)[0])
+            rec, ret, grasped, update_logs = EpisodeRecorder(obs), 0.0, False, []
+            while True:
+                action = (rngs[0].uniform(-1, 1, agent.action_dim).astype(np.float32) if step < warmup
+                          else agent.act(obs, deterministic=False))
+                obs, reward, terminated, truncated, info = env.step(action)
+                obs = view(obs)
+                rec.add(action, reward, terminated, obs)
+                ret, step, grasped = ret + reward, step + 1, grasped or bool(env.sim.held.any())
+                if step >= warmup and len(online) >= 1:
+                    update_logs += sac_updates(agent, online, demos, rngs, cfg, use_cl)
+                    logs = update_logs[-1]
+                progress(step, **recent_metrics(recent), **logs)
+                if terminated or truncated or step >= steps:
+                    break
+            online.add_episode(**rec.arrays())
+            recent.append((float(info["success"]), ret, float(grasped)))
+            episode += 1
+            write_episode_metrics(metrics_path, step, episode, ret, info, grasped, update_logs, watch, agent)
+            boundary = stage2_checkpoint(kind, cfg, agent, online, rngs, step, episode, logs, recent)
+            if episode % cfg.checkpoint_every_episodes == 0:
+                save_checkpoint(ckpt_path, boundary)
+    except KeyboardInterrupt:  # the unfinished episode is dropped: the run restarts it on --resume
+        save_checkpoint(ckpt_path, boundary)
+        log(f"interrupted: checkpoint saved at step {boundary['step']}, the end of episode "
+            f"{boundary['episode']} ({ckpt_path}); rerun with --resume")
+        raise
+    save_checkpoint(ckpt_path, boundary)
+    progress(step, force=True, **recent_metrics(recent), **logs)
+    return evaluate_stage2(task, cfg, ablation, agent, step, recent, out_dir, log)
 
 
 # ==================================================================================================
@@ -5155,16 +5221,9 @@ def untouched_episodes(reference: dict, run: dict) -> tuple[int, int]:
     return sum(same(i, "points") for i in acted), len(acted)
 
 
-def experiment_probe(task: str, cfg: Config, root: str = "runs", log: Callable = print) -> dict:
-    """`--experiment probe`: probe_scores of each encoder on held-out expert episodes of `task`, beside
-    two references (i.i.d. noise, cloud_statistics); prints one table, writes root/probe-<task>.json."""
-    check_fig_episodes(cfg)
-    log(f"[probe] {cfg.fig_episodes} scripted {task} episodes (test seeds {cfg.eval_seed}..)")
-    states = expert_states(task, cfg, cfg.fig_episodes)
-    twisted = task == "disentanglement"
-    if twisted:
-        log(f"[probe] {cfg.probe_pairs} pairs of mirror starts (+k and -k half twists, test seeds {cfg.eval_seed}..)")
-        pairs = paired_starts(cfg, cfg.probe_pairs)
+def probe_rows(task: str, cfg: Config, root: str, states: dict, pairs: dict | None) -> dict:
+    """probe_scores of the two references and of each encoder probe_encoders finds (a string: why it is
+    missing), with the paired twist-sign read-out when `pairs` are given."""
     noise = np.random.default_rng(cfg.seed)
     references = {"noise (reference)": lambda pts: noise.normal(size=(len(pts), cfg.n_z)),
                   "cloud statistics (reference)": lambda pts: cloud_statistics(pts.astype(np.float64))}
@@ -5177,9 +5236,14 @@ def experiment_probe(task: str, cfg: Config, root: str = "runs", log: Callable =
             encoder = partial(embed_numpy, encoder.eval())
         rows[name] = probe_scores(encoder(states["points"]), states, cfg.fig_probe_ridge, cfg.cl_top_m,
                                   cfg.cl_frames, cfg.seed)
-        if twisted:
+        if pairs is not None:
             paired = paired_sign_accuracy(encoder(pairs["points"]), pairs["sign"], pairs["pair"], cfg.fig_probe_ridge)
             rows[name].update({f"paired_sign_{k}": v for k, v in paired.items()})
+    return rows
+
+
+def probe_table(rows: dict, cfg: Config, twisted: bool) -> str:
+    """The probe's markdown table: one row per encoder, the chance levels in the header."""
     first = rows["noise (reference)"]
 
     def cell(x: float, sd: float | None = None, d: int = 2) -> str:
@@ -5199,8 +5263,12 @@ def experiment_probe(task: str, cfg: Config, root: str = "runs", log: Callable =
         else:
             lines.append(f"| {name} | {sign(r)} | {cell(r['progress_r2'], r['progress_r2_sd'])} | "
                          f"{cell(r['alignment_error'], d=3)} | {cell(r['key_same_sign'])} |")
-    table = "\n".join(lines)
-    log(table)
+    return "\n".join(lines)
+
+
+def probe_runs(task: str, cfg: Config, root: str, log: Callable) -> dict:
+    """stage2_diagnostics of each Stage II run of `task` found under root, logged, with the episodes each
+    variant acted otherwise than INR-DOM in and left its clouds untouched."""
     diagnostics, online = {}, {}
     for ablation, name in VARIANTS.items():
         path = Path(root) / f"{task}-{ablation}-s{cfg.seed}"
@@ -5219,6 +5287,23 @@ def experiment_probe(task: str, cfg: Config, root: str = "runs", log: Callable =
             log(f"[probe] {name} run: key drift per episode {d.get('drift_median', float('nan')):.3f} "
                 f"(max {d.get('drift_max', float('nan')):.2f}), {ratio}, Q on demos {d['q_demo']:.1f} "
                 f"vs MC return {d['mc_demo']:.1f}{untouched}")
+    return diagnostics
+
+
+def experiment_probe(task: str, cfg: Config, root: str = "runs", log: Callable = print) -> dict:
+    """`--experiment probe`: probe_scores of each encoder on held-out expert episodes of `task`, beside
+    two references (i.i.d. noise, cloud_statistics); prints one table, writes root/probe-<task>.json."""
+    check_fig_episodes(cfg)
+    log(f"[probe] {cfg.fig_episodes} scripted {task} episodes (test seeds {cfg.eval_seed}..)")
+    states = expert_states(task, cfg, cfg.fig_episodes)
+    twisted, pairs = task == "disentanglement", None
+    if twisted:
+        log(f"[probe] {cfg.probe_pairs} pairs of mirror starts (+k and -k half twists, test seeds {cfg.eval_seed}..)")
+        pairs = paired_starts(cfg, cfg.probe_pairs)
+    rows = probe_rows(task, cfg, root, states, pairs)
+    table = probe_table(rows, cfg, twisted)
+    log(table)
+    diagnostics = probe_runs(task, cfg, root, log)
     Path(root).mkdir(parents=True, exist_ok=True)
     (Path(root) / f"probe-{task}.json").write_text(json.dumps({"task": task, "states": len(states["t"]),
                                                                 "rows": rows, "runs": diagnostics}, indent=1))
@@ -5513,19 +5598,48 @@ def main(argv=None) -> int:
         signal.signal(signal.SIGTERM, previous)
 
 
+def cli_config(args: argparse.Namespace) -> Config:
+    """The run's Config: --seed, then --smoke, then each --set; every range checked before any stage
+    starts, threads and device set up. A ValueError names a bad field or value."""
+    cfg = Config(seed=args.seed).replace(**(SMOKE if args.smoke else {}))
+    cfg = cfg.replace(**parse_overrides(args.set))
+    if any(item.partition("=")[0] == "seed" for item in args.set):
+        raise ValueError("set the seed with --seed N (it also names the run's directory)")
+    check_config(cfg, args.task)
+    configure_runtime(cfg)
+    resolve_device(cfg)
+    return cfg
+
+
+def run_experiment(args: argparse.Namespace, cfg: Config) -> None:
+    """`--experiment recon | probe | figures | table1`; a smoke run writes beside the real results."""
+    if args.experiment == "recon":
+        result = leave_one_out(cfg, BAND_TYPES, workers=resolve_workers(cfg))
+        name = "runs/smoke-recon" if args.smoke else "runs/recon"
+        os.makedirs("runs", exist_ok=True)
+        with open(f"{name}.md", "w") as f:
+            f.write(result["table"] + "\n")
+        with open(f"{name}.json", "w") as f:
+            json.dump(result["rows"], f, indent=1)
+        print(f"wrote {name}.md and {name}.json")
+    elif args.experiment == "probe":
+        experiment_probe(args.task or "disentanglement", cfg, "runs/smoke" if args.smoke else "runs")
+    elif args.experiment == "figures":
+        experiment_figures(cfg, "runs/smoke-table1" if args.smoke else "runs/table1")
+    elif args.experiment == "table1":
+        experiment_table1(cfg, tuple(range(args.seed, args.seed + args.seeds)),
+                          tasks=TASKS if args.task is None else (args.task,), workers=resolve_workers(cfg),
+                          root="runs/smoke-table1" if args.smoke else "runs/table1")
+
+
 def run_cli(argv=None) -> int:
+    """The command line (`--help`); returns the exit code: 0, 2 for bad input, 130 after Ctrl-C."""
     args = build_parser().parse_args(argv)
     if args.seeds < 1:
         print(f"error: --seeds must be >= 1, got {args.seeds}", file=sys.stderr)
         return 2
-    cfg = Config(seed=args.seed).replace(**(SMOKE if args.smoke else {}))
     try:
-        cfg = cfg.replace(**parse_overrides(args.set))
-        if any(item.partition("=")[0] == "seed" for item in args.set):
-            raise ValueError("set the seed with --seed N (it also names the run's directory)")
-        check_config(cfg, args.task)
-        configure_runtime(cfg)
-        resolve_device(cfg)
+        cfg = cli_config(args)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
@@ -5544,27 +5658,8 @@ def run_cli(argv=None) -> int:
         if args.stage == "pretrain":
             pretrain(cfg, BAND_TYPES, stage1_dir(cfg), resume=True)
             return 0
-        if args.experiment == "recon":
-            result = leave_one_out(cfg, BAND_TYPES, workers=resolve_workers(cfg))
-            name = "runs/smoke-recon" if args.smoke else "runs/recon"  # a smoke run keeps the real table
-            os.makedirs("runs", exist_ok=True)
-            with open(f"{name}.md", "w") as f:
-                f.write(result["table"] + "\n")
-            with open(f"{name}.json", "w") as f:
-                json.dump(result["rows"], f, indent=1)
-            print(f"wrote {name}.md and {name}.json")
-            return 0
-        if args.experiment == "probe":
-            experiment_probe(args.task or "disentanglement", cfg, "runs/smoke" if args.smoke else "runs")
-            return 0
-        if args.experiment == "figures":
-            experiment_figures(cfg, "runs/smoke-table1" if args.smoke else "runs/table1")
-            return 0
-        if args.experiment == "table1":
-            root = "runs/smoke-table1" if args.smoke else "runs/table1"
-            experiment_table1(cfg, tuple(range(args.seed, args.seed + args.seeds)),
-                              tasks=TASKS if args.task is None else (args.task,), workers=resolve_workers(cfg),
-                              root=root)
+        if args.experiment is not None:
+            run_experiment(args, cfg)
             return 0
         if args.task is not None:
             out = args.out or os.path.join("runs", ("smoke-" if args.smoke else "")

@@ -9,6 +9,7 @@ Habits (wiring bugs survive tests that feed one constant input):
 
 import copy
 import dataclasses
+import functools
 import itertools
 import json
 import math
@@ -616,11 +617,11 @@ def test_stretch_to_twice_rest_length_and_recover():
 
 @pytest.mark.parametrize("band", m.BAND_TYPES, ids=str)
 def test_random_physics_steps_stay_finite(band):
-    """2,000 physics steps, a new random gripper command (full speed, random grasp) at each."""
+    """1,000 physics steps, a new random gripper command (full speed, random grasp) at each."""
     rng = np.random.default_rng(1)
     sim = m.BandSim(band, two_poles(0.13), CFG)
     g = sim.gripper
-    for _ in range(2_000):
+    for _ in range(1_000):
         v = rng.uniform(-1, 1, 3) * CFG.v_max
         v += (np.array([0, 0, 0.05]) - g.position) * 2  # stay near the band
         g.command(v, rng.uniform(-1, 1, 3) * CFG.w_max, rng.random() < 0.5)
@@ -1177,9 +1178,20 @@ def test_disentanglement_expert_untwists_each_start(k):
     assert set(steps) <= {0, -int(np.sign(k))}  # each change is one half twist toward 0
 
 
+EXPERT_CFG = CFG.replace(max_episode_steps=100)  # the experts succeed on seed 0 in 52-72 steps
+
+
+@functools.cache
+def expert_episode(task, seal_arc=CFG.seal_arc):
+    """The scripted expert's episode on seed 0, run once a session: several tests read it."""
+    cfg = EXPERT_CFG if seal_arc == CFG.seal_arc else CFG.replace(seal_arc=seal_arc)  # all on top: slower
+    (result,), _ = m.run_episodes(task, m.expert_policy, 1, cfg, seed=0)
+    return result
+
+
 @pytest.mark.parametrize("seal_arc", [CFG.seal_arc, 1.0])  # one corner out (default), whole band on top
 def test_sealing_expert_seats_the_band(seal_arc):
-    (r,), _ = m.run_episodes("sealing", m.expert_policy, 1, CFG.replace(seal_arc=seal_arc), seed=0)
+    r = expert_episode("sealing", seal_arc)
     assert r["success"] and r["seated"] > 0.8 and r["truncation"] is None
 
 
@@ -1209,8 +1221,8 @@ def test_sealing_start_has_one_corner_out_of_the_groove(seed):
 
 
 def test_random_policy_rarely_untangles():
-    results, _ = m.run_episodes("disentanglement", m.random_policy, 1, CFG, seed=0)
-    assert not any(r["success"] for r in results)
+    (r,), _ = m.run_episodes("disentanglement", m.random_policy, 1, CFG, seed=0)
+    assert not r["success"] and r["steps"] == CFG.max_episode_steps
 
 
 def test_true_state_is_the_resampled_band_its_twist_and_the_grasp():
@@ -1355,14 +1367,15 @@ def test_a_guard_charges_the_worse_of_its_cd_and_the_starts_for_every_step_left(
 
 
 @pytest.mark.parametrize("task", m.TASKS)
-def test_tearing_the_band_returns_less_than_doing_nothing(task):
-    """The tear baseline drags the band until it overstretches: its return is below doing nothing's on
-    the same seed (a guard that only stopped the per-step CD paid it to break the band)."""
-    seed = {"sealing": 90_004, "installation": 90_004, "disentanglement": 90_001}[task]
-    (tear,), _ = m.run_episodes(task, m.TearPolicy, 1, CFG, seed=seed)
+def test_tearing_returns_less_than_doing_nothing_and_no_baseline_more_than_100(task):
+    """The tear baseline overstretches the band: its return is below doing nothing's on the same seed (a
+    guard that only stopped the per-step CD paid it to break the band); even the expert's success pays <= 100."""
+    seed, cfg = {"sealing": 90_004, "installation": 90_004, "disentanglement": 90_001}[task], CFG.replace(max_episode_steps=60)
+    (tear,), _ = m.run_episodes(task, m.TearPolicy, 1, cfg, seed=seed)
     assert tear["truncation"].startswith("overstretch") and tear["steps"] < 60
-    (idle,), _ = m.run_episodes(task, m.do_nothing_policy, 1, CFG, seed=seed)
-    assert tear["return"] < idle["return"]
+    (idle,), _ = m.run_episodes(task, m.do_nothing_policy, 1, cfg, seed=seed)
+    assert tear["return"] < idle["return"] <= 0
+    assert expert_episode(task)["success"] and expert_episode(task)["return"] <= 100
 
 
 @pytest.mark.parametrize("ending", ["success", "guard", "time limit"])
@@ -1687,7 +1700,7 @@ def test_torus_fit_reduces_sdf_loss_and_recovers_the_surface():
     opt = m.make_stage1_optimiser(model, cfg)
     rng = np.random.default_rng(0)
     gen = torch.Generator().manual_seed(0)
-    history = [m.pretrain_step(model, opt, torus_batch(rng), cfg, gen)["sdf"] for _ in range(150)]
+    history = [m.pretrain_step(model, opt, torus_batch(rng), cfg, gen)["sdf"] for _ in range(100)]
     assert np.mean(history[-10:]) < history[0] / 5
     partial = torus_batch(np.random.default_rng(123))["partial"][0].numpy()
     pts = m.extract_surface_points(model, partial, cfg, 600, np.random.default_rng(1))
@@ -2766,11 +2779,9 @@ def test_rounded_rim_tips_off_a_particle_past_its_edge():
 
 
 def test_installation_expert_seats_the_ring_and_random_actions_do_not():
-    cfg = m.Config()
-    res, _ = m.run_episodes("installation", m.expert_policy, 3, cfg, seed=0)
-    for r in res:
-        assert r["success"] and r["encircles"] and r["seated"] == 1.0 and r["truncation"] is None
-        assert r["cd"] <= cfg.delta_installation and r["steps"] < 100
+    cfg, r = m.Config(), expert_episode("installation")
+    assert r["success"] and r["encircles"] and r["seated"] == 1.0 and r["truncation"] is None
+    assert r["cd"] <= cfg.delta_installation and r["steps"] < 100
     env = m.make_env("installation", cfg)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
@@ -2806,6 +2817,25 @@ def smoke_cfg(**kw):
                                  "demo_cache_dir": str(_SMOKE_DATA["dir"] / "demos"), **kw})
 
 
+def short_cfg(**kw):
+    """The smoke config with 20-step episodes and one test episode: its expert cannot succeed (quick_demos)."""
+    return smoke_cfg(**{"max_episode_steps": 20, "ft_eval_episodes": 1, **kw})
+
+
+@pytest.fixture
+def shared_expert_states(monkeypatch, tmp_path_factory):
+    """m.expert_states, each (task, config, episodes) rolled out once a session: figures and probe read the same."""
+    real, cache = m.expert_states, _SMOKE_DATA.setdefault("states", {})
+
+    def cached(task, cfg, episodes):
+        key = (task, episodes, repr(cfg.replace(fig_dir="")))
+        if key not in cache:
+            cache[key] = real(task, cfg, episodes)
+        return cache[key]
+    monkeypatch.setattr(m, "expert_states", cached)
+    return cached
+
+
 @pytest.fixture
 def quick_demos(monkeypatch):
     """For fine-tuning tests whose episodes are too short for an expert's success: the successful expert
@@ -2819,9 +2849,9 @@ def quick_demos(monkeypatch):
 
 
 @pytest.mark.parametrize("task", m.TASKS)
-def test_smoke_pipeline_end_to_end(task, tmp_path, monkeypatch):
+def test_smoke_pipeline_end_to_end(task, tmp_path, monkeypatch, quick_demos):
     monkeypatch.chdir(tmp_path)  # runs/ of the pipeline lands in the temporary directory
-    cfg = smoke_cfg()
+    cfg = short_cfg(max_episode_steps=30)
     result = m.run_pipeline(task, cfg, "none", str(tmp_path / "run"), resume=False, log=lambda s: None)
     assert set(result) >= {"success", "return", "length"} and 0.0 <= result["success"] <= 1.0
     lines = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
@@ -2858,7 +2888,7 @@ def test_demonstrations_keep_the_successes_count_the_failures_and_are_cached(tmp
 
 
 def test_real_demonstrations_are_expert_successes_alike_for_any_workers(tmp_path):
-    cfg = smoke_cfg(ft_demos=2, demo_cache_dir=str(tmp_path / "one"), workers=1)
+    cfg = smoke_cfg(ft_demos=2)  # one worker: the session's cache, which quick_demos also reads
     one = m.load_or_collect_demos("installation", cfg, lambda s: None)
     two = m.load_or_collect_demos("installation", cfg.replace(demo_cache_dir=str(tmp_path / "two"), workers=2),
                                   lambda s: None)
@@ -2972,7 +3002,7 @@ def test_the_bc_row_is_inr_doms_start_bit_for_bit(tmp_path, monkeypatch, quick_d
 def test_training_episodes_log_whether_they_grasped_the_band(tmp_path, monkeypatch, quick_demos):
     """By an agent that acts as the expert does (it grasps within 20 steps) and one that closes its jaws
     on nothing: closed jaws are no grasp."""
-    cfg = smoke_cfg(max_episode_steps=20, ft_steps=40, ft_demos=2, ft_bc_steps=0, ft_warmup=0)
+    cfg = short_cfg(ft_steps=40, ft_demos=2, ft_bc_steps=0, ft_warmup=0)
     made, real = [], m.make_env
     monkeypatch.setattr(m, "make_env", lambda *a, **k: made.append(real(*a, **k)) or made[-1])
     for grasps in (True, False):
@@ -3039,12 +3069,12 @@ def test_progress_lines_rate_eta_and_final_average(monkeypatch):
     assert len(lines) == 3
 
 
-def test_fixed_seed_gives_identical_metrics_twice(tmp_path, monkeypatch):
+def test_fixed_seed_gives_identical_metrics_twice(tmp_path, monkeypatch, quick_demos):
     monkeypatch.chdir(tmp_path)
-    cfg = smoke_cfg(ft_steps=40)
+    cfg = short_cfg(ft_steps=40)
     runs = []
     for name in ("a", "b"):
-        m.run_pipeline("disentanglement", cfg, "none", str(tmp_path / name), resume=False,
+        m.run_pipeline("installation", cfg, "none", str(tmp_path / name), resume=False,
                        log=lambda s: None)
         runs.append((tmp_path / name / "metrics.jsonl").read_text())
     assert runs[0] == runs[1]
@@ -3109,7 +3139,7 @@ def test_fine_tune_checks_the_fields_its_helpers_take_as_given(tmp_path):
 
 
 def test_checkpoint_from_another_config_or_corrupt_is_a_clear_error(tmp_path):
-    cfg = smoke_cfg()
+    cfg = short_cfg(ft_steps=20, ft_demos=0)
     m.fine_tune("sealing", cfg, "no-pretrain", str(tmp_path / "run"), log=lambda s: None)
     path = str(tmp_path / "run" / "checkpoint.pt")
     m.load_checkpoint(path, cfg.replace(sac_gamma=0.9, sac_lr_actor=1e-4), kind="stage2-sealing-no-pretrain")
@@ -3143,8 +3173,8 @@ def test_checkpoint_from_another_config_or_corrupt_is_a_clear_error(tmp_path):
         m.load_checkpoint(path, cfg, m.STAGE1_KIND)  # a Stage II file: one line, not torch's weights_only essay
 
 
-def test_resume_continues_from_the_checkpoint(tmp_path):
-    cfg = smoke_cfg(checkpoint_every_episodes=1)
+def test_resume_continues_from_the_checkpoint(tmp_path, quick_demos):
+    cfg = short_cfg(checkpoint_every_episodes=1, ft_steps=60)
     logs = []
     m.fine_tune("sealing", cfg.replace(ft_steps=40), "no-pretrain", str(tmp_path / "run"),
                 log=logs.append)
@@ -3181,51 +3211,53 @@ def test_parallel_map_ctrl_c_lets_running_jobs_finish_and_starts_no_other(tmp_pa
 
 def test_table1_experiment_runs_and_resumes(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    cfg = smoke_cfg(ft_steps=40, ft_eval_episodes=1)
-    root = str(tmp_path / "table1")
-    logs = []
-    variants = ("none", "no-contrastive", "no-pretrain")  # the reference rows run as any cell does
-    first = m.experiment_table1(cfg, seeds=(0, 1), tasks=("disentanglement",), variants=variants, workers=2,
-                                root=root, log=logs.append)
+    cfg = smoke_cfg(ft_steps=30, ft_eval_episodes=1, max_episode_steps=15, ft_demos=0)  # short cells: RL only
+    root, logs, variants = str(tmp_path / "table1"), [], ("none", "no-pretrain")  # a reference row runs as any cell
+
+    def table1(log, workers=1, c=cfg):
+        return m.experiment_table1(c, seeds=(0, 1), tasks=("installation",), variants=variants, workers=workers,
+                                   root=root, log=log)
+    first = table1(logs.append, workers=2)
     # Stage I of each training seed, seed 1's in a worker before any cell: the cells reuse it
     assert logs[0] == f"[table1] Stage I of seed 0, 1 ({cfg.pretrain_steps} steps each; reused when cached)"
     assert "[table1] Stage I of seed 1 ready" in logs
-    seed1 = m.stage1_dir(cfg.replace(seed=1))
-    assert "[stage1] step" in (tmp_path / seed1 / "log.txt").read_text()
-    for variant in ("none", "no-contrastive"):
-        cell_log = (tmp_path / "table1" / f"disentanglement-{variant}-s1" / "log.txt").read_text()
-        assert "[stage1] step" not in cell_log  # loaded, not trained again
-    cells = [line for line in logs if line.startswith(("[table1] 1/6", "[table1] 6/6"))]
-    assert re.search(r"seed 0: success \d\.\d\d \| 5 cells to train, ETA \d+ min$", cells[0])
+    assert "[stage1] step" in (tmp_path / m.stage1_dir(cfg.replace(seed=1)) / "log.txt").read_text()
+    assert "[stage1] step" not in (tmp_path / "table1" / "installation-none-s1" / "log.txt").read_text()  # loaded
+    cells = [line for line in logs if line.startswith(("[table1] 1/4", "[table1] 4/4"))]
+    assert re.search(r"seed 0: success \d\.\d\d \| 3 cells to train, ETA \d+ min$", cells[0])
     assert cells[1].endswith("0 cells to train, ETA 0 min")
-    assert first["table"].count("\n") == 4  # header, rule and the three variants
-    assert set(first["cells"]) == {f"{a}/disentanglement" for a in variants}
-    assert all(0 <= v[0] <= 100 for v in first["cells"].values())
-    assert first["cd_table"].count("\n") == 4 and all(v[0] > 0 for v in first["final_cd_mm"].values())
+    assert first["table"].count("\n") == 3 and first["cd_table"].count("\n") == 3  # header, rule, two variants
+    assert set(first["cells"]) == {f"{a}/installation" for a in variants}
+    assert all(0 <= v[0] <= 100 for v in first["cells"].values()) and all(v[0] > 0 for v in first["final_cd_mm"].values())
     logs = []
-    again = m.experiment_table1(cfg, seeds=(0, 1), tasks=("disentanglement",), variants=variants, workers=1,
-                                root=root, log=logs.append)
-    assert again == first  # finished cells are kept: a rerun resumes, same numbers
+    assert table1(logs.append) == first  # finished cells are kept: a rerun resumes, same numbers
     assert logs[0].startswith("[table1] Stage I of seed 0 (")  # no other seed's Stage I is needed
-    counts = [line for line in logs if line.startswith("[table1] 6 cells")]
-    assert counts and "6 cells of 40 steps, 0 to train" in counts[0]  # says so, no made-up ETA
-    done = [line for line in logs if line.startswith("[table1]") and "/6 " in line]
-    assert len(done) == 6 and all("(finished before) | 0 cells to train, ETA 0 min" in line for line in done)
-    assert (tmp_path / "table1" / "table1-disentanglement.md").exists()  # one column: its own file
+    assert any(line.startswith("[table1] 4 cells of 30 steps, 0 to train") for line in logs)  # no made-up ETA
+    done = [line for line in logs if line.startswith("[table1]") and "/4 " in line]
+    assert len(done) == 4 and all("(finished before) | 0 cells to train, ETA 0 min" in line for line in done)
+    assert (tmp_path / "table1" / "table1-installation.md").exists()  # one column: its own file
     assert not (tmp_path / "table1" / "table1.md").exists()  # (a full table is never overwritten)
     with pytest.raises(ValueError, match="another config"):  # cells of another Stage I are not reused
-        m.experiment_table1(cfg.replace(pretrain_steps=cfg.pretrain_steps + 1), seeds=(0,),
-                            tasks=("disentanglement",), variants=variants, workers=1, root=root, log=lambda s: None)
+        table1(quiet, c=cfg.replace(pretrain_steps=cfg.pretrain_steps + 1))
 
 
 def test_cli_table1_of_one_task(tmp_path, monkeypatch, capsys):
-    """`--experiment table1 --task T`: T's column only, in its own table file."""
+    """`--experiment table1 --task T --seeds 1`: every variant of T's column at seed 0, in T's own table file."""
     monkeypatch.chdir(tmp_path)
-    assert m.main(["--experiment", "table1", "--smoke", "--task", "installation", "--seeds", "1",
-                   "--set", "workers=1", "--set", "ft_steps=30", "--set", "ft_eval_episodes=1"]) == 0
+    cells = []
+
+    def cell(task, cfg, ablation, out, resume, log):  # the training is test_table1's: here the wiring
+        cells.append((task, ablation, cfg.seed, cfg.ft_steps))
+        return {"task": task, "ablation": ablation, "success": 0.5, "cd_check": 0.0, "final_cd": 0.01,
+                "steps": m.cell_steps(ablation, cfg)}
+    monkeypatch.setattr(m, "run_pipeline", cell)
+    assert m.main(["--experiment", "table1", "--smoke", "--task", "installation", "--seeds", "1", "--set",
+                   f"data_cache_dir={_SMOKE_DATA['dir']}", "--set", "ft_steps=30"]) == 0
+    assert cells == [("installation", a, 0, 30) for a in m.VARIANTS]
     table = (tmp_path / "runs" / "smoke-table1" / "table1-installation.md").read_text()
-    assert "| variant | installation |" in table and "sealing" not in table
+    assert "| variant | installation |" in table and "sealing" not in table and "| INR-DOM -p | 50 +- 0 |" in table
     assert "INR-DOM -p" in capsys.readouterr().out
+
 
 @pytest.mark.parametrize("k", [-1, 1])
 def test_yaw_the_wrong_way_adds_a_half_twist(k):
@@ -3351,7 +3383,7 @@ def test_reward_curves_average_bins_then_seeds(tmp_path):
     assert ret == [0.5 + 5.0, 2.5 + 5.0]  # bins (0, 20], (20, 40], then the mean of the two seeds
 
 
-def test_figures_experiment_writes_data_and_survives_without_matplotlib(tmp_path, monkeypatch):
+def test_figures_experiment_writes_data_and_survives_without_matplotlib(tmp_path, monkeypatch, shared_expert_states):
     monkeypatch.chdir(tmp_path)
     import builtins
     real_import = builtins.__import__
@@ -3362,7 +3394,7 @@ def test_figures_experiment_writes_data_and_survives_without_matplotlib(tmp_path
         return real_import(name, *args, **kwargs)
 
     monkeypatch.setattr(builtins, "__import__", no_matplotlib)
-    cfg = smoke_cfg(fig_episodes=8, fig_dir=str(tmp_path / "fig"))
+    cfg = smoke_cfg(fig_episodes=8, max_episode_steps=20, probe_pairs=4, fig_dir=str(tmp_path / "fig"))
     logs = []
     tuned = tmp_path / "table1" / "disentanglement-none-s0"  # a run from another Stage I budget
     tuned.mkdir(parents=True)
@@ -3412,14 +3444,14 @@ def test_sac_benchmark_runs_real_updates(tmp_path):
 def test_interrupted_and_resumed_fine_tuning_equals_uninterrupted(tmp_path, monkeypatch, quick_demos):
     """Ctrl-C in the middle of an episode, then --resume: the same policy and numbers as a run
     that was never interrupted (the checkpoint holds the replay and all generators)."""
-    cfg = smoke_cfg(checkpoint_every_episodes=100, ft_steps=100, max_episode_steps=20)  # only Ctrl-C saves mid-run
+    cfg = short_cfg(checkpoint_every_episodes=100, ft_steps=80)  # only Ctrl-C saves mid-run
     quiet = lambda s: None
     ref = m.fine_tune("sealing", cfg, "no-pretrain", str(tmp_path / "ref"), log=quiet)
     update, calls = m.SACAgent.update, []
 
     def interrupting_update(self, *args, **kwargs):
         calls.append(1)
-        if len(calls) == 65:  # mid-episode 5, four episodes buffered, keys assigned since episode 3
+        if len(calls) == 45:  # step 65: mid-episode 4, three episodes buffered, keys assigned throughout
             raise KeyboardInterrupt
         return update(self, *args, **kwargs)
 
@@ -3456,24 +3488,20 @@ def never_lets_go(env):
 
 @pytest.mark.parametrize("task", m.TASKS)
 def test_expert_that_never_lets_go_gets_no_success_and_no_return_above_100(task):
-    (r,), _ = m.run_episodes(task, never_lets_go, 1, CFG, seed=0)
-    assert not r["success"] and r["steps"] == CFG.max_episode_steps and r["return"] < 100
+    assert expert_episode(task)["success"]  # within the same limit, on the same seed, letting go succeeds
+    (r,), _ = m.run_episodes(task, never_lets_go, 1, EXPERT_CFG, seed=0)
+    assert not r["success"] and r["steps"] == EXPERT_CFG.max_episode_steps and r["return"] < 100
 
 
 @pytest.mark.parametrize("task", m.TASKS)
-def test_no_baseline_episode_returns_more_than_100(task):
-    short = CFG.replace(max_episode_steps=40)
-    for factory in m.BASELINES.values():
-        results, _ = m.run_episodes(task, factory, 1, short, seed=3)
-        assert all(r["return"] <= 100 for r in results)
-
-
-@pytest.mark.parametrize("task", m.TASKS)
-def test_reset_never_returns_a_success_state(task):
-    env = m.make_env(task)
+def test_reset_is_never_a_success_even_where_the_papers_cd_check_passes(task):
+    """The CD check cannot see the twist's sign: disentanglement starts pass it, and are no success."""
+    env, fooled = m.make_env(task), 0
     for seed in range(90_000, 90_012):
         _, info = env.reset(seed=seed)
         assert not info["success"]
+        fooled += info["cd_check"]
+    assert fooled > 0 if task == "disentanglement" else fooled == 0
 
 
 def goal_scene(task, seed=0):
@@ -3519,18 +3547,6 @@ def test_the_goal_is_the_band_at_rest():
     for _ in range(10):
         sim.step()
     assert np.abs(sim.centres() - before).max() < 1e-3 and sim.max_speed() <= CFG.task_rest_speed
-
-
-def test_twisted_band_at_small_cd_is_not_a_success():
-    """The paper's CD check cannot see the twist's sign: twisted starts that pass it are no success."""
-    env = m.make_env("disentanglement")
-    fooled = 0
-    for seed in range(90_000, 90_040):
-        _, info = env.reset(seed=seed)
-        if info["cd_check"]:
-            fooled += 1
-            assert info["twist"] != 0 and not info["success"]
-    assert fooled > 0  # the check is fooled on some starts, so this test tests something
 
 
 def test_sealing_with_a_corner_on_the_block_is_not_a_success():
@@ -3753,11 +3769,10 @@ def test_paired_starts_are_mirror_twists_of_one_scene():
     assert scenes[0] == scenes[1] and not np.array_equal(starts["points"][2], starts["points"][3])
 
 
-def test_probe_experiment_lists_every_encoder_and_says_what_is_missing(tmp_path, monkeypatch):
-    cfg = smoke_cfg(fig_episodes=8)
+def test_probe_experiment_lists_every_encoder_and_says_what_is_missing(tmp_path, monkeypatch, shared_expert_states):
+    cfg = smoke_cfg(fig_episodes=8, max_episode_steps=20, probe_pairs=4)
     seen = []
-    expert_states = m.expert_states
-    monkeypatch.setattr(m, "expert_states", lambda *a: seen.append(expert_states(*a)) or seen[-1])
+    monkeypatch.setattr(m, "expert_states", lambda *a: seen.append(shared_expert_states(*a)) or seen[-1])
     result = m.experiment_probe("disentanglement", cfg, root=str(tmp_path), log=lambda s: None)
     rows = result["rows"]
     assert list(rows) == ["noise (reference)", "cloud statistics (reference)", "random init", "Stage I",

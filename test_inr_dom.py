@@ -19,11 +19,13 @@ import time
 from pathlib import Path
 
 import gymnasium
-import inr_dom as m
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from torch import nn
+
+import inr_dom as m
 from inr_dom import (
     Config,
     DepthCamera,
@@ -35,7 +37,6 @@ from inr_dom import (
     farthest_point_sampling,
     tube_sdf,
 )
-from torch import nn
 
 m.configure_runtime(m.Config(threads=1))  # before any torch math: MKL reads its mode at its first call
 CFG = m.Config(workers=1)  # serial unless a test asks for workers
@@ -733,21 +734,13 @@ def test_jaws_closed_against_a_wall_back_out_but_never_press_deeper():
     assert path[-1, 0] == pytest.approx(start[0] - 10 * CFG.v_max * CFG.dt)
 
 class FakeRobot:
+    """The callables RealRobotAdapter drives, on a simulated clock."""
+
     def __init__(self):
         self.t, self.sent, self.x = 0.0, [], np.array([0.0, 0.0, 0.1])
-
-    def clock(self):
-        return self.t
-
-    def sleep(self, s):
-        self.t += s
-
-    def send(self, v, w, close):
-        self.sent.append((self.t, np.array(v), np.array(w), close))
-
-    def state(self):
-        return self.x, np.array([0, 0, 0, 1.0]), np.zeros(3), np.zeros(3), 0.0
-
+        self.clock, self.sleep = (lambda: self.t), (lambda s: setattr(self, "t", self.t + s))
+        self.send = lambda v, w, close: self.sent.append((self.t, np.array(v), np.array(w), close))
+        self.state = lambda: (self.x, np.array([0, 0, 0, 1.0]), np.zeros(3), np.zeros(3), 0.0)
 def test_real_adapter_clamps_rate_and_watchdog():
     robot = FakeRobot()
     adapter = m.RealRobotAdapter(robot.send, robot.state, CFG, clock=robot.clock, sleep=robot.sleep)
@@ -811,7 +804,20 @@ def test_lobe_lifted_off_pole_and_put_back_keeps_twist(k):
     put_back_and_release(sim)
     assert sim.twist() == k and sim.events == 0
 
-@pytest.mark.parametrize("direction", [1, -1])
+@pytest.mark.parametrize("k, turn", [(0, 1), (0, -1), (1, 1), (-1, -1)])
+def test_a_turn_of_the_lifted_lobe_adds_a_half_twist_and_turning_back_leaves_no_crossing(k, turn):
+    """From T = k a turn adds one half twist (in k's own direction too: a real twist); turns back undo it, entries too."""
+    sim = looped_sim(k)
+    grasp_right_tip_and_lift(sim)
+    turn_lifting(sim, turn * math.pi)
+    assert sim.twist() == k + turn and sim.events == 1
+    assert k != 0 or len(sim.crossing_list()) == 1
+    for expected in range(k, -turn, -turn):  # back to 0, one half twist at a time
+        turn_lifting(sim, -turn * math.pi)
+        assert sim.twist() == expected
+    assert sim.events == 1 + abs(k + turn) and sim.crossing_list() == []
+    put_back_and_release(sim)
+    assert sim.twist() == 0
 def test_yaw_of_lifted_lobe_adds_one_half_twist_and_the_way_back_leaves_no_crossing(direction):
     sim = looped_sim(0)
     grasp_right_tip_and_lift(sim)
@@ -822,7 +828,7 @@ def test_yaw_of_lifted_lobe_adds_one_half_twist_and_the_way_back_leaves_no_cross
     put_back_and_release(sim)
     assert sim.twist() == 0
 
-@pytest.mark.parametrize("k", [-2, 1])  # both signs, one and two half twists (wrong_way below: the rest)
+@pytest.mark.parametrize("k", [-2, 1])  # both signs, one and two half twists (turning back above: the rest)
 def test_yaw_the_right_way_removes_half_twists_around_the_pole_moving_the_lifted_lobe_only(k):
     """The turn waits, and says why, while part of the lobe rests on the table, and runs once it is lifted, moving
     no resting particle; carried out beyond the pole and lowered, the lobe goes back around it."""
@@ -851,7 +857,6 @@ def test_yaw_the_right_way_removes_half_twists_around_the_pole_moving_the_lifted
     assert sim.twist() == 0 and sim.events == abs(k)
     assert all(abs(m.winding_number(sim.xy(), pole.center)) == 1 for pole in sim.obstacles)  # around both poles
 
-@pytest.mark.parametrize("k", [-1, 1])
 def test_yaw_the_wrong_way_adds_a_half_twist(k):
     """From T = k, a turn in k's own direction makes T = 2k (a real twist); two right turns undo it."""
     sim = looped_sim(k)
@@ -2485,13 +2490,12 @@ def test_evaluation_gives_the_same_results_with_one_and_two_workers():
     obs = {"proprio": np.array([0.3, -0.2], dtype=np.float32)}
     assert np.array_equal(m.GreedyPolicy(state_only)(None)(obs), state_only.act(obs, deterministic=True))
 
-def test_bc_and_privileged_rows_run_end_to_end(tmp_path, quick_demos):
+def test_the_bc_row_is_inr_doms_start_bit_for_bit_and_the_privileged_row_sees_the_true_state(tmp_path, monkeypatch, quick_demos):
+    """INR-DOM minus bc is what RL adds only if bc's networks are INR-DOM's at its first online step."""
     cfg = short_cfg(ft_steps=30, ft_demos=2)
     state = m.PointNetVAE(cfg).state_dict()
     bc = m.fine_tune("installation", cfg, "bc", str(tmp_path / "bc"), encoder_state=state, log=quiet)
     assert bc["steps"] == 0 and bc["updates"] == 0 and not (tmp_path / "bc" / "metrics.jsonl").exists()
-    kept = torch.load(tmp_path / "bc" / "checkpoint.pt", weights_only=False)["agent"]["modules"]["encoder"]
-    assert all(torch.equal(kept[f"phi.{k}"], v) for k, v in state.items())  # Stage I's: the critic's to train
     assert (tmp_path / "bc" / "test_episode.png").exists()
     logs = []
     run = m.fine_tune("installation", cfg, "privileged", str(tmp_path / "p"), log=logs.append)
@@ -2500,22 +2504,16 @@ def test_bc_and_privileged_rows_run_end_to_end(tmp_path, quick_demos):
     assert modules["actor"]["net.0.weight"].shape[1] == m.PROPRIO_DIM + 3 * cfg.privileged_nodes + 2  # s^p, true state
     assert any("behaviour-cloned start: 4 steps on 2 demonstrations" in line for line in logs)
 
-def test_the_bc_row_is_inr_doms_start_bit_for_bit(tmp_path, monkeypatch, quick_demos):
-    """INR-DOM minus bc is what RL adds only if bc's networks are INR-DOM's at its first online step."""
-    cfg = short_cfg(ft_steps=30, ft_demos=2)
-    state = m.PointNetVAE(cfg).state_dict()
-    m.fine_tune("installation", cfg, "bc", str(tmp_path / "bc"), encoder_state=state, log=quiet)
-
     def interrupted(self, action):
         raise KeyboardInterrupt
     monkeypatch.setattr(m.BandTaskEnv, "step", interrupted)  # INR-DOM saves its start and stops
     with pytest.raises(KeyboardInterrupt):
         m.fine_tune("installation", cfg, "none", str(tmp_path / "none"), encoder_state=state, log=quiet)
     bc, none = (torch.load(tmp_path / run / "checkpoint.pt", weights_only=False)["agent"]["modules"] for run in ("bc", "none"))
+    assert all(torch.equal(bc["encoder"][f"phi.{k}"], v) for k, v in state.items())  # Stage I's: the critic's to train
     assert none["actor"]["net.0.weight"].shape == bc["actor"]["net.0.weight"].shape
     for net in ("actor", "critic", "critic_target", "encoder"):
         assert all(torch.equal(bc[net][k], v) for k, v in none[net].items()), net
-
 def test_training_episodes_log_whether_they_grasped_the_band(tmp_path, monkeypatch, quick_demos):
     """By an agent acting as the expert does (it grasps within 20 steps) and one closing its jaws on nothing."""
     cfg, made, real = short_cfg(ft_steps=40, ft_demos=2, ft_bc_steps=0, ft_warmup=0), [], m.make_env
@@ -2558,10 +2556,11 @@ def test_fine_tuning_batches_take_their_demo_rows_from_the_demonstrations(tmp_pa
     demo_rows, online_rows = ({tuple(a) for a in seen[0]["actions"][rows]} for rows in (demo, ~demo))
     assert demo_rows <= expert and not demo_rows & warm_up and online_rows <= warm_up  # BC clones the expert
 
-def test_contrastive_and_no_contrastive_runs_see_the_same_rl_batches(tmp_path, monkeypatch, quick_demos):
+def test_contrastive_and_no_contrastive_runs_see_the_same_rl_batches_and_log_key_drift(tmp_path, monkeypatch, quick_demos):
     """Key sampling has its own generator: for one seed INR-DOM and -cl see the same demonstrations and RL batches until
     their buffers differ (the first post-warm-up episode ends at step 24: 9 updates sample the two warm-up episodes)."""
     seen, original = {}, m.sample_mixed
+    cfg = smoke_cfg(max_episode_steps=8, ft_steps=32, ft_warmup=16, ft_demos=2, ft_bc_steps=0)
 
     def recording(ablation):
         def sample(online, demos, batch, rng, fraction):
@@ -2572,31 +2571,17 @@ def test_contrastive_and_no_contrastive_runs_see_the_same_rl_batches(tmp_path, m
     for ablation in ("none", "no-contrastive"):
         seen[ablation] = []
         monkeypatch.setattr(m, "sample_mixed", recording(ablation))
-        cfg = smoke_cfg(max_episode_steps=8, ft_steps=24, ft_warmup=16, ft_demos=2, ft_bc_steps=0)
         m.fine_tune("installation", cfg, ablation, str(tmp_path / ablation), log=quiet, encoder_state=m.PointNetVAE(cfg).state_dict())
-    assert "infonce_loss" in metrics(tmp_path / "none")[-1]  # INR-DOM ran contrastive steps in between
-    assert len(seen["none"]) == len(seen["no-contrastive"]) == 9
-    for (n1, a1, p1), (n2, a2, p2) in zip(seen["none"], seen["no-contrastive"]):
+    assert [n for n, *_ in seen["none"]][:10] == [1] + [2] * 8 + [3]  # the 10th update: a third episode in
+    for (n1, a1, p1), (n2, a2, p2) in zip(seen["none"][:9], seen["no-contrastive"][:9], strict=True):
         assert n1 == n2 and np.array_equal(a1, a2) and np.array_equal(p1, p2)
-
-def test_fine_tuning_logs_key_drift_gradient_ratio_and_q_on_demos(tmp_path, quick_demos):
-    """The fields metrics.jsonl carries per episode; the demos' Monte-Carlo return is their discounted reward sum."""
-    cfg = smoke_cfg(max_episode_steps=8, ft_steps=32, ft_warmup=8, ft_demos=2, ft_bc_steps=0)
-    m.fine_tune("installation", cfg, "none", str(tmp_path / "run"), log=quiet, encoder_state=m.PointNetVAE(cfg).state_dict())
-    lines = metrics(tmp_path / "run")
+    lines = metrics(tmp_path / "none")  # the fields metrics.jsonl carries per episode
     assert np.isnan(lines[0]["key_drift"]) and all(0 <= x["key_drift"] <= 2 for x in lines[1:])
-    assert lines[1]["key_drift"] > 0  # the key encoder moved during an episode of updates
+    assert lines[2]["key_drift"] > 0  # the key encoder moved during an episode of updates
     last = lines[-1]
-    assert last["grad_ratio"] > 0 and last["grad_rl"] > 0 and last["grad_nce"] > 0  # episode means
+    assert last["grad_ratio"] > 0 and last["grad_rl"] > 0 and last["grad_nce"] > 0  # episode means: InfoNCE ran
     assert np.isfinite(last["q_demo"]) and np.isfinite(last["mc_demo"]) and last["mc_demo"] <= 100
-    np.testing.assert_allclose(m.discounted_returns(np.array([1.0, 0.0, 2.0]), 0.5), [1.5, 1.0, 2.0])
-
-def test_fine_tuning_stores_time_outs_as_not_terminal(tmp_path):
-    m.fine_tune("sealing", smoke_cfg(max_episode_steps=8, ft_steps=24, ft_warmup=24, ft_demos=0), "no-pretrain",
-                str(tmp_path / "run"), log=quiet)
-    episodes = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)["online"]["episodes"]
-    assert len(episodes) == 3 and all(len(e["terminated"]) == 8 and not np.asarray(e["terminated"]).any() for e in episodes)
-
+    np.testing.assert_allclose(m.discounted_returns(np.array([1.0, 0.0, 2.0]), 0.5), [1.5, 1.0, 2.0])  # MC return
 def test_ablations_and_fields_fine_tune_takes_as_given_are_checked_before_it_starts(tmp_path):
     """ema_update, info_nce, EpisodeReplay and sample_mixed do not check these: fine_tune does, before it starts."""
     with pytest.raises(ValueError, match="unknown ablation"):
@@ -2611,6 +2596,8 @@ def test_checkpoint_from_another_config_or_corrupt_is_a_clear_error(tmp_path):
     cfg, kind = short_cfg(ft_steps=20, ft_demos=0), "stage2-sealing-no-pretrain"
     m.fine_tune("sealing", cfg, "no-pretrain", str(tmp_path / "run"), log=quiet)
     path = str(tmp_path / "run" / "checkpoint.pt")
+    (episode,) = torch.load(path, weights_only=False)["online"]["episodes"]  # a time-out is stored as not terminal
+    assert len(episode["terminated"]) == 20 and not np.asarray(episode["terminated"]).any()
     m.load_checkpoint(path, cfg.replace(sac_gamma=0.9, sac_lr_actor=1e-4), kind=kind)
     with pytest.raises(ValueError, match="sac_hidden"):  # hyperparameters may change, the networks' shapes not
         m.load_checkpoint(path, cfg.replace(sac_hidden=(8,)), kind=kind)

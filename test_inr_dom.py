@@ -818,16 +818,6 @@ def test_a_turn_of_the_lifted_lobe_adds_a_half_twist_and_turning_back_leaves_no_
     assert sim.events == 1 + abs(k + turn) and sim.crossing_list() == []
     put_back_and_release(sim)
     assert sim.twist() == 0
-def test_yaw_of_lifted_lobe_adds_one_half_twist_and_the_way_back_leaves_no_crossing(direction):
-    sim = looped_sim(0)
-    grasp_right_tip_and_lift(sim)
-    turn_lifting(sim, direction * math.pi)
-    assert sim.twist() == direction and sim.events == 1 and len(sim.crossing_list()) == 1
-    turn_lifting(sim, -direction * math.pi)  # the other direction undoes it
-    assert sim.twist() == 0 and sim.events == 2 and sim.crossing_list() == []
-    put_back_and_release(sim)
-    assert sim.twist() == 0
-
 @pytest.mark.parametrize("k", [-2, 1])  # both signs, one and two half twists (turning back above: the rest)
 def test_yaw_the_right_way_removes_half_twists_around_the_pole_moving_the_lifted_lobe_only(k):
     """The turn waits, and says why, while part of the lobe rests on the table, and runs once it is lifted, moving
@@ -856,16 +846,6 @@ def test_yaw_the_right_way_removes_half_twists_around_the_pole_moving_the_lifted
     settle(sim)
     assert sim.twist() == 0 and sim.events == abs(k)
     assert all(abs(m.winding_number(sim.xy(), pole.center)) == 1 for pole in sim.obstacles)  # around both poles
-
-def test_yaw_the_wrong_way_adds_a_half_twist(k):
-    """From T = k, a turn in k's own direction makes T = 2k (a real twist); two right turns undo it."""
-    sim = looped_sim(k)
-    grasp_right_tip_and_lift(sim)
-    turn_lifting(sim, np.sign(k) * math.pi)
-    assert sim.twist() == 2 * k and sim.events == 1
-    for expected in (k, 0):
-        turn_lifting(sim, -np.sign(k) * math.pi)
-        assert sim.twist() == expected
 
 def test_a_yaw_that_cannot_fire_says_so_and_is_dropped_at_release():
     env = m.make_env("disentanglement")

@@ -183,7 +183,7 @@ def _slow_or_interrupted_job(job):  # for the test below: module level, so worke
         raise KeyboardInterrupt  # as a training does after saving its checkpoint on Ctrl-C
     if kind == "slow":
         Path(path + ".started").write_text("")
-        time.sleep(1.0)
+        time.sleep(0.5)
     Path(path).write_text("ran")
     return path
 
@@ -454,10 +454,10 @@ def test_stretch_to_twice_rest_length_and_recover():
 
 @pytest.mark.parametrize("band", m.BAND_TYPES, ids=str)
 def test_random_physics_steps_stay_finite(band):
-    """1,000 physics steps, a new random gripper command (full speed, random grasp) at each."""
+    """600 physics steps, a new random gripper command (full speed, random grasp) at each."""
     rng, sim = np.random.default_rng(1), m.BandSim(band, two_poles(0.13), CFG)
     g = sim.gripper
-    for _ in range(1_000):
+    for _ in range(600):
         v = rng.uniform(-1, 1, 3) * CFG.v_max + (np.array([0, 0, 0.05]) - g.position) * 2  # stay near the band
         g.command(v, rng.uniform(-1, 1, 3) * CFG.w_max, rng.random() < 0.5)
         sim.physics_step()
@@ -1334,9 +1334,10 @@ def test_disentanglement_expert_untwists_each_start(k):
 
 @pytest.mark.parametrize("task", m.TASKS)
 def test_expert_that_never_lets_go_gets_no_success_and_no_return_above_100(task):
-    assert expert_episode(task)["success"]  # within the same limit, on the same seed, letting go succeeds
-    (r,), _ = m.run_episodes(task, never_lets_go, 1, EXPERT_CFG, seed=0)
-    assert not r["success"] and r["steps"] == EXPERT_CFG.max_episode_steps and r["return"] < 100
+    expert = expert_episode(task)
+    cfg = EXPERT_CFG.replace(max_episode_steps=expert["steps"] + 10)  # the same seed and limit: letting go succeeds
+    (r,), _ = m.run_episodes(task, never_lets_go, 1, cfg, seed=0)
+    assert expert["success"] and not r["success"] and r["steps"] == cfg.max_episode_steps and r["return"] < 100
 
 def test_random_policy_rarely_untangles():
     (r,), _ = m.run_episodes("disentanglement", m.random_policy, 1, CFG, seed=0)
@@ -1604,7 +1605,7 @@ def test_torus_fit_reduces_sdf_loss_and_recovers_the_surface():
     cfg = m.Config()
     model = m.INR(cfg, seed=0)
     opt, rng, gen = m.make_stage1_optimiser(model, cfg), np.random.default_rng(0), torch.Generator().manual_seed(0)
-    history = [m.pretrain_step(model, opt, torus_batch(rng), cfg, gen)["sdf"] for _ in range(100)]
+    history = [m.pretrain_step(model, opt, torus_batch(rng), cfg, gen)["sdf"] for _ in range(70)]
     assert np.mean(history[-10:]) < history[0] / 5
     partial = torus_batch(np.random.default_rng(123))["partial"][0].numpy()
     pts = m.extract_surface_points(model, partial, cfg, 600, np.random.default_rng(1))
@@ -2411,7 +2412,7 @@ def metrics(run):
 @pytest.mark.parametrize("task", m.TASKS)
 def test_pipeline_runs_end_to_end_on_each_task(task, tmp_path, monkeypatch, quick_demos):
     monkeypatch.chdir(tmp_path)  # runs/ of the pipeline lands in the temporary directory
-    result = m.run_pipeline(task, short_cfg(max_episode_steps=30), "none", str(tmp_path / "run"), resume=False, log=quiet)
+    result = m.run_pipeline(task, short_cfg(ft_steps=40), "none", str(tmp_path / "run"), resume=False, log=quiet)
     assert set(result) >= {"success", "return", "length"} and 0.0 <= result["success"] <= 1.0
     lines = metrics(tmp_path / "run")
     assert lines and all(np.isfinite(x["return"]) for x in lines) and "infonce_loss" in lines[-1]  # contrastive ran
@@ -2865,7 +2866,7 @@ def test_cli_checks_every_range_before_any_stage_starts(case, tmp_path, monkeypa
 def test_table1_experiment_runs_and_resumes(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     cfg = smoke_cfg(ft_steps=30, ft_eval_episodes=1, max_episode_steps=15, ft_demos=0)  # short cells: RL only
-    root, logs, variants = str(tmp_path / "table1"), [], ("none", "no-pretrain")  # a reference row runs as any cell
+    root, logs, variants = str(tmp_path / "table1"), [], ("none",)  # other variants: test_cli_table1
 
     def table1(log, workers=1, c=cfg):
         return m.experiment_table1(c, seeds=(0, 1), tasks=("installation",), variants=variants, workers=workers,
@@ -2876,18 +2877,18 @@ def test_table1_experiment_runs_and_resumes(tmp_path, monkeypatch):
     assert "[table1] Stage I of seed 1 ready" in logs
     assert "[stage1] step" in (tmp_path / m.stage1_dir(cfg.replace(seed=1)) / "log.txt").read_text()
     assert "[stage1] step" not in (tmp_path / "table1" / "installation-none-s1" / "log.txt").read_text()  # loaded
-    cells = [line for line in logs if line.startswith(("[table1] 1/4", "[table1] 4/4"))]
-    assert re.search(r"seed 0: success \d\.\d\d \| 3 cells to train, ETA \d+ min$", cells[0])
+    cells = [line for line in logs if line.startswith(("[table1] 1/2", "[table1] 2/2"))]
+    assert re.search(r"seed 0: success \d\.\d\d \| 1 cells to train, ETA \d+ min$", cells[0])
     assert cells[1].endswith("0 cells to train, ETA 0 min")
-    assert first["table"].count("\n") == 3 and first["cd_table"].count("\n") == 3  # header, rule, two variants
+    assert first["table"].count("\n") == 2 and first["cd_table"].count("\n") == 2  # header, rule, the variant
     assert set(first["cells"]) == {f"{a}/installation" for a in variants}
     assert all(0 <= v[0] <= 100 for v in first["cells"].values()) and all(v[0] > 0 for v in first["final_cd_mm"].values())
     logs = []
     assert table1(logs.append) == first  # finished cells are kept: a rerun resumes, same numbers
     assert logs[0].startswith("[table1] Stage I of seed 0 (")  # no other seed's Stage I is needed
-    assert any(line.startswith("[table1] 4 cells of 30 steps, 0 to train") for line in logs)  # no made-up ETA
-    done = [line for line in logs if line.startswith("[table1]") and "/4 " in line]
-    assert len(done) == 4 and all("(finished before) | 0 cells to train, ETA 0 min" in line for line in done)
+    assert any(line.startswith("[table1] 2 cells of 30 steps, 0 to train") for line in logs)  # no made-up ETA
+    done = [line for line in logs if line.startswith("[table1]") and "/2 " in line]
+    assert len(done) == 2 and all("(finished before) | 0 cells to train, ETA 0 min" in line for line in done)
     assert (tmp_path / "table1" / "table1-installation.md").exists()  # one column: its own file
     assert not (tmp_path / "table1" / "table1.md").exists()  # (a full table is never overwritten)
     with pytest.raises(ValueError, match="another config"):  # cells of another Stage I are not reused

@@ -122,7 +122,8 @@ def quick_demos(monkeypatch):
 
 def test_config_replace_keeps_paper_overrides_and_rejects_unknown_fields():
     paper = m.Config.paper(n_z=64)
-    assert (paper.siren_width, paper.encoder_widths[-1], paper.n_points, paper.data_pairs_per_type) == (128, 1024, 1024, 10_000)
+    assert (paper.siren_width, paper.encoder_widths[-1], paper.n_points) == (128, 1024, 1024)
+    assert paper.data_pairs_per_type == 10_000
     assert dataclasses.replace(paper, lambda_skel=0.0).lambda_skel == 0.0  # the "no L_skel" ablation
     assert paper.replace(lambda_skel=0.0).siren_width == 128
     with pytest.raises(ValueError, match="unknown config field"):
@@ -150,7 +151,7 @@ def test_device_setting_resolves_or_says_why_not():
             m.resolve_device(CFG.replace(device="cuda"))
 
 def test_sac_and_stage1_steps_give_the_same_bits_on_one_and_two_torch_threads():
-    """configure_runtime's strict MKL mode: equal bits across thread counts at the default sizes (where MKL splits sums)."""
+    """configure_runtime's strict MKL mode: equal bits on any thread count, at sizes where MKL splits sums."""
     def after_updates(threads):
         torch.set_num_threads(threads)
         rng = np.random.default_rng(0)
@@ -273,9 +274,11 @@ def test_segment_intersections_against_brute_force():
         if m.cyclic_distance(i, j, n) > 1:  # brute force: dense samples of each segment change side of the other
             p, q, r, s = xy[i], xy[(i + 1) % n], xy[j], xy[(j + 1) % n]
             side, side2 = m.cross2(s - r, p + t * (q - p) - r), m.cross2(q - p, r + t * (s - r) - p)
-            assert ((i, j) in found) == (np.sign(side[0]) != np.sign(side[-1]) and np.sign(side2[0]) != np.sign(side2[-1]))
+            crosses = np.sign(side[0]) != np.sign(side[-1]) and np.sign(side2[0]) != np.sign(side2[-1])
+            assert ((i, j) in found) == crosses
     for i, j, s_, t_ in zip(a, b, ta, tb):  # the parameters give the same point on both segments
-        np.testing.assert_allclose(xy[i] + s_ * (xy[(i + 1) % n] - xy[i]), xy[j] + t_ * (xy[(j + 1) % n] - xy[j]), atol=1e-12)
+        point = xy[i] + s_ * (xy[(i + 1) % n] - xy[i])
+        np.testing.assert_allclose(point, xy[j] + t_ * (xy[(j + 1) % n] - xy[j]), atol=1e-12)
 
 def test_winding_number():
     square = np.array([[0, 0], [1, 0], [1, 1], [0, 1.0]])
@@ -312,7 +315,7 @@ def test_chamfer_and_emd_match_brute_force():
     d = np.linalg.norm(a[:, None] - b[None], axis=-1)
     assert chamfer_distance(a, b) == pytest.approx(0.5 * (d.min(1).mean() + d.min(0).mean()), abs=1e-12)
     a5, b5 = rng.random((5, 3)), rng.random((5, 3))
-    brute = min(np.mean([np.linalg.norm(a5[i] - b5[j]) for i, j in enumerate(perm)]) for perm in itertools.permutations(range(5)))
+    brute = min(np.linalg.norm(a5 - b5[list(perm)], axis=1).mean() for perm in itertools.permutations(range(5)))
     assert earth_movers_distance(a5, b5) == pytest.approx(brute, abs=1e-12)
     assert chamfer_distance(a5, a5) == 0.0 and earth_movers_distance(a5, a5) == 0.0
     for x, y in (rng.random((2, 20, 3)) for _ in range(5)):
@@ -357,7 +360,8 @@ def test_complete_cloud_is_uniform_by_area():
     phi = 2 * np.pi * np.arange(n) / n
     p, _ = complete_cloud(np.stack([big * np.cos(phi), big * np.sin(phi), np.full(n, r)], axis=1), r, 20000,
                           np.random.default_rng(7))
-    assert (np.hypot(p[:, 0], p[:, 1]) > big).mean() == pytest.approx((np.pi * big + 2 * r) / (2 * np.pi * big), abs=0.012)
+    outer = (np.hypot(p[:, 0], p[:, 1]) > big).mean()
+    assert outer == pytest.approx((np.pi * big + 2 * r) / (2 * np.pi * big), abs=0.012)
 
 
 # ==================================================================================================
@@ -531,7 +535,8 @@ def test_a_rounded_rim_tips_off_a_particle_past_its_edge_and_a_square_one_holds_
     i = int(np.argmin(ring_xy[:, 0]))
     ring_xy[:, 0] += 0.03 + 0.5 * r - ring_xy[i, 0]
     cyl = m.Obstacle("cylinder", (0.0, 0.0), radius=0.03, z_top=0.03, rounded_rim=rounded)
-    sim = m.BandSim(band, [cyl], CFG, centres=np.column_stack([ring_xy, np.where(cyl.footprint_distance(ring_xy) < r, 0.03 + r, r)]))
+    z = np.where(cyl.footprint_distance(ring_xy) < r, 0.03 + r, r)  # overlapping particles rest on the top
+    sim = m.BandSim(band, [cyl], CFG, centres=np.column_stack([ring_xy, z]))
     for _ in range(40):
         sim.physics_step()
     d = cyl.footprint_distance(sim.xy()[i:i + 1])[0]
@@ -1103,7 +1108,8 @@ def test_true_state_is_the_resampled_band_its_twist_and_the_grasp():
     env.reset(seed=0, options={"half_twists": -2})
     state = env.true_state()
     assert state.shape == (3 * CFG.privileged_nodes + 2,) and state.dtype == np.float32
-    np.testing.assert_allclose(state[:-2], m.resample_closed_polyline(env.sim.centres(), CFG.privileged_nodes).ravel(), atol=1e-7)
+    nodes = m.resample_closed_polyline(env.sim.centres(), CFG.privileged_nodes)
+    np.testing.assert_allclose(state[:-2], nodes.ravel(), atol=1e-7)
     assert state[-2] == -2 and state[-1] == 0.0
     env.sim.held[3] = True
     assert env.true_state()[-1] == 1.0
@@ -1157,7 +1163,8 @@ def test_a_guard_charges_the_worse_of_its_cd_and_the_starts_for_every_step_left(
     _, reward, terminated, truncated, info = env.step(idle)
     assert terminated and not truncated and not info["success"] and info["cd"] != info0["cd"]
     assert reward == pytest.approx(-100.0 - cfg.reward_alpha * max(info["cd"], info0["cd"]) * (10 - 4 + 1), rel=1e-12)
-    assert m.reward_guard(0.002, 0.001, 100.0, 7) == m.reward_guard(0.001, 0.002, 100.0, 7) == pytest.approx(-100 - 100 * 0.002 * 7)
+    for cd, cd_start in ((0.002, 0.001), (0.001, 0.002)):
+        assert m.reward_guard(cd, cd_start, 100.0, 7) == pytest.approx(-100 - 100 * 0.002 * 7)
 
 @pytest.mark.parametrize("ending", ["success", "guard", "time limit"])
 def test_a_step_after_the_episode_ended_raises_until_reset(ending):
@@ -1356,7 +1363,8 @@ def test_do_nothing_baseline_keeps_the_jaws_open_and_still():
 def test_tearing_returns_less_than_doing_nothing_and_no_baseline_more_than_100(task):
     """The tear baseline overstretches the band: its return is below doing nothing's on the same seed (a guard that
     only stopped the per-step CD paid it to break the band); even the expert's success pays <= 100."""
-    seed, cfg = {"sealing": 90_004, "installation": 90_004, "disentanglement": 90_001}[task], CFG.replace(max_episode_steps=60)
+    seed = {"sealing": 90_004, "installation": 90_004, "disentanglement": 90_001}[task]
+    cfg = CFG.replace(max_episode_steps=60)
     (tear,), _ = m.run_episodes(task, m.TearPolicy, 1, cfg, seed=seed)
     assert tear["truncation"].startswith("overstretch") and tear["steps"] < 60
     (idle,), _ = m.run_episodes(task, m.do_nothing_policy, 1, cfg, seed=seed)
@@ -1451,7 +1459,8 @@ def test_generated_siren_starts_at_siren_init():
     cfg = m.Config()
     w, n_in, theta0 = cfg.siren_width, 3 + cfg.n_z, m.HyperNetwork(cfg).out.bias.detach()
     (W1, b1), (W2, b2), (W3, _), (W4, _) = m.split_theta(theta0[None], m.siren_layer_shapes(cfg))
-    for W, bound in ((W1[0, :, :3], 1 / 3), (W1[0, :, 3:], 1 / n_in), *((W, math.sqrt(6 / w) / cfg.siren_omega) for W in (W2, W3, W4))):
+    hidden = math.sqrt(6 / w) / cfg.siren_omega
+    for W, bound in ((W1[0, :, :3], 1 / 3), (W1[0, :, 3:], 1 / n_in), (W2, hidden), (W3, hidden), (W4, hidden)):
         assert 0.9 * bound < W.abs().max() <= bound
     assert b1.abs().max() <= 1 / math.sqrt(n_in) and b2.abs().max() <= 1 / math.sqrt(w)
     # theta = bias + 1e-2 Kaiming(W) h: for band-sized clouds (+-0.3 normalised) the generated weights stay within
@@ -1490,7 +1499,7 @@ def test_batched_siren_equals_per_shape_loop():
     out = siren(x, z, theta)
     assert out.shape == (B, Q, 1)
     for b in range(B):  # plain loop: unpack theta by hand, F.linear layer by layer
-        h, k, shapes = torch.cat([x[b], z[b].expand(Q, cfg.n_z)], dim=1), 0, [(16, 3 + cfg.n_z), (16, 16), (16, 16), (1, 16)]
+        h, k, shapes = torch.cat([x[b], z[b].expand(Q, cfg.n_z)], dim=1), 0, [(16, 67), (16, 16), (16, 16), (1, 16)]
         for i, (o, n) in enumerate(shapes):
             h = F.linear(h, theta[b, k:k + o * n].reshape(o, n), theta[b, k + o * n:k + o * n + o])
             k += o * n + o
@@ -1557,7 +1566,8 @@ def test_loss_sdf_matches_hand_computation():
     total = float(loss_sdf(f_s, g_s, normals, f_o, g_o, m.Config()).detach())
     assert total == pytest.approx(50 + 450 + 50 + 50 * (1 + math.exp(-1.0)))
     unit, triple = torch.tensor([[[1.0, 0.0, 0.0]] * 2]), torch.tensor([[[0.0, 3.0, 0.0]] * 6])  # eikonal: all queries
-    terms = m.sdf_loss_terms(torch.zeros(1, 2, 1), unit, unit, torch.ones(1, 6, 1), triple, CFG.replace(sdf_w_eikonal=1.0))
+    cfg = CFG.replace(sdf_w_eikonal=1.0)
+    terms = m.sdf_loss_terms(torch.zeros(1, 2, 1), unit, unit, torch.ones(1, 6, 1), triple, cfg)
     assert terms["sdf_eikonal"].item() == pytest.approx((0 * 2 + 2 * 6) / 8)
 
 def test_loss_sdf_vanishes_for_exact_sdf_far_off_surface():
@@ -1569,15 +1579,17 @@ def test_loss_sdf_vanishes_for_exact_sdf_far_off_surface():
 
 def test_loss_skel_kl_weight_cns_and_total_match_hand_computation():
     cfg = m.Config(skel_eps=1e-3)
-    assert float(m.loss_skel(torch.tensor([[[2.0], [-1.0]]]), cfg)) == pytest.approx(-(math.log(2.0) + math.log(1e-3)) / 2)
+    skel = float(m.loss_skel(torch.tensor([[[2.0], [-1.0]]]), cfg))
+    assert skel == pytest.approx(-(math.log(2.0) + math.log(1e-3)) / 2)
     x = random_points(5, 0.2, 1.0, 3)
-    assert float(m.loss_skel(laplacian((x ** 2).sum(-1, keepdim=True), x), cfg).detach()) == pytest.approx(-math.log(6.0))
+    skel = float(m.loss_skel(laplacian((x ** 2).sum(-1, keepdim=True), x), cfg).detach())  # Laplacian 6
+    assert skel == pytest.approx(-math.log(6.0))
     assert float(m.loss_kl(torch.zeros(3, 64), torch.zeros(3, 64))) == 0.0
     mu, logvar = torch.tensor([[1.0, 0.0], [0.0, 0.0]]), torch.tensor([[0.0, math.log(2.0)], [0.0, 0.0]])
     # row 0: 0.5 * 1 + (-0.5) * (log 2 + 1 - 2); row 1: 0; averaged over the batch
     assert float(m.loss_kl(mu, logvar)) == pytest.approx((0.5 - 0.5 * (math.log(2.0) - 1.0)) / 2)
-    assert float(m.loss_weight(torch.tensor([[1.0, 2.0], [3.0, 4.0]]))) == pytest.approx(((1 + 4) / 2 + (9 + 16) / 2) / 2)
-    assert float(m.loss_cns(torch.tensor([[1.0, 1.0, 0.0, 0.0]]), torch.tensor([[0.0, 0.0, 0.0, 2.0]]))) == pytest.approx(6 / 4)
+    assert float(m.loss_weight(torch.tensor([[1.0, 2.0], [3.0, 4.0]]))) == pytest.approx((2.5 + 12.5) / 2)
+    assert float(m.loss_cns(torch.tensor([[1.0, 1, 0, 0]]), torch.tensor([[0.0, 0, 0, 2]]))) == pytest.approx(6 / 4)
     cfg = m.Config(lambda_skel=2.0, lambda_kl=3.0, lambda_weight=5.0, lambda_cns=7.0)
     parts = [torch.tensor(v) for v in (1.0, 10.0, 100.0, 1000.0, 10000.0)]
     assert float(m.total_loss(*parts, cfg)) == pytest.approx(1 + 20 + 300 + 5000 + 70000)
@@ -1589,7 +1601,7 @@ def test_stage1_losses_assemble_eq2_and_detach_the_complete_embedding():
     out = m.stage1_losses(model, batch, cfg, torch.Generator().manual_seed(0))
     torch.testing.assert_close(out["total"], out["sdf"] + cfg.lambda_skel * out["skel"] + cfg.lambda_kl * out["kl"]
                                + cfg.lambda_weight * out["weight"] + cfg.lambda_cns * out["cns"])
-    torch.testing.assert_close(out["sdf"], sum(out[k] for k in ("sdf_eikonal", "sdf_value", "sdf_normal", "sdf_offsurface")))
+    torch.testing.assert_close(out["sdf"], sum(out[f"sdf_{k}"] for k in ("eikonal", "value", "normal", "offsurface")))
     assert float(m.stage1_losses(model, {**batch, "complete": batch["partial"]}, cfg)["cns"].detach()) == 0.0
     # z_bar is detached: d L_cns / d phi flows only through mu(partial) = (2 / N_z)(mu - z_bar) dmu/dphi
     model.zero_grad()
@@ -1598,7 +1610,8 @@ def test_stage1_losses_assemble_eq2_and_detach_the_complete_embedding():
         h = batch["partial"]
         for layer in model.encoder.shared:
             h = torch.relu(layer(h))
-        expected = (2.0 / cfg.n_z) * (model.embed(batch["partial"]) - model.embed(batch["complete"])).T @ h.max(dim=1).values
+        gap = model.embed(batch["partial"]) - model.embed(batch["complete"])
+        expected = (2.0 / cfg.n_z) * gap.T @ h.max(dim=1).values
     torch.testing.assert_close(model.encoder.mu_head.weight.grad, expected)
 
 def test_torus_fit_reduces_sdf_loss_and_recovers_the_surface():
@@ -1681,8 +1694,9 @@ def test_dataset_shapes_and_geometry(data):
         assert np.abs(tube_sdf(complete, c, r)).max() < 1e-9
         np.testing.assert_allclose(tube_sdf(data["medial"][i], c, r), -r, atol=1e-12)
         np.testing.assert_allclose(np.linalg.norm(data["normals"][i], axis=1), 1.0, atol=1e-12)
-        np.testing.assert_allclose(central_gradient(lambda x, c=c: tube_sdf(x, c, r), complete, 1e-6), data["normals"][i], atol=1e-4)
-        assert np.linalg.norm(data["complete_np"][i][:, None] - complete[None], axis=2).min(axis=1).max() == 0.0  # FPS subset
+        grad = central_gradient(lambda x, c=c: tube_sdf(x, c, r), complete, 1e-6)
+        np.testing.assert_allclose(grad, data["normals"][i], atol=1e-4)  # normals = the SDF's gradient
+        assert cKDTree(complete).query(data["complete_np"][i])[0].max() == 0.0  # the FPS subset: complete-cloud points
         assert (complete >= lo).all() and (complete <= hi).all()
         n_frame = round(cfg.data_uniform_frame_fraction * cfg.data_n_uniform)
         assert (u[n_frame:] >= lo).all() and (u[n_frame:] <= hi).all()
@@ -1723,7 +1737,8 @@ def test_cache_loads_and_a_changed_field_regenerates(tmp_path, monkeypatch):
     assert len(list(tmp_path.glob("*.npz"))) == 3
     path = next(p for p in tmp_path.glob("*.npz") if m.dataset_cache_key(BAND, cfg, 2, 0)[1] in p.name)
     path.write_bytes(b"not an npz")  # a corrupt cache file is regenerated, not trusted
-    assert np.array_equal(m.load_or_generate_dataset(BAND, cfg, log=None)["partial"], first["partial"]) and len(calls) == 4
+    again = m.load_or_generate_dataset(BAND, cfg, log=None)
+    assert np.array_equal(again["partial"], first["partial"]) and len(calls) == 4
 
 
 # ==================================================================================================
@@ -1758,7 +1773,8 @@ def test_stage1_learning_rate_follows_the_cosine_schedule(cache, data, tmp_path,
     assert [m.stage1_learning_rate(cfg, k, 8) for k in (0, 4, 8)] == pytest.approx([1e-3, 5e-4, 0.0], abs=1e-12)
     assert m.stage1_learning_rate(cfg.replace(stage1_lr_schedule="constant"), 7, 8) == 1e-3
     real, seen = m.pretrain_step, []
-    monkeypatch.setattr(m, "pretrain_step", lambda model, opt, *a, **kw: seen.append(opt.param_groups[0]["lr"]) or real(model, opt, *a, **kw))
+    record = lambda model, opt, *a, **kw: seen.append(opt.param_groups[0]["lr"]) or real(model, opt, *a, **kw)
+    monkeypatch.setattr(m, "pretrain_step", record)
     m.pretrain(cfg, [BAND], tmp_path / "cos", steps=6, seed=0, log=quiet)  # the rate Adam used
     assert seen == pytest.approx([1e-3 * (1 + math.cos(math.pi * k / 6)) / 2 for k in range(6)])
     with pytest.raises(ValueError, match="stage1_lr_schedule must be one of"):
@@ -1805,10 +1821,10 @@ def test_checkpoint_of_another_config_or_corrupt_raises_value_error(cache, data,
         m.pretrain(cfg.replace(siren_width=8), [BAND], tmp_path, steps=4, seed=0, log=quiet)
     with pytest.raises(ValueError, match="seed: checkpoint 0, now 1"):
         m.pretrain(cfg, [BAND], tmp_path, steps=4, seed=1, log=quiet)
-    m.pretrain(cfg.replace(pretrain_log_every=2), [BAND], tmp_path, steps=3, seed=0, log=quiet)  # cadence, budget: resumes
-    m.pretrain(cfg.replace(sac_gamma=0.5, ft_steps=7), [BAND], tmp_path, steps=3, seed=0, log=quiet)  # Stage II fields too
+    for change in ({"pretrain_log_every": 2}, {"sac_gamma": 0.5, "ft_steps": 7}):  # cadence, budget, Stage II: resume
+        m.pretrain(cfg.replace(**change), [BAND], tmp_path, steps=3, seed=0, log=quiet)
     path = tmp_path / m.CHECKPOINT_NAME
-    for content, match in ((path.read_bytes()[:100], "unreadable"), (b"\x00garbage" * 10, "unreadable"), (None, "not an")):
+    for content, match in ((path.read_bytes()[:100], "unreadable"), (b"\x00garbage" * 9, "unreadable"), (None, "not an")):
         if content is None:
             torch.save({"something": 1}, path)
         else:
@@ -1822,13 +1838,15 @@ def test_checkpoint_of_another_config_or_corrupt_raises_value_error(cache, data,
 # ==================================================================================================
 
 def test_copy_input_baseline_equals_direct_computation(data):
-    ev = m.evaluate_reconstruction(None, data, tiny_data_cfg("unused", eval_points=16, n_complete=64), n_samples=0, seed=4)
+    ev = m.evaluate_reconstruction(None, data, tiny_data_cfg("unused", eval_points=16), n_samples=0, seed=4)
     assert ev["n"] == 4
     for i in range(4):  # target: a random subset; the scored sets: FPS-reduced to 16 points
         perm = np.random.default_rng([4, i]).permutation(64)
         target, rest = data["complete"][i][perm[:16]], data["complete"][i][perm[16:]]
-        perfect, copy_ = rest[farthest_point_sampling(rest, 16)], data["partial"][i][farthest_point_sampling(data["partial"][i], 16)]
-        assert (ev["copy_cd_each"][i], ev["copy_emd_each"][i]) == (chamfer_distance(copy_, target), earth_movers_distance(copy_, target))
+        perfect, seen = rest[farthest_point_sampling(rest, 16)], data["partial"][i]
+        seen = seen[farthest_point_sampling(seen, 16)]
+        assert ev["copy_cd_each"][i] == chamfer_distance(seen, target)
+        assert ev["copy_emd_each"][i] == earth_movers_distance(seen, target)
         assert ev["perfect_cd_each"][i] == chamfer_distance(perfect, target)  # the metric's resolution
         assert ev["perfect_emd_each"][i] == earth_movers_distance(perfect, target)
     assert 0 < ev["perfect_cd"] < ev["copy_cd"] == pytest.approx(np.mean(ev["copy_cd_each"]))  # a 2nd sample beats half
@@ -1847,11 +1865,13 @@ def test_perfect_reconstruction_scores_zero(data, monkeypatch):
               for p, c in zip(data["partial"], data["complete_np"])}
     monkeypatch.setattr(m, "extract_surface_points", lambda model, partial, c, n, rng: m.normalise_frame(
         lookup[np.asarray(partial).tobytes()], c.frame_center, c.frame_half_size))
-    ev = m.evaluate_reconstruction(object(), {"partial": data["partial"], "complete": data["complete_np"]}, cfg, n_samples=0)
+    small = {"partial": data["partial"], "complete": data["complete_np"]}
+    ev = m.evaluate_reconstruction(object(), small, cfg, n_samples=0)
     assert ev["failed"] == 0 and ev["cd"] < 1e-12 and ev["emd"] < 1e-12 and ev["copy_cd"] > 1e-3  # the floor is far off
 
 def test_extraction_retries_with_more_candidates(data, monkeypatch):
-    cfg, small, tried = tiny_data_cfg("unused", eval_points=32), {"partial": data["partial"], "complete": data["complete_np"]}, []
+    cfg, tried = tiny_data_cfg("unused", eval_points=32), []
+    small = {"partial": data["partial"], "complete": data["complete_np"]}
 
     def needs_16x(model, partial, cfg_, n, rng):
         tried.append(cfg_.extract_candidates)
@@ -1873,7 +1893,8 @@ def test_leave_one_out_table(cache, tmp_path):
     assert [r["band"] for r in res["rows"]] == ["ID10-CSD2", "ID6-CSD1"]
     lines = res["table"].strip().splitlines()
     assert lines[0].startswith("| held-out type | INR-DOM CD") and len(lines) == 2 + 2 + 1
-    assert lines[-1].startswith("| **mean** |") and f"{1e3 * np.mean([r['copy_cd'] for r in res['rows']]):.2f}" in lines[-1]
+    mean_copy = np.mean([r["copy_cd"] for r in res["rows"]])
+    assert lines[-1].startswith("| **mean** |") and f"{1e3 * mean_copy:.2f}" in lines[-1]
     assert json.loads(json.dumps(res["rows"], default=float))  # plain numbers, CLI-printable
     for b in LOO_TYPES:  # each fold trained both variants on the other type only
         for variant in ("full", "noskel"):
@@ -1894,7 +1915,7 @@ def test_leave_one_out_folds_are_keyed_by_the_stage1_config(cache, tmp_path):
 
 def test_leave_one_out_in_two_worker_processes_matches_one(cache, tmp_path):
     cfg = tiny_data_cfg(cache, data_pairs_per_type=2, eval_extract_attempts=1)
-    one = m.leave_one_out(cfg, LOO_TYPES, steps=2, seed=0, out_dir=tmp_path / "one", log=quiet)  # on one thread, as a worker
+    one = m.leave_one_out(cfg, LOO_TYPES, steps=2, seed=0, out_dir=tmp_path / "one", log=quiet)  # one thread, as a worker
     two = m.leave_one_out(cfg, LOO_TYPES, steps=2, seed=0, out_dir=tmp_path / "two", workers=2, log=quiet)
     for a, b in zip(one["rows"], two["rows"], strict=True):
         assert a.keys() == b.keys()
@@ -1923,7 +1944,8 @@ class TinyPointNet(nn.Module):
 
     def __init__(self, n_z: int, vae: bool = False):
         super().__init__()
-        self.point_mlp, self.head, self.vae = nn.Sequential(nn.Linear(3, 32), nn.ReLU(), nn.Linear(32, 32)), nn.Linear(32, n_z), vae
+        self.point_mlp = nn.Sequential(nn.Linear(3, 32), nn.ReLU(), nn.Linear(32, 32))
+        self.head, self.vae = nn.Linear(32, n_z), vae
 
     def forward(self, points):  # (B, N_p, 3)
         mu = self.head(self.point_mlp(points).max(dim=1).values)  # (B, N_z)
@@ -1947,7 +1969,8 @@ class PointMass:
 def random_episode(rng, T, n_points=16, action_dim=2, proprio_dim=14):
     """A drifting random cloud: the embedding sequence changes smoothly over time."""
     base, drift = rng.normal(size=(n_points, 3)), np.cumsum(rng.normal(scale=0.3, size=(T + 1, 1, 3)), axis=0)
-    return {"proprio": rng.normal(size=(T + 1, proprio_dim)).astype(np.float32), "points": (base[None] + drift).astype(np.float32),
+    return {"proprio": rng.normal(size=(T + 1, proprio_dim)).astype(np.float32),
+            "points": (base[None] + drift).astype(np.float32),
             "actions": rng.uniform(-1, 1, size=(T, action_dim)).astype(np.float32),
             "rewards": rng.normal(size=T).astype(np.float32), "terminated": np.zeros(T, dtype=bool)}
 
@@ -1969,7 +1992,8 @@ def brute_force_dtw(a, b):
     def walk(i, j):
         if (i, j) == (len(a) - 1, len(b) - 1):
             return c[i, j]
-        return c[i, j] + min(walk(i + di, j + dj) for di, dj in ((1, 0), (0, 1), (1, 1)) if i + di < len(a) and j + dj < len(b))
+        moves = [(i + di, j + dj) for di, dj in ((1, 0), (0, 1), (1, 1)) if i + di < len(a) and j + dj < len(b)]
+        return c[i, j] + min(walk(*move) for move in moves)
     return walk(0, 0)
 
 def test_dtw_matches_brute_force_over_monotone_paths():
@@ -1998,9 +2022,10 @@ def test_info_nce_matches_hand_computation_and_prefers_the_true_positive():
     for b in range(B):
         pos = np.exp(unit(q[b]) @ unit(kp[b]) / tau)
         expected += -np.log(pos / (pos + sum(np.exp(unit(q[b]) @ unit(kn[b, k]) / tau) for k in range(K)))) / B
-    assert m.info_nce(torch.tensor(q), torch.tensor(kp), torch.tensor(kn), tau).item() == pytest.approx(expected, rel=1e-12)
+    got = m.info_nce(torch.tensor(q), torch.tensor(kp), torch.tensor(kn), tau)
+    assert got.item() == pytest.approx(expected, rel=1e-12)
     g = torch.Generator().manual_seed(2)
-    q, kn, random_pos = torch.randn(16, 8, generator=g), torch.randn(16, 10, 8, generator=g), torch.randn(16, 8, generator=g)
+    q, kn, random_pos = (torch.randn(*shape, generator=g) for shape in ((16, 8), (16, 10, 8), (16, 8)))
     assert m.info_nce(q, q.clone(), kn, 0.1) < m.info_nce(q, random_pos, kn, 0.1)
 
 def test_ema_moves_key_by_exactly_one_minus_m_of_gap():
@@ -2015,7 +2040,8 @@ def test_ema_moves_key_by_exactly_one_minus_m_of_gap():
     old = {n: p.detach().clone() for n, p in key.named_parameters()}
     m.ema_update(key, net, 0.9)
     for name, p in net.named_parameters():
-        torch.testing.assert_close(dict(key.named_parameters())[name] - old[name], 0.1 * (p - old[name]), rtol=0, atol=1e-14)
+        moved = dict(key.named_parameters())[name] - old[name]
+        torch.testing.assert_close(moved, 0.1 * (p - old[name]), rtol=0, atol=1e-14)
     assert torch.equal(key[1].running_mean, net[1].running_mean) and int(key[1].num_batches_tracked) == 9
     with pytest.raises(ValueError, match="momentum m must be in"):  # m > 1 extrapolates silently
         m.ema_update(key, net, 2.0)
@@ -2028,8 +2054,9 @@ def test_replay_drops_oldest_and_samples_consistent_transitions():
     kept, batch = episodes[2:], buf.sample_transitions(500, np.random.default_rng(5))
     assert batch["points"].dtype == np.float32 and batch["points"].shape == (500, 16, 3)
     for b in range(500):  # every sampled transition is (o_t, a_t, r_t, o_{t+1}) of a kept episode
-        (e, t), = [(e, t) for e in kept for t in range(len(e["actions"])) if np.array_equal(e["actions"][t], batch["actions"][b])]
-        assert np.array_equal(batch["proprio"][b], e["proprio"][t]) and np.array_equal(batch["next_proprio"][b], e["proprio"][t + 1])
+        (e, t), = [(e, t) for e in kept for t, a in enumerate(e["actions"]) if np.array_equal(a, batch["actions"][b])]
+        assert np.array_equal(batch["proprio"][b], e["proprio"][t])
+        assert np.array_equal(batch["next_proprio"][b], e["proprio"][t + 1])
         assert np.array_equal(batch["next_points"][b], e["points"][t + 1]) and batch["rewards"][b] == e["rewards"][t]
     assert len({tuple(a) for a in batch["actions"]}) == sum(len(e["actions"]) for e in kept)  # uniform: all appear
     buf, ep = m.EpisodeReplay(2, 14, 2, 16), random_episode(rng, 4)
@@ -2065,7 +2092,8 @@ def test_sample_mixed_takes_half_from_demonstrations():
 def naive_match(z_seqs, i, top_m):
     """Independent re-implementation: cosine d_sg, top M, O(T^2) loop DTW, lower-median map."""
     zn = [z / np.linalg.norm(z, axis=1, keepdims=True) for z in z_seqs]
-    sims = sorted(((zn[i][0] @ zn[j][0] + zn[i][-1] @ zn[j][-1], j) for j in range(len(zn)) if j != i), key=lambda s: -s[0])
+    sims = sorted(((zn[i][0] @ zn[j][0] + zn[i][-1] @ zn[j][-1], j) for j in range(len(zn)) if j != i),
+                  key=lambda sim_j: -sim_j[0])
     best = None
     for _, j in sims[:top_m]:
         a, b = zn[i], zn[j]
@@ -2097,7 +2125,8 @@ def key_setup(n_online=6, n_demos=0, seed=10, **cfg_changes):
     rng = np.random.default_rng(seed)
     online, _ = filled_buffer(rng, n_online)
     demos = filled_buffer(rng, n_demos)[0] if n_demos else m.EpisodeReplay(50, 14, 2, 16)
-    return online, demos, TinyPointNet(8), m.Config().replace(**{"cl_batch": 32, "cl_negatives": 5, "cl_top_m": 3, **cfg_changes})
+    cfg = m.Config().replace(**{"cl_batch": 32, "cl_negatives": 5, "cl_top_m": 3, **cfg_changes})
+    return online, demos, TinyPointNet(8), cfg
 
 def cloud_of(online, demos, episode_id, t):
     buf, eid = (demos, -1 - episode_id) if episode_id < 0 else (online, episode_id)
@@ -2109,7 +2138,8 @@ def test_keys_are_the_current_key_encoders_embeddings_of_their_clouds():
     unit = encoder_embed_fn(encoder)
     keys = m.assign_keys(online, demos, unit, np.random.default_rng(0), cfg)
     for b in (0, 7, 31):
-        np.testing.assert_array_equal(keys["query"][b], cloud_of(online, demos, keys["query_episode"][b], keys["query_t"][b]))
+        query = cloud_of(online, demos, keys["query_episode"][b], keys["query_t"][b])
+        np.testing.assert_array_equal(keys["query"][b], query)
         for z, e, t in ((keys["positive_z"][b], keys["positive_episode"][b], keys["positive_t"][b]),
                         (keys["negative_z"][b, 2], keys["negative_episode"][b, 2], keys["negative_t"][b, 2])):
             ref = unit(cloud_of(online, demos, e, t)[None])[0]
@@ -2118,7 +2148,8 @@ def test_keys_are_the_current_key_encoders_embeddings_of_their_clouds():
 def test_duplicate_episode_is_the_positive_at_the_same_time():
     online, demos, encoder, cfg = key_setup(cl_frames=20, cl_pool=20, cl_episodes=7)
     orig_id = online.episode_ids[2]
-    dup_id = online.add_episode(**copy.deepcopy({k: online.episodes[2][k] for k in ("proprio", "actions", "rewards", "terminated", "points")}))
+    fields = ("proprio", "actions", "rewards", "terminated", "points")
+    dup_id = online.add_episode(**copy.deepcopy({k: online.episodes[2][k] for k in fields}))
     keys = m.assign_keys(online, demos, encoder_embed_fn(encoder), np.random.default_rng(11), cfg)
     hit = np.isin(keys["query_episode"], [orig_id, dup_id])
     assert hit.sum() > 0 and np.all(keys["positive_episode"][hit] + keys["query_episode"][hit] == orig_id + dup_id)
@@ -2127,14 +2158,15 @@ def test_duplicate_episode_is_the_positive_at_the_same_time():
 
 def test_negatives_come_from_b_prime_without_the_query_and_positive_episodes():
     """No negative from the positive's episode (it would be a near-copy of the positive)."""
-    online, demos, encoder, cfg = key_setup(n_online=30, n_demos=6, cl_batch=12, cl_negatives=6, cl_episodes=4, cl_pool=10)
+    online, demos, encoder, cfg = key_setup(30, 6, cl_batch=12, cl_negatives=6, cl_episodes=4, cl_pool=10)
     rng, embed, positive_in_batch = np.random.default_rng(3), encoder_embed_fn(encoder), 0
     for _ in range(20):
         keys = m.assign_keys(online, demos, embed, rng, cfg)
         batch = set(keys["batch_episodes"].tolist())
         assert len(batch) == 4 and set(keys["query_episode"].tolist()) <= batch
         for b in range(cfg.cl_batch):
-            negatives, q, p = set(keys["negative_episode"][b].tolist()), keys["query_episode"][b], keys["positive_episode"][b]
+            negatives, q = set(keys["negative_episode"][b].tolist()), keys["query_episode"][b]
+            p = keys["positive_episode"][b]
             assert q not in negatives and p not in negatives and p != q
             assert negatives <= batch  # B' has 4 episodes: there is always one left
             positive_in_batch += p in batch
@@ -2154,10 +2186,12 @@ def test_key_buffer_holds_the_demonstrations_drawn_as_the_rl_batch_draws():
     assert (keys["query_episode"] >= 0).all() and (keys["positive_episode"] >= 0).all()
 
 def test_draw_episodes_is_length_weighted_distinct_and_tops_up():
-    is_demo, lengths, rng = np.array([True, True, False, False, False]), np.array([1.0, 3.0, 5.0, 5.0, 90.0]), np.random.default_rng(0)
+    is_demo, lengths = np.array([True, True, False, False, False]), np.array([1.0, 3.0, 5.0, 5.0, 90.0])
+    rng = np.random.default_rng(0)
     draws = np.array([m.draw_episodes(is_demo, lengths, 2, 0.5, rng) for _ in range(2000)])
     assert all(len(set(d)) == 2 and is_demo[d[0]] and not is_demo[d[1]] for d in draws)
-    assert np.mean(draws[:, 0] == 1) == pytest.approx(0.75, abs=0.04) and np.mean(draws[:, 1] == 4) == pytest.approx(0.9, abs=0.03)
+    assert np.mean(draws[:, 0] == 1) == pytest.approx(0.75, abs=0.04)  # by length: 3 / (1 + 3)
+    assert np.mean(draws[:, 1] == 4) == pytest.approx(0.9, abs=0.03)
     top_up = m.draw_episodes(is_demo, lengths, 4, 0.5, rng, exclude=np.array([0, 1]))
     assert sorted(top_up.tolist()) == [2, 3, 4]  # no demos left: only three episodes exist
     f = m.key_frames(50, 8, rng)  # key frames hold the first and the last observation
@@ -2201,7 +2235,8 @@ def test_sac_solves_point_mass():
                 logs = agent.update(buf.sample_transitions(cfg.sac_batch_size, rng))
                 first_logs = first_logs or logs
         buf.add_episode(**rec.arrays())
-    assert set(logs) == {"critic_loss", "actor_loss", "alpha_loss", "alpha"} and all(np.isfinite(v) for v in logs.values())
+    assert set(logs) == {"critic_loss", "actor_loss", "alpha_loss", "alpha"}
+    assert all(np.isfinite(v) for v in logs.values())
     assert logs["alpha"] < first_logs["alpha"]  # entropy temperature adapts
     eval_rng = np.random.default_rng(99)
     assert rollout_final_distance(lambda o: eval_rng.uniform(-1, 1, 2), seed=1234) > 0.5
@@ -2222,7 +2257,8 @@ def perturbed(net, seed, scale=0.3):
 def state_batch(rng, n, terminated=None):
     """A batch of a 3-D state and 2-D actions, no clouds."""
     return {"proprio": rng.normal(size=(n, 3)), "actions": rng.uniform(-1, 1, (n, 2)), "rewards": rng.normal(size=n),
-            "terminated": np.zeros(n) if terminated is None else np.asarray(terminated, float), "next_proprio": rng.normal(size=(n, 3))}
+            "terminated": np.zeros(n) if terminated is None else np.asarray(terminated, float),
+            "next_proprio": rng.normal(size=(n, 3))}
 
 def test_the_encoder_steps_at_its_own_rate_in_both_of_its_losses():
     agent, cfg = encoder_agent(sac_lr_encoder=1e-5)
@@ -2279,7 +2315,7 @@ def test_critic_target_is_the_soft_bellman_backup_by_hand():
     agent.generator.set_state(state)
     with torch.no_grad():
         a2, logp2 = agent.actor.sample(t["next_proprio"], agent.generator)  # the same noise
-        soft = torch.min(*agent.critic_target(t["next_proprio"], a2)) - agent.alpha * logp2  # min Q'(s', a') - alpha log pi
+        soft = torch.min(*agent.critic_target(t["next_proprio"], a2)) - agent.alpha * logp2  # min Q' - alpha log pi
         y = t["rewards"] + CFG.sac_gamma * (1 - t["terminated"]) * soft
         q1, q2 = agent.critic(t["proprio"], t["actions"])
     assert abs(agent.alpha * logp2).max() > 1e-3  # the entropy term matters here
@@ -2348,7 +2384,8 @@ def test_the_actor_only_clones_in_its_first_updates(monkeypatch):
     buf, _ = filled_buffer(rng, 2)
     agent, _ = encoder_agent()
     agent.clone_only_updates, asked, real = 2, [], agent.actor_loss
-    monkeypatch.setattr(agent, "actor_loss", lambda *a, clone_only: asked.append(clone_only) or real(*a, clone_only=clone_only))
+    record = lambda *a, clone_only: asked.append(clone_only) or real(*a, clone_only=clone_only)
+    monkeypatch.setattr(agent, "actor_loss", record)
     batch = m.sample_mixed(buf, buf, 8, rng, 0.5)
     for _ in range(3):
         agent.update(batch)
@@ -2360,7 +2397,8 @@ def linear_demos(rng, n=8, length=20, proprio_dim=3):
     for _ in range(n):
         s = rng.normal(size=(length + 1, proprio_dim)).astype(np.float32)
         s[:, 0] = np.arange(length + 1) / length
-        buf.add_episode(proprio=s, actions=np.tanh(s[:-1] @ w), rewards=np.eye(length)[-1], terminated=np.eye(length, dtype=bool)[-1])
+        last = np.eye(length)[-1]
+        buf.add_episode(proprio=s, actions=np.tanh(s[:-1] @ w), rewards=last, terminated=last.astype(bool))
     return buf
 
 def clone_batches(agent, demos, rng, steps, batch=64):
@@ -2398,7 +2436,8 @@ def test_demo_features_are_the_online_encoders_z_beside_s_p_and_cloning_leaves_t
     nets = ("encoder", "encoder_target", "actor", "critic")
     before = {name: [p.detach().clone() for p in getattr(agent, name).parameters()] for name in nets}
     clone_batches(agent, buf, rng, 2, batch=8)
-    changed = {name: any(not torch.equal(a, b) for a, b in zip(old, getattr(agent, name).parameters())) for name, old in before.items()}
+    changed = {name: any(not torch.equal(a, b) for a, b in zip(old, getattr(agent, name).parameters()))
+               for name, old in before.items()}
     assert changed == {"encoder": False, "encoder_target": False, "actor": True, "critic": True}
 
 
@@ -2427,7 +2466,7 @@ def test_fixed_seed_gives_identical_metrics_twice(tmp_path, monkeypatch, quick_d
 def fake_demo_job(job):
     """An 'expert episode' whose arrays carry its seed, failing on every third seed."""
     seed = job[2]
-    e = {k: np.full((4 if k in ("actions", "rewards", "terminated") else 5, 2), float(seed), np.float32) for k in m.DEMO_KEYS}
+    e = {k: np.full((4 if k in ("actions", "rewards") else 5, 2), float(seed), np.float32) for k in m.DEMO_KEYS}
     e["terminated"] = np.zeros(4, dtype=bool)
     return e, seed % 3 != 0
 
@@ -2471,7 +2510,8 @@ def test_evaluation_gives_the_same_results_with_one_and_two_workers():
     obs = {"proprio": np.array([0.3, -0.2], dtype=np.float32)}
     assert np.array_equal(m.GreedyPolicy(state_only)(None)(obs), state_only.act(obs, deterministic=True))
 
-def test_the_bc_row_is_inr_doms_start_bit_for_bit_and_the_privileged_row_sees_the_true_state(tmp_path, monkeypatch, quick_demos):
+def test_the_bc_row_is_inr_doms_start_bit_for_bit_and_the_privileged_row_sees_the_true_state(tmp_path, monkeypatch,
+                                                                                               quick_demos):
     """INR-DOM minus bc is what RL adds only if bc's networks are INR-DOM's at its first online step."""
     cfg = short_cfg(ft_steps=30, ft_demos=2)
     state = m.PointNetVAE(cfg).state_dict()
@@ -2490,7 +2530,7 @@ def test_the_bc_row_is_inr_doms_start_bit_for_bit_and_the_privileged_row_sees_th
     monkeypatch.setattr(m.BandTaskEnv, "step", interrupted)  # INR-DOM saves its start and stops
     with pytest.raises(KeyboardInterrupt):
         m.fine_tune("installation", cfg, "none", str(tmp_path / "none"), encoder_state=state, log=quiet)
-    bc, none = (torch.load(tmp_path / run / "checkpoint.pt", weights_only=False)["agent"]["modules"] for run in ("bc", "none"))
+    bc, none = (torch.load(tmp_path / d / "checkpoint.pt", weights_only=False)["agent"]["modules"] for d in ("bc", "none"))
     assert all(torch.equal(bc["encoder"][f"phi.{k}"], v) for k, v in state.items())  # Stage I's: the critic's to train
     assert none["actor"]["net.0.weight"].shape == bc["actor"]["net.0.weight"].shape
     for net in ("actor", "critic", "critic_target", "encoder"):
@@ -2528,7 +2568,8 @@ def test_fine_tuning_batches_take_their_demo_rows_from_the_demonstrations(tmp_pa
         raise _FirstUpdate
     monkeypatch.setattr(m.SACAgent, "update", recording)
     with pytest.raises(_FirstUpdate):  # the first update: after the one warm-up episode
-        m.fine_tune("installation", cfg, "no-contrastive", str(tmp_path), log=quiet, encoder_state=m.PointNetVAE(cfg).state_dict())
+        m.fine_tune("installation", cfg, "no-contrastive", str(tmp_path), encoder_state=m.PointNetVAE(cfg).state_dict(),
+                    log=quiet)
     rng = np.random.default_rng(cfg.seed)
     warm_up = {tuple(rng.uniform(-1, 1, 4).astype(np.float32)) for _ in range(4)}
     expert = {tuple(a) for a in quick_demos("installation", cfg)[0]["actions"]}
@@ -2537,7 +2578,8 @@ def test_fine_tuning_batches_take_their_demo_rows_from_the_demonstrations(tmp_pa
     demo_rows, online_rows = ({tuple(a) for a in seen[0]["actions"][rows]} for rows in (demo, ~demo))
     assert demo_rows <= expert and not demo_rows & warm_up and online_rows <= warm_up  # BC clones the expert
 
-def test_contrastive_and_no_contrastive_runs_see_the_same_rl_batches_and_log_key_drift(tmp_path, monkeypatch, quick_demos):
+def test_contrastive_and_no_contrastive_runs_see_the_same_rl_batches_and_log_key_drift(tmp_path, monkeypatch,
+                                                                                        quick_demos):
     """Key sampling has its own generator: for one seed INR-DOM and -cl see the same demonstrations and RL batches until
     their buffers differ (the first post-warm-up episode ends at step 24: 9 updates sample the two warm-up episodes)."""
     seen, original = {}, m.sample_mixed
@@ -2552,7 +2594,8 @@ def test_contrastive_and_no_contrastive_runs_see_the_same_rl_batches_and_log_key
     for ablation in ("none", "no-contrastive"):
         seen[ablation] = []
         monkeypatch.setattr(m, "sample_mixed", recording(ablation))
-        m.fine_tune("installation", cfg, ablation, str(tmp_path / ablation), log=quiet, encoder_state=m.PointNetVAE(cfg).state_dict())
+        m.fine_tune("installation", cfg, ablation, str(tmp_path / ablation), encoder_state=m.PointNetVAE(cfg).state_dict(),
+                    log=quiet)
     assert [n for n, *_ in seen["none"]][:10] == [1] + [2] * 8 + [3]  # the 10th update: a third episode in
     for (n1, a1, p1), (n2, a2, p2) in zip(seen["none"][:9], seen["no-contrastive"][:9], strict=True):
         assert n1 == n2 and np.array_equal(a1, a2) and np.array_equal(p1, p2)
@@ -2604,7 +2647,8 @@ def test_checkpoint_from_another_config_or_corrupt_is_a_clear_error(tmp_path):
     with pytest.raises(ValueError, match=r"unreadable as an inr-dom-stage1-checkpoint-v1 checkpoint \(corrupt, or of another kind\): UnpicklingError: [^\n]*$"):
         m.load_checkpoint(path, cfg, m.STAGE1_KIND)  # a Stage II file: one line, not torch's weights_only essay
 
-def test_interrupted_and_resumed_fine_tuning_equals_uninterrupted_and_a_larger_budget_continues(tmp_path, monkeypatch, quick_demos):
+def test_interrupted_and_resumed_fine_tuning_equals_uninterrupted_and_a_larger_budget_continues(tmp_path, monkeypatch,
+                                                                                                 quick_demos):
     """Ctrl-C mid-episode, then --resume: the same policy and numbers as a run never interrupted (the checkpoint holds
     the replay and all generators); a finished run resumed with a larger ft_steps continues from its checkpoint."""
     cfg = short_cfg(checkpoint_every_episodes=100, ft_steps=80)  # only Ctrl-C saves mid-run
@@ -2625,7 +2669,8 @@ def test_interrupted_and_resumed_fine_tuning_equals_uninterrupted_and_a_larger_b
     a, b = (torch.load(tmp_path / d / "checkpoint.pt", weights_only=False)["agent"]["modules"] for d in ("ref", "cut"))
     assert all(torch.equal(a[name][k], b[name][k]) for name in a for k in a[name])
     assert (tmp_path / "ref" / "metrics.jsonl").read_text() == (tmp_path / "cut" / "metrics.jsonl").read_text()
-    more = m.fine_tune("sealing", cfg.replace(ft_steps=100), "no-pretrain", str(tmp_path / "ref"), resume=True, log=logs.append)
+    more = m.fine_tune("sealing", cfg.replace(ft_steps=100), "no-pretrain", str(tmp_path / "ref"), resume=True,
+                       log=logs.append)
     assert any("resumed from" in line and "step 80" in line for line in logs) and more["steps"] == 100
 
 
@@ -2636,7 +2681,8 @@ def test_interrupted_and_resumed_fine_tuning_equals_uninterrupted_and_a_larger_b
 def test_sac_benchmark_runs_real_updates(monkeypatch):
     """The benchmark times genuine updates: the agent's update counter advances (no timing asserted)."""
     seen, real_update = [], m.SACAgent.update
-    monkeypatch.setattr(m.SACAgent, "update", lambda self, batch, keys=None: seen.append(keys is not None) or real_update(self, batch, keys))
+    record = lambda self, batch, keys=None: seen.append(keys is not None) or real_update(self, batch, keys)
+    monkeypatch.setattr(m.SACAgent, "update", record)
     assert m.bench_sac(smoke_cfg(), updates=3)["updates_per_s"] > 0 and seen == [True, True, True]
 
 
@@ -2720,7 +2766,8 @@ def test_ridge_fit_is_least_squares_at_zero_penalty_shrinks_with_it_and_leaves_t
     y = x @ w_true + 3.0
     np.testing.assert_allclose(m.ridge_fit(x, y, 0.0), [*w_true, 3.0], atol=1e-10)
     noisy = y + rng.normal(size=50)
-    np.testing.assert_allclose(m.ridge_fit(x, noisy, 0.0), np.linalg.lstsq(np.column_stack([x, np.ones(50)]), noisy, rcond=None)[0], atol=1e-10)
+    lstsq = np.linalg.lstsq(np.column_stack([x, np.ones(50)]), noisy, rcond=None)[0]
+    np.testing.assert_allclose(m.ridge_fit(x, noisy, 0.0), lstsq, atol=1e-10)
     assert np.linalg.norm(m.ridge_fit(x, y, 1e4)[:3]) < 0.1 * np.linalg.norm(w_true)
     # a large offset in x and y: the closed form on centred data, w = (Xc'Xc + lambda I)^-1 Xc'yc, b = mean(y) - mean(x) w
     rng = np.random.default_rng(1)
@@ -2739,7 +2786,7 @@ def synthetic_states(episodes=8, length=10):
 def test_probe_scores_on_embeddings_that_hold_the_answer_or_nothing():
     states, rng = synthetic_states(), np.random.default_rng(0)
     angle = states["progress"] * np.pi / 2  # z turns with progress: cosine nearest = same progress
-    told = np.column_stack([np.cos(angle), np.sin(angle), np.sign(states["twist"]), rng.normal(size=(len(angle), 2)) * 1e-3])
+    told = np.column_stack([np.cos(angle), np.sin(angle), np.sign(states["twist"]), 1e-3 * rng.normal(size=(len(angle), 2))])
     good = m.probe_scores(told, states, penalty=1e-3)
     assert good["progress_r2"] > 0.9 and good["alignment_error"] < 0.05 and good["key_same_sign"] == 1.0
     assert good["key_same_sign_chance"] == pytest.approx(3 / 7)  # of the 7 other episodes, 3 share the sign
@@ -2795,7 +2842,7 @@ def test_probe_experiment_lists_every_encoder_and_says_what_is_missing(tmp_path,
     assert list(rows) == ["noise (reference)", "cloud statistics (reference)", "random init", "Stage I", "INR-DOM",
                           "INR-DOM -cl", "INR-DOM -p", "BC only (reference)"]
     r = rows["random init"]
-    assert 0.0 <= r["paired_sign_low"] <= r["paired_sign_accuracy"] <= r["paired_sign_high"] and r["paired_sign_accuracy"] <= 1
+    assert 0.0 <= r["paired_sign_accuracy"] <= 1.0 and r["paired_sign_low"] <= r["paired_sign_accuracy"] <= r["paired_sign_high"]
     assert "--stage pretrain" in rows["Stage I"]["missing"] and "--ablation none" in rows["INR-DOM"]["missing"]
     saved = json.loads((tmp_path / "probe-disentanglement.json").read_text())
     assert saved["rows"]["random init"] == pytest.approx(rows["random init"], nan_ok=True)
@@ -2825,7 +2872,8 @@ def test_smoke_config_writes_only_under_runs_smoke():
     """`--smoke` must never overwrite a real run's data, folds or figures."""
     default, smoke = dataclasses.asdict(m.Config()), dataclasses.asdict(m.Config().replace(**m.SMOKE))
     dirs = {k: smoke[k] for k, v in default.items() if isinstance(v, str) and v.startswith("runs/")}
-    assert set(dirs) >= {"data_cache_dir", "loo_dir", "fig_dir"} and all(d.startswith("runs/smoke/") for d in dirs.values()), dirs
+    assert set(dirs) >= {"data_cache_dir", "loo_dir", "fig_dir"}
+    assert all(d.startswith("runs/smoke/") for d in dirs.values()), dirs
 
 def test_set_overrides_are_parsed_by_field_type_and_checked():
     got = m.parse_overrides(["pretrain_resample_queries=false", "sac_hidden=(64, 32)", "sac_lr_encoder=1e-3", "cl_pool=7"])
@@ -2837,9 +2885,9 @@ def test_set_overrides_are_parsed_by_field_type_and_checked():
             m.parse_overrides([bad])
 
 def test_cli_unknown_task_or_ablation_exits_with_the_valid_ones(capsys):
-    for argv, valid in ((["--task", "folding", "--expert", "1"], "disentanglement"), (["--task", "sealing", "--ablation", "no-skill"], "no-pretrain")):
+    for argv, valid in (("--task folding --expert 1", "disentanglement"), ("--task sealing --ablation no-skill", "no-pretrain")):
         with pytest.raises(SystemExit) as exit_info:
-            m.main(argv)
+            m.main(argv.split())
         assert exit_info.value.code != 0 and valid in capsys.readouterr().err
 
 CLI_ERRORS = [  # "argv | what its one-line error names"

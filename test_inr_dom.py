@@ -126,8 +126,6 @@ def test_config_replace_keeps_paper_overrides_and_rejects_unknown_fields():
     assert paper.data_pairs_per_type == 10_000
     assert dataclasses.replace(paper, lambda_skel=0.0).lambda_skel == 0.0  # the "no L_skel" ablation
     assert paper.replace(lambda_skel=0.0).siren_width == 128
-    with pytest.raises(ValueError, match="unknown config field"):
-        m.Config().replace(no_such_field=1)
 
 def test_cache_keys_of_the_default_paper_and_smoke_configs_stay_put():
     """Refactoring Config must not rename cached Stage I checkpoints and data sets (a new DATA_FORMAT_VERSION does)."""
@@ -144,8 +142,6 @@ def test_cache_keys_of_the_default_paper_and_smoke_configs_stay_put():
 def test_device_setting_resolves_or_says_why_not():
     assert m.resolve_device(CFG.replace(device="cpu")) == torch.device("cpu")
     assert m.resolve_device(CFG.replace(device="auto")).type == ("cuda" if torch.cuda.is_available() else "cpu")
-    with pytest.raises(ValueError, match="device must be"):
-        m.resolve_device(CFG.replace(device="tpu"))
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="no CUDA device"):
             m.resolve_device(CFG.replace(device="cuda"))
@@ -306,8 +302,6 @@ def test_fps_with_fewer_points_repeats_deterministically():
     p = np.random.default_rng(1).random((5, 3))
     idx = farthest_point_sampling(p, 12)
     assert sorted(idx[:5].tolist()) == list(range(5)) and np.array_equal(idx, np.tile(idx[:5], 3)[:12])
-    with pytest.raises(ValueError, match="start"):
-        farthest_point_sampling(p, 3, start=5)
 
 def test_chamfer_and_emd_match_brute_force():
     rng = np.random.default_rng(3)
@@ -320,8 +314,6 @@ def test_chamfer_and_emd_match_brute_force():
     assert chamfer_distance(a5, a5) == 0.0 and earth_movers_distance(a5, a5) == 0.0
     for x, y in (rng.random((2, 20, 3)) for _ in range(5)):
         assert earth_movers_distance(x, y) >= chamfer_distance(x, y)  # matched >= nearest
-    with pytest.raises(ValueError, match="equal-size"):
-        earth_movers_distance(a, b)
 
 def test_resample_and_medial_axis():
     square = np.array([[0.0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]])
@@ -1060,17 +1052,6 @@ def test_env_checker_and_seeded_resets(task):
     np.testing.assert_array_equal(steps[0][0]["points"], steps[1][0]["points"])
     assert steps[0][1] == steps[1][1]
 
-def test_reset_options_are_checked():
-    env = m.make_env("disentanglement")
-    for bad, match in (({"half_twist": 1}, "only reset option is 'half_twists'"), ({"half_twists": 1.5}, "integer"),
-                       ({"half_twists": 3}, "integer in"), ({"half_twists": 0}, "twisted start"),
-                       ({"half_twists": True}, "integer")):
-        with pytest.raises(ValueError, match=match):
-            env.reset(seed=0, options=bad)
-    assert env.reset(seed=0, options={"half_twists": np.int64(-2)})[1]["twist"] == -2
-    with pytest.raises(ValueError, match="sealing takes no reset options"):
-        m.make_env("sealing").reset(seed=0, options={"half_twists": 1})
-
 @pytest.mark.parametrize("task", m.TASKS)
 def test_reset_is_never_a_success_even_where_the_papers_cd_check_passes(task):
     """The CD check cannot see the twist's sign: disentanglement starts pass it, and are no success."""
@@ -1100,12 +1081,10 @@ def test_sealing_start_has_one_corner_out_of_the_groove(seed):
     whole = m.make_env("sealing", CFG.replace(seal_arc=1.0)).unwrapped
     whole.reset(seed=seed)
     assert whole.sim.high[:, whole.sim.obstacle_class[0]].mean() > 0.5
-    with pytest.raises(ValueError, match="seal_arc"):
-        m.make_env("sealing", CFG.replace(seal_arc=0.5))
 
 def test_true_state_is_the_resampled_band_its_twist_and_the_grasp():
     env = m.make_env("disentanglement", CFG)
-    env.reset(seed=0, options={"half_twists": -2})
+    assert env.reset(seed=0, options={"half_twists": np.int64(-2)})[1]["twist"] == -2  # any integer type
     state = env.true_state()
     assert state.shape == (3 * CFG.privileged_nodes + 2,) and state.dtype == np.float32
     nodes = m.resample_closed_polyline(env.sim.centres(), CFG.privileged_nodes)
@@ -1124,8 +1103,6 @@ def test_render_draws_the_scene():
     assert (img[..., 2] > img[..., 0] + 60).sum() > 100  # blue band pixels
     grey = (img[..., 0] == img[..., 1]) & (img[..., 1] == img[..., 2]) & (img[..., 0] < 200)
     assert grey.sum() > 20  # the poles
-    with pytest.raises(ValueError, match="render_mode"):
-        m.make_env("sealing", render_mode="human")
 
 def test_reward_is_eq5_by_hand():
     env = m.make_env("sealing")
@@ -1647,8 +1624,6 @@ def test_normalise_frame_round_trip_and_scaling():
     np.testing.assert_allclose(n, [[1.0, 0.0, 1 / 6], [0.0, -1.0, 0.0]])
     np.testing.assert_allclose(m.denormalise_frame(n, (0.1, 0.1, 0.0), 0.3), p)
     np.testing.assert_allclose(m.normalise_frame(torch.tensor(p), (0.1, 0.1, 0.0), 0.3).numpy(), n)
-    with pytest.raises(ValueError, match="positive"):
-        m.normalise_frame(p, (0, 0, 0), 0.0)
 
 
 # ==================================================================================================
@@ -2043,8 +2018,6 @@ def test_ema_moves_key_by_exactly_one_minus_m_of_gap():
         moved = dict(key.named_parameters())[name] - old[name]
         torch.testing.assert_close(moved, 0.1 * (p - old[name]), rtol=0, atol=1e-14)
     assert torch.equal(key[1].running_mean, net[1].running_mean) and int(key[1].num_batches_tracked) == 9
-    with pytest.raises(ValueError, match="momentum m must be in"):  # m > 1 extrapolates silently
-        m.ema_update(key, net, 2.0)
 
 # ---------------------------------------------------------------------------------------------------------- replay
 def test_replay_drops_oldest_and_samples_consistent_transitions():
@@ -2606,10 +2579,8 @@ def test_contrastive_and_no_contrastive_runs_see_the_same_rl_batches_and_log_key
     assert last["grad_ratio"] > 0 and last["grad_rl"] > 0 and last["grad_nce"] > 0  # episode means: InfoNCE ran
     assert np.isfinite(last["q_demo"]) and np.isfinite(last["mc_demo"]) and last["mc_demo"] <= 100
     np.testing.assert_allclose(m.discounted_returns(np.array([1.0, 0.0, 2.0]), 0.5), [1.5, 1.0, 2.0])  # MC return
-def test_ablations_and_fields_fine_tune_takes_as_given_are_checked_before_it_starts(tmp_path):
+def test_fields_fine_tune_takes_as_given_are_checked_before_it_starts(tmp_path):
     """ema_update, info_nce, EpisodeReplay and sample_mixed do not check these: fine_tune does, before it starts."""
-    with pytest.raises(ValueError, match="unknown ablation"):
-        m.fine_tune("sealing", smoke_cfg(), "no-skill", str(tmp_path / "x"))
     for field, value in (("ft_steps", 0), ("sac_tau", -0.1), ("cl_momentum", 1.5), ("rlpd_demo_fraction", 2.0),
                          ("cl_tau", 0.0), ("sac_batch_size", 0), ("replay_capacity_episodes", 0)):
         with pytest.raises(ValueError, match=field):
@@ -2980,6 +2951,9 @@ def update_with_column_rewards():
     batch = filled_buffer(rng, 2)[0].sample_transitions(8, rng)
     encoder_agent()[0].update({**batch, "rewards": batch["rewards"][:, None]})  # (B, 1) would broadcast
 
+def reset_with(options, task="disentanglement"):
+    m.make_env(task).reset(seed=0, options=options)
+
 def stepped(task, action):
     env = m.make_env(task)
     env.reset(seed=0)
@@ -2987,6 +2961,10 @@ def stepped(task, action):
 
 Q4 = torch.zeros(4, 8)
 BAD_INPUT = {  # case: (call, what its message must name)
+    "config: unknown field": (lambda: m.Config().replace(no_such_field=1), "unknown config field"),
+    "config: device tpu": (lambda: m.resolve_device(CFG.replace(device="tpu")), "device must be"),
+    "FPS: start out of range": (lambda: farthest_point_sampling(np.zeros((5, 3)), 3, start=5), "start"),
+    "EMD: sets of two sizes": (lambda: earth_movers_distance(np.zeros((7, 3)), np.zeros((9, 3))), "equal-size"),
     "camera: 2-D centres": (lambda: DepthCamera(CAM).observe(ring()[:, :2], 0.005, [], 64), r"centres.*shape"),
     "camera: NaN centres": (lambda: DepthCamera(CAM).observe(nan_ring(), 0.005, [], 64), r"centres.*NaN"),
     "camera: zero radius": (lambda: depth_image(DepthCamera(CAM), ring(), 0.0, []), "radius"),
@@ -3010,6 +2988,15 @@ BAD_INPUT = {  # case: (call, what its message must name)
     "env: action of another task": (lambda: stepped("disentanglement", np.zeros(4)), "shape"),
     "env: NaN action": (lambda: stepped("disentanglement", np.array([0, 0, np.nan, 0, 0])), "NaN"),
     "env: unknown task": (lambda: m.make_env("folding"), "valid tasks"),
+    "env: human render mode": (lambda: m.make_env("sealing", render_mode="human"), "render_mode"),
+    "env: seal_arc below the corner": (lambda: m.make_env("sealing", CFG.replace(seal_arc=0.5)), "seal_arc"),
+    "reset: misspelt option": (lambda: reset_with({"half_twist": 1}), "only reset option is 'half_twists'"),
+    "reset: fractional twist": (lambda: reset_with({"half_twists": 1.5}), "integer"),
+    "reset: bool twist": (lambda: reset_with({"half_twists": True}), "integer"),
+    "reset: three half twists": (lambda: reset_with({"half_twists": 3}), "integer in"),
+    "reset: untwisted start": (lambda: reset_with({"half_twists": 0}), "twisted start"),
+    "reset: sealing options": (lambda: reset_with({"half_twists": 1}, "sealing"), "sealing takes no reset options"),
+    "frame: zero half size": (lambda: m.normalise_frame(np.zeros((2, 3)), (0, 0, 0), 0.0), "positive"),
     "encoder: 2-D points": (lambda: m.INR(tiny_cfg(), seed=0).encode(torch.zeros(2, 10, 2)), "shape"),
     "encoder: one cloud unbatched": (lambda: m.INR(tiny_cfg(), seed=0).encode(torch.zeros(10, 3)), "shape"),
     "encoder: empty cloud": (lambda: m.INR(tiny_cfg(), seed=0).encode(torch.zeros(2, 0, 3)), "shape"),
@@ -3019,6 +3006,7 @@ BAD_INPUT = {  # case: (call, what its message must name)
                                        "missing"),
     "Stage I batch: NaN surface": (lambda: stage1_step_on(lambda b: {**b, "surface": b["surface"] * float("nan")}), "NaN"),
     "Stage I batch: normals cut": (lambda: stage1_step_on(lambda b: {**b, "normals": b["normals"][:, :3]}), "normals"),
+    "EMA: momentum above 1": (lambda: m.ema_update(nn.Linear(2, 2), nn.Linear(2, 2), 2.0), "momentum m must be in"),
     "DTW: other dimensions": (lambda: dtw(np.zeros((3, 2)), np.zeros((3, 3))), "same dimension"),
     "DTW: 3-D sequence": (lambda: dtw(np.zeros((3, 2, 1)), np.zeros((3, 2))), r"\(T, D\)"),
     "DTW: empty sequence": (lambda: dtw(np.zeros((0, 2)), np.zeros((3, 2))), r"\(T, D\)"),
@@ -3031,6 +3019,7 @@ BAD_INPUT = {  # case: (call, what its message must name)
     "InfoNCE: tau 0": (lambda: m.info_nce(Q4, torch.zeros(4, 8), torch.zeros(4, 3, 8), 0.0), "tau must be > 0"),
     "InfoNCE: tau < 0": (lambda: m.info_nce(Q4, torch.zeros(4, 8), torch.zeros(4, 3, 8), -1.0), "tau must be > 0"),
     "SAC: (B, 1) rewards": (update_with_column_rewards, "rewards"),
+    "fine-tuning: unknown ablation": (lambda: m.fine_tune("sealing", smoke_cfg(), "no-skill", "unused"), "unknown ablation"),
 }
 
 @pytest.mark.parametrize("call, match", BAD_INPUT.values(), ids=BAD_INPUT.keys())

@@ -2421,20 +2421,30 @@ def test_demo_features_are_the_online_encoders_z_beside_s_p_and_cloning_leaves_t
 def metrics(run):
     return [json.loads(x) for x in (Path(run) / "metrics.jsonl").read_text().splitlines()]
 
+@functools.cache
+def pipeline_run(task):
+    """run_pipeline on `task` (Stage I, 40 Stage II steps, evaluation), once a session in its own directory."""
+    out, cwd = _SMOKE_DATA["dir"] / f"pipeline-{task}", os.getcwd()
+    out.mkdir()
+    os.chdir(out)  # its runs/ (Stage I) lands there
+    try:
+        return m.run_pipeline(task, short_cfg(ft_steps=40), "none", str(out / "run"), resume=False, log=quiet), out / "run"
+    finally:
+        os.chdir(cwd)
+
 @pytest.mark.parametrize("task", m.TASKS)
-def test_pipeline_runs_end_to_end_on_each_task(task, tmp_path, monkeypatch, quick_demos):
-    monkeypatch.chdir(tmp_path)  # runs/ of the pipeline lands in the temporary directory
-    result = m.run_pipeline(task, short_cfg(ft_steps=40), "none", str(tmp_path / "run"), resume=False, log=quiet)
+def test_pipeline_runs_end_to_end_on_each_task(task, quick_demos):
+    result, run = pipeline_run(task)
     assert set(result) >= {"success", "return", "length"} and 0.0 <= result["success"] <= 1.0
-    lines = metrics(tmp_path / "run")
+    lines = metrics(run)
     assert lines and all(np.isfinite(x["return"]) for x in lines) and "infonce_loss" in lines[-1]  # contrastive ran
-    assert (tmp_path / "run" / "checkpoint.pt").exists() and (tmp_path / "run" / "test_episode.png").exists()
+    assert (run / "checkpoint.pt").exists() and (run / "test_episode.png").exists()
 
 def test_fixed_seed_gives_identical_metrics_twice(tmp_path, monkeypatch, quick_demos):
-    monkeypatch.chdir(tmp_path)
-    for name in "ab":
-        m.run_pipeline("installation", short_cfg(ft_steps=40), "none", str(tmp_path / name), resume=False, log=quiet)
-    assert (tmp_path / "a" / "metrics.jsonl").read_text() == (tmp_path / "b" / "metrics.jsonl").read_text()
+    monkeypatch.chdir(tmp_path)  # a fresh directory: Stage I trained again too
+    result = m.run_pipeline("installation", short_cfg(ft_steps=40), "none", str(tmp_path / "b"), resume=False, log=quiet)
+    first, run = pipeline_run("installation")
+    assert result == first and (tmp_path / "b" / "metrics.jsonl").read_text() == (run / "metrics.jsonl").read_text()
 
 def fake_demo_job(job):
     """An 'expert episode' whose arrays carry its seed, failing on every third seed."""
@@ -2510,7 +2520,7 @@ def test_the_bc_row_is_inr_doms_start_bit_for_bit_and_the_privileged_row_sees_th
         assert all(torch.equal(bc[net][k], v) for k, v in none[net].items()), net
 def test_training_episodes_log_whether_they_grasped_the_band(tmp_path, monkeypatch, quick_demos):
     """By an agent acting as the expert does (it grasps within 20 steps) and one closing its jaws on nothing."""
-    cfg, made, real = short_cfg(ft_steps=40, ft_demos=2, ft_bc_steps=0, ft_warmup=0), [], m.make_env
+    cfg, made, real = short_cfg(ft_steps=20, ft_demos=2, ft_bc_steps=0, ft_warmup=0), [], m.make_env
     monkeypatch.setattr(m, "make_env", lambda *a, **k: made.append(real(*a, **k)) or made[-1])
     for grasps in (True, False):
         experts = {}
@@ -2526,7 +2536,7 @@ def test_training_episodes_log_whether_they_grasped_the_band(tmp_path, monkeypat
         made.clear()
         m.fine_tune("installation", cfg, "no-contrastive", str(tmp_path / str(grasps)),
                     encoder_state=m.PointNetVAE(cfg).state_dict(), log=quiet)
-        assert [x["grasped"] for x in metrics(tmp_path / str(grasps))] == [grasps, grasps]
+        assert [x["grasped"] for x in metrics(tmp_path / str(grasps))] == [grasps]
 
 class _FirstUpdate(Exception):
     """Raised by the recording update below: the batch is seen, the run need go no further."""

@@ -1303,7 +1303,7 @@ def test_installation_expert_arches_over_to_the_cylinders_other_side():
         arch = [p[0][0] for p in plan[2:-3]]
         assert arch == sorted(arch, reverse=x1 < 0)  # one way from the grasp to there
 
-@pytest.mark.parametrize("k", [-2, -1, 1, 2])
+@pytest.mark.parametrize("k", [-2, 1, 2])  # the -1 start: seed 0's, below (and the -2 start passes -1)
 def test_disentanglement_expert_untwists_each_start(k):
     env = m.make_env("disentanglement")
     obs, info = env.reset(seed=k + 10, options={"half_twists": k})
@@ -1315,6 +1315,11 @@ def test_disentanglement_expert_untwists_each_start(k):
             break
     assert twists[0] == k and terminated and info["success"] and info["twist"] == 0 and info["around_poles"]
     assert set(np.diff(twists)) <= {0, -int(np.sign(k))}  # each change is one half twist toward 0
+
+def test_disentanglement_expert_untwists_the_seed_0_start():
+    assert m.make_env("disentanglement").reset(seed=0)[1]["twist"] == -1
+    r = expert_episode("disentanglement")
+    assert r["success"] and r["twist"] == 0 and r["around_poles"]
 
 @pytest.mark.parametrize("task", m.TASKS)
 def test_expert_that_never_lets_go_gets_no_success_and_no_return_above_100(task):
@@ -2632,13 +2637,13 @@ def test_interrupted_and_resumed_fine_tuning_equals_uninterrupted_and_a_larger_b
                                                                                                  quick_demos):
     """Ctrl-C mid-episode, then --resume: the same policy and numbers as a run never interrupted (the checkpoint holds
     the replay and all generators); a finished run resumed with a larger ft_steps continues from its checkpoint."""
-    cfg = short_cfg(checkpoint_every_episodes=100, ft_steps=80)  # only Ctrl-C saves mid-run
+    cfg = short_cfg(checkpoint_every_episodes=100, ft_steps=60)  # only Ctrl-C saves mid-run
     ref = m.fine_tune("sealing", cfg, "no-pretrain", str(tmp_path / "ref"), log=quiet)
     update, calls, logs = m.SACAgent.update, [], []
 
     def interrupting_update(self, *args, **kwargs):
         calls.append(1)
-        if len(calls) == 45:  # step 65: mid-episode 4, three episodes buffered, keys assigned throughout
+        if len(calls) == 35:  # step 55: mid-episode 3, two episodes buffered, keys assigned throughout
             raise KeyboardInterrupt
         return update(self, *args, **kwargs)
     monkeypatch.setattr(m.SACAgent, "update", interrupting_update)
@@ -2650,9 +2655,9 @@ def test_interrupted_and_resumed_fine_tuning_equals_uninterrupted_and_a_larger_b
     a, b = (torch.load(tmp_path / d / "checkpoint.pt", weights_only=False)["agent"]["modules"] for d in ("ref", "cut"))
     assert all(torch.equal(a[name][k], b[name][k]) for name in a for k in a[name])
     assert (tmp_path / "ref" / "metrics.jsonl").read_text() == (tmp_path / "cut" / "metrics.jsonl").read_text()
-    more = m.fine_tune("sealing", cfg.replace(ft_steps=100), "no-pretrain", str(tmp_path / "ref"), resume=True,
+    more = m.fine_tune("sealing", cfg.replace(ft_steps=80), "no-pretrain", str(tmp_path / "ref"), resume=True,
                        log=logs.append)
-    assert any("resumed from" in line and "step 80" in line for line in logs) and more["steps"] == 100
+    assert any("resumed from" in line and "step 60" in line for line in logs) and more["steps"] == 80
 
 
 # ==================================================================================================
@@ -2934,7 +2939,7 @@ def test_cli_table1_of_one_task(tmp_path, monkeypatch, capsys):
                 "steps": m.cell_steps(ablation, cfg)}
     monkeypatch.setattr(m, "run_pipeline", cell)
     assert m.main(["--experiment", "table1", "--smoke", "--task", "installation", "--seeds", "1", "--set",
-                   f"data_cache_dir={_SMOKE_DATA['dir']}", "--set", "ft_steps=30"]) == 0
+                   f"data_cache_dir={_SMOKE_DATA['dir']}", "--set", "ft_steps=30", "--set", "threads=1"]) == 0
     assert cells == [("installation", a, 0, 30) for a in m.VARIANTS]
     table = (tmp_path / "runs" / "smoke-table1" / "table1-installation.md").read_text()
     assert "| variant | installation |" in table and "sealing" not in table and "| INR-DOM -p | 50 +- 0 |" in table

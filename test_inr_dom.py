@@ -537,7 +537,7 @@ def test_a_rounded_rim_tips_off_a_particle_past_its_edge_and_a_square_one_holds_
     else:  # a square edge keeps holding it (hysteresis)
         assert sim.high[i, 0] and abs(sim.z[i] - (cyl.z_top + sim.r)) < 1e-12 and d < sim.r
 
-# ------------------------------------------------------------------------- crossings and the twist count (rules 1-6)
+# --- crossings and the twist count (rules 1-6) ----------------------------------------------------
 def test_strand_cannot_pass_through_strand_at_table_height():
     sim = looped_sim(0, half_gap=0.05)
     xy = sim.xy()
@@ -738,6 +738,7 @@ class FakeRobot:
         self.clock, self.sleep = (lambda: self.t), (lambda s: setattr(self, "t", self.t + s))
         self.send = lambda v, w, close: self.sent.append((self.t, np.array(v), np.array(w), close))
         self.state = lambda: (self.x, np.array([0, 0, 0, 1.0]), np.zeros(3), np.zeros(3), 0.0)
+
 def test_real_adapter_clamps_rate_and_watchdog():
     robot = FakeRobot()
     adapter = m.RealRobotAdapter(robot.send, robot.state, CFG, clock=robot.clock, sleep=robot.sleep)
@@ -755,7 +756,7 @@ def test_real_adapter_clamps_rate_and_watchdog():
     np.testing.assert_allclose(robot.sent[-1][1], [0, 0, -0.05])
     assert adapter.proprio().shape == (m.PROPRIO_DIM,)
 
-# ------------------------------------------------------------------- yaw: one jaw event per half turn of a lifted lobe
+# --- yaw: one jaw event per half turn of a lifted lobe --------------------------------------------
 def yaw(sim, angle):
     """Turn the closed gripper about z by `angle` at full angular speed, then settle."""
     for _ in range(round(abs(angle) / (CFG.w_max * CFG.dt * CFG.substeps))):
@@ -808,13 +809,15 @@ def test_a_turn_of_the_lifted_lobe_adds_a_half_twist_and_turning_back_leaves_no_
     grasp_right_tip_and_lift(sim)
     turn_lifting(sim, turn * math.pi)
     assert sim.twist() == k + turn and sim.events == 1
-    assert k != 0 or len(sim.crossing_list()) == 1
+    if k == 0:  # from an untwisted band: the one new crossing
+        assert len(sim.crossing_list()) == 1
     for expected in range(k, -turn, -turn):  # back to 0, one half twist at a time
         turn_lifting(sim, -turn * math.pi)
         assert sim.twist() == expected
     assert sim.events == 1 + abs(k + turn) and sim.crossing_list() == []
     put_back_and_release(sim)
     assert sim.twist() == 0
+
 @pytest.mark.parametrize("k", [-2, 1])  # both signs, one and two half twists (turning back above: the rest)
 def test_yaw_the_right_way_removes_half_twists_around_the_pole_moving_the_lifted_lobe_only(k):
     """The turn waits, and says why, while part of the lobe rests on the table, and runs once it is lifted, moving
@@ -1158,7 +1161,7 @@ def test_a_step_after_the_episode_ended_raises_until_reset(ending):
     env.reset(seed=0)
     assert env.step(idle)[2:4] == (False, False)
 
-# ----------------------------------------------------- each success term: a goal state that lacks only that term
+# --- each success term: a goal state that lacks only that term ------------------------------------
 @pytest.mark.parametrize("task", m.TASKS)
 def test_the_settled_goal_is_a_success_but_not_with_closed_jaws_a_held_particle_or_a_fired_guard(task):
     env = goal_state_env(task)
@@ -1964,7 +1967,7 @@ def filled_buffer(rng, n_episodes, capacity=50, n_points=16):
 def encoder_embed_fn(encoder):
     return lambda points: encoder(torch.as_tensor(points)).detach().numpy()
 
-# --------------------------------------------------------------------------------------------- DTW, InfoNCE, EMA
+# --- DTW, InfoNCE, EMA ----------------------------------------------------------------------------
 def brute_force_dtw(a, b):
     """Minimum squared cost over all monotone paths, enumerated recursively."""
     c = ((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)
@@ -2024,7 +2027,7 @@ def test_ema_moves_key_by_exactly_one_minus_m_of_gap():
         torch.testing.assert_close(moved, 0.1 * (p - old[name]), rtol=0, atol=1e-14)
     assert torch.equal(key[1].running_mean, net[1].running_mean) and int(key[1].num_batches_tracked) == 9
 
-# ---------------------------------------------------------------------------------------------------------- replay
+# --- replay ---------------------------------------------------------------------------------------
 def test_replay_drops_oldest_and_samples_consistent_transitions():
     rng = np.random.default_rng(4)
     buf, episodes = filled_buffer(rng, 5, capacity=3)
@@ -2066,7 +2069,7 @@ def test_sample_mixed_takes_half_from_demonstrations():
     assert batch["actions"].shape == (64, 2) and (batch["rewards"] == 1000.0).sum() == 32
     np.testing.assert_array_equal(batch["demo"], batch["rewards"] == 1000.0)  # rows marked
 
-# -------------------------------------------------------------------------------------------------- key assignment
+# --- key assignment -------------------------------------------------------------------------------
 def naive_match(z_seqs, i, top_m):
     """Independent re-implementation: cosine d_sg, top M, O(T^2) loop DTW, lower-median map."""
     zn = [z / np.linalg.norm(z, axis=1, keepdims=True) for z in z_seqs]
@@ -2187,7 +2190,7 @@ def test_assign_keys_is_deterministic_and_needs_three_episodes():
     with pytest.raises(ValueError, match="three episodes"):
         m.assign_keys(two, demos, embed, np.random.default_rng(0), cfg)
 
-# ------------------------------------------------------------------------------------------------------------- SAC
+# --- SAC ------------------------------------------------------------------------------------------
 def rollout_final_distance(policy, seed, n_episodes=20):
     env, dists = PointMass(seed), []
     for _ in range(n_episodes):
@@ -2523,6 +2526,7 @@ def test_the_bc_row_is_inr_doms_start_bit_for_bit_and_the_privileged_row_sees_th
     assert none["actor"]["net.0.weight"].shape == bc["actor"]["net.0.weight"].shape
     for net in ("actor", "critic", "critic_target", "encoder"):
         assert all(torch.equal(bc[net][k], v) for k, v in none[net].items()), net
+
 def test_training_episodes_log_whether_they_grasped_the_band(tmp_path, monkeypatch, quick_demos):
     """By an agent acting as the expert does (it grasps within 20 steps) and one closing its jaws on nothing."""
     cfg, made, real = short_cfg(ft_steps=20, ft_demos=2, ft_bc_steps=0, ft_warmup=0), [], m.make_env
@@ -2594,6 +2598,7 @@ def test_contrastive_and_no_contrastive_runs_see_the_same_rl_batches_and_log_key
     assert last["grad_ratio"] > 0 and last["grad_rl"] > 0 and last["grad_nce"] > 0  # episode means: InfoNCE ran
     assert np.isfinite(last["q_demo"]) and np.isfinite(last["mc_demo"]) and last["mc_demo"] <= 100
     np.testing.assert_allclose(m.discounted_returns(np.array([1.0, 0.0, 2.0]), 0.5), [1.5, 1.0, 2.0])  # MC return
+
 def test_fields_fine_tune_takes_as_given_are_checked_before_it_starts(tmp_path):
     """ema_update, info_nce, EpisodeReplay and sample_mixed do not check these: fine_tune does, before it starts."""
     for field, value in (("ft_steps", 0), ("sac_tau", -0.1), ("cl_momentum", 1.5), ("rlpd_demo_fraction", 2.0),

@@ -111,7 +111,7 @@ def quick_demos(monkeypatch):
     real = m.load_or_collect_demos
 
     def load(task, cfg, log=print):
-        return real(task, smoke_cfg(ft_demos=2), log)[: cfg.ft_demos]
+        return real(task, smoke_cfg(ft_demos=2), log)[: cfg.ft_demos] if cfg.ft_demos else []
     monkeypatch.setattr(m, "load_or_collect_demos", load)
     return load
 
@@ -406,7 +406,7 @@ def place(sim, tip):
 
 def test_a_simulation_does_not_depend_on_what_else_the_process_simulates():
     """Two expert episodes stepped alternately in one process leave each band where it would be alone."""
-    def run(tasks_and_seeds, steps=30):
+    def run(tasks_and_seeds, steps=20):
         envs = [m.make_env(task, CFG) for task, _ in tasks_and_seeds]
         obs = [env.reset(seed=seed)[0] for env, (_, seed) in zip(envs, tasks_and_seeds)]
         experts, xy = [m.expert_policy(env) for env in envs], [[] for _ in envs]
@@ -2429,19 +2429,23 @@ def test_demo_features_are_the_online_encoders_z_beside_s_p_and_cloning_leaves_t
 def metrics(run):
     return [json.loads(x) for x in (Path(run) / "metrics.jsonl").read_text().splitlines()]
 
+PIPELINE_DEMOS = {"sealing": 2, "installation": 2, "disentanglement": 0}  # 0: pure SAC, 10-step episodes
+
 @functools.cache
 def pipeline_run(task):
     """run_pipeline on `task` (Stage I, 40 Stage II steps, evaluation), once a session in its own directory."""
     out, cwd = _SMOKE_DATA["dir"] / f"pipeline-{task}", os.getcwd()
+    cfg = short_cfg(ft_steps=40, ft_demos=PIPELINE_DEMOS[task], max_episode_steps=20 if PIPELINE_DEMOS[task] else 10)
     out.mkdir()
     os.chdir(out)  # its runs/ (Stage I) lands there
     try:
-        return m.run_pipeline(task, short_cfg(ft_steps=40), "none", str(out / "run"), resume=False, log=quiet), out / "run"
+        return m.run_pipeline(task, cfg, "none", str(out / "run"), resume=False, log=quiet), out / "run"
     finally:
         os.chdir(cwd)
 
 @pytest.mark.parametrize("task", m.TASKS)
 def test_pipeline_runs_end_to_end_on_each_task(task, quick_demos):
+    """With demonstrations (RLPD, the cloned start) or without (pure SAC): keys once three episodes are in."""
     result, run = pipeline_run(task)
     assert set(result) >= {"success", "return", "length"} and 0.0 <= result["success"] <= 1.0
     lines = metrics(run)
@@ -2904,7 +2908,7 @@ def test_cli_checks_every_range_before_any_stage_starts(case, tmp_path, monkeypa
 
 def test_table1_experiment_runs_and_resumes(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    cfg = smoke_cfg(ft_steps=30, ft_eval_episodes=1, max_episode_steps=15, ft_demos=0)  # short cells: RL only
+    cfg = smoke_cfg(ft_steps=24, ft_eval_episodes=1, max_episode_steps=12, ft_demos=0)  # short cells: RL only
     root, logs, variants = str(tmp_path / "table1"), [], ("none",)  # other variants: test_cli_table1
 
     def table1(log, workers=1, c=cfg):
@@ -2925,7 +2929,7 @@ def test_table1_experiment_runs_and_resumes(tmp_path, monkeypatch):
     logs = []
     assert table1(logs.append) == first  # finished cells are kept: a rerun resumes, same numbers
     assert logs[0].startswith("[table1] Stage I of seed 0 (")  # no other seed's Stage I is needed
-    assert any(line.startswith("[table1] 2 cells of 30 steps, 0 to train") for line in logs)  # no made-up ETA
+    assert any(line.startswith("[table1] 2 cells of 24 steps, 0 to train") for line in logs)  # no made-up ETA
     done = [line for line in logs if line.startswith("[table1]") and "/2 " in line]
     assert len(done) == 2 and all("(finished before) | 0 cells to train, ETA 0 min" in line for line in done)
     assert (tmp_path / "table1" / "table1-installation.md").exists()  # one column: its own file

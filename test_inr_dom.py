@@ -120,13 +120,17 @@ def quick_demos(monkeypatch):
 # 1. Config, and the runtime: threads, workers, progress lines, Ctrl-C
 # ==================================================================================================
 
-def test_config_replace_keeps_paper_overrides_and_rejects_unknown_fields():
+def test_the_paper_config_keeps_its_overrides_through_replace_and_the_device_resolves():
     paper = m.Config.paper(n_z=64)
     assert (paper.siren_width, paper.encoder_widths[-1], paper.n_points) == (128, 1024, 1024)
     assert paper.data_pairs_per_type == 10_000
     assert dataclasses.replace(paper, lambda_skel=0.0).lambda_skel == 0.0  # the "no L_skel" ablation
     assert paper.replace(lambda_skel=0.0).siren_width == 128
-
+    assert m.resolve_device(CFG.replace(device="cpu")) == torch.device("cpu")
+    assert m.resolve_device(CFG.replace(device="auto")).type == ("cuda" if torch.cuda.is_available() else "cpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA device"):
+            m.resolve_device(CFG.replace(device="cuda"))
 def test_cache_keys_of_the_default_paper_and_smoke_configs_stay_put():
     """Refactoring Config must not rename cached Stage I checkpoints and data sets (a new DATA_FORMAT_VERSION does)."""
     configs = {"default": m.Config(), "paper": m.Config.paper(), "smoke": m.Config().replace(**m.SMOKE)}
@@ -138,13 +142,6 @@ def test_cache_keys_of_the_default_paper_and_smoke_configs_stay_put():
         assert m.stage1_dir(cfg).endswith(f"stage1-{stage1}")
         assert m.dataset_path(m.BAND_TYPES[0], cfg).name == f"ID6-CSD1-{id6}.npz"
         assert m.dataset_path(m.BAND_TYPES[4], cfg).name == f"ID10-CSD2-{id10}.npz"
-
-def test_device_setting_resolves_or_says_why_not():
-    assert m.resolve_device(CFG.replace(device="cpu")) == torch.device("cpu")
-    assert m.resolve_device(CFG.replace(device="auto")).type == ("cuda" if torch.cuda.is_available() else "cpu")
-    if not torch.cuda.is_available():
-        with pytest.raises(ValueError, match="no CUDA device"):
-            m.resolve_device(CFG.replace(device="cuda"))
 
 def test_sac_and_stage1_steps_give_the_same_bits_on_one_and_two_torch_threads():
     """configure_runtime's strict MKL mode: equal bits on any thread count, at sizes where MKL splits sums."""
@@ -547,11 +544,8 @@ def test_strand_cannot_pass_through_strand_at_table_height():
     assert sim.twist() == 0 and sim.truncation is None and not sim.crossings  # they collided: no crossing
     assert len(m.segment_intersections(sim.xy())[0]) == 0
 
-@pytest.mark.parametrize("k", [-2, -1, 0, 1, 2])
-def test_looped_start_has_the_requested_twist(k):
-    assert looped_sim(k).twist() == k
-
-def test_twist_conserved_under_random_planar_pushes():
+def test_looped_starts_have_the_requested_twist_and_keep_it_under_random_planar_pushes():
+    assert [looped_sim(k).twist() for k in (-2, -1, 0, 1, 2)] == [-2, -1, 0, 1, 2]
     rng = np.random.default_rng(3)
     for k in (1, -2):
         sim = looped_sim(k)
@@ -560,7 +554,6 @@ def test_twist_conserved_under_random_planar_pushes():
             sim.gripper.command(10 * (target - sim.gripper.position), np.zeros(3), False)
             assert sim.step() is None, sim.truncation
             assert sim.twist() == k
-
 def test_strand_laid_over_another_crosses_by_height():
     sim = looped_sim(0, half_gap=0.05)
     xy = sim.xy()
@@ -1179,16 +1172,14 @@ def test_the_settled_goal_is_a_success_but_not_with_closed_jaws_a_held_particle_
     sim.gripper.command(np.zeros(3), np.zeros(3), True)
     assert sim.held.any() and not info_now(env)["success"]
 
-def test_the_goal_is_the_band_at_rest():
-    sim = goal_state_env("disentanglement").sim
+def test_success_needs_the_band_at_rest_all_step():
+    """The rest term reads the step's peak speed: a kick along the ring that dies out within the step is no success
+    (slower than task_rest_speed at the step's end); the next step, quiet throughout, is a success again."""
+    sim = goal_state_env("disentanglement").sim  # the goal is the band at rest
     before = sim.centres()
     for _ in range(10):
         sim.step()
     assert np.abs(sim.centres() - before).max() < 1e-3 and sim.max_speed() <= CFG.task_rest_speed
-
-def test_success_needs_the_band_at_rest_all_step():
-    """The rest term reads the step's peak speed: a kick along the ring that dies out within the step is no success
-    (slower than task_rest_speed at the step's end); the next step, quiet throughout, is a success again."""
     env = goal_state_env("installation")
     sim, rest = env.sim, CFG.task_rest_speed
     sim.bodies[0].velocity = (0.05, 0.0)
@@ -2241,24 +2232,19 @@ def state_batch(rng, n, terminated=None):
             "terminated": np.zeros(n) if terminated is None else np.asarray(terminated, float),
             "next_proprio": rng.normal(size=(n, 3))}
 
-def test_the_encoder_steps_at_its_own_rate_in_both_of_its_losses():
+def test_the_encoder_learns_from_the_critic_not_the_actor_at_its_own_rate_in_both_its_losses():
     agent, cfg = encoder_agent(sac_lr_encoder=1e-5)
     heads, encoder = agent.critic_opt.param_groups
     assert heads["lr"] == cfg.sac_lr_critic and encoder["lr"] == agent.cl_opt.param_groups[0]["lr"] == 1e-5
     assert [id(p) for p in encoder["params"]] == [id(p) for p in agent.encoder.parameters()]
     assert [id(p) for p in heads["params"]] == [id(p) for p in agent.critic.parameters()]
-
-def test_actor_loss_never_reaches_encoder_but_critic_loss_does():
     rng = np.random.default_rng(14)
-    buf, _ = filled_buffer(rng, 3)
-    agent, _ = encoder_agent()
-    t = agent._tensors(buf.sample_transitions(32, rng))
+    t = agent._tensors(filled_buffer(rng, 3)[0].sample_transitions(32, rng))
     critic_loss, z = agent.critic_loss(t)
     agent.actor_loss(t["proprio"], z)[0].backward(retain_graph=True)
     assert all(p.grad is None for p in agent.encoder.parameters())
     critic_loss.backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in agent.encoder.parameters())
-
 def test_update_trains_infonce_and_keeps_key_encoder_an_ema():
     rng = np.random.default_rng(15)
     buf, _ = filled_buffer(rng, 6)

@@ -925,14 +925,20 @@ def test_band_reaching_behind_the_camera_is_rendered_exactly():
     assert hit.sum() > 20 and (state == 0).mean() < 0.01
     assert np.abs(depth[hit] - t[hit] * cam.cos_axis[hit]).max() < 1e-6 and np.isinf(depth[state == 2]).all()
 
-def test_observation_lies_on_the_camera_facing_surface_and_is_deterministic():
+def test_observation_lies_on_the_camera_facing_surface_is_deterministic_and_handles_too_few_pixels():
     cam, c, r = DepthCamera(CAM), ring(), 0.005
     p = cam.observe(c, r, [], 256)
     assert p.shape == (256, 3) and np.abs(tube_sdf(p, c, r)).max() < 1e-9 and len(np.unique(p, axis=0)) == 256
     assert np.array_equal(p, cam.observe(c, r, [], 256))
     outward = central_gradient(lambda x: tube_sdf(x, c, r), p)
     assert (np.einsum("ij,ij->i", outward, cam.origin - p) > -1e-6).all()  # only the camera-facing half is seen
-
+    lid = Obstacle("box", (0.0, 0.04), z_bottom=0.0, z_top=0.05, half_size=(0.1, 0.1))  # band inside a box: zeros
+    p, visible = cam.observe(c, r, [lid], 128, return_visible_count=True)
+    assert visible == 0 and p.shape == (128, 3) and not p.any()
+    seen, _ = cam.visible_points(c, r, [])  # fewer band pixels than points: all of them, repeated
+    p, visible = cam.observe(c, r, [], len(seen) + 50, return_visible_count=True)
+    assert visible == len(seen) and p.shape == (len(seen) + 50, 3)
+    assert np.array_equal(np.unique(p, axis=0), np.unique(seen, axis=0))
 def test_pole_in_front_hides_part_of_the_band():
     cam, c, r = DepthCamera(CAM), ring(), 0.005
     pole = Obstacle("cylinder", (0.0, -0.04), z_bottom=0.0, z_top=0.08, radius=0.01)
@@ -971,17 +977,7 @@ def test_twist_direction_is_visible_in_the_cloud():
         highest = near[np.argmax(near[:, 2])]
         assert strand_of(highest[None], c)[0] == top and highest[2] > 3.5 * r  # the lifted strand's top (centre 2.9 r)
 
-def test_hidden_band_and_too_few_pixels():
-    cam, c, r = DepthCamera(CAM), ring(), 0.005
-    lid = Obstacle("box", (0.0, 0.04), z_bottom=0.0, z_top=0.05, half_size=(0.1, 0.1))  # band inside a box
-    p, visible = cam.observe(c, r, [lid], 128, return_visible_count=True)
-    assert visible == 0 and p.shape == (128, 3) and not p.any()
-    seen, _ = cam.visible_points(c, r, [])
-    p, visible = cam.observe(c, r, [], len(seen) + 50, return_visible_count=True)
-    assert visible == len(seen) and p.shape == (len(seen) + 50, 3)
-    assert np.array_equal(np.unique(p, axis=0), np.unique(seen, axis=0))
-
-def test_plus_and_minus_half_twist_same_silhouette_different_clouds():
+def test_a_simulated_plus_and_minus_half_twist_share_a_silhouette_not_a_cloud_and_occlusion_hides_a_part():
     plus, minus = looped_sim(1), looped_sim(-1)
     assert plus.twist() == 1 and minus.twist() == -1
     np.testing.assert_allclose(plus.xy(), minus.xy(), atol=1e-12)  # same x-y silhouette
@@ -990,20 +986,15 @@ def test_plus_and_minus_half_twist_same_silhouette_different_clouds():
     (sa, sb, over_plus, _), = plus.crossing_list()
     (_, _, over_minus, _), = minus.crossing_list()
     assert over_plus != over_minus and {sa, sb} == {over_plus, over_minus}
-    near = [p[np.linalg.norm(p[:, :2] - plus.xy()[sa], axis=1) < 0.02]  # the clouds near the crossing differ
-            for p in (cam.observe(s.centres(), s.r, s.obstacles, CFG.n_points) for s in (plus, minus))]
-    assert chamfer_distance(*near) > 2e-3
-
-def test_partial_cloud_of_simulated_band_lies_on_its_surface_and_misses_occluded_parts():
-    sim = looped_sim(1)
-    c, cam = sim.centres(), DepthCamera(CFG)
-    assert np.abs(tube_sdf(cam.observe(c, sim.r, sim.obstacles, CFG.n_points), c, sim.r)).max() < 1e-6
-    complete, _ = complete_cloud(c, sim.r, CFG.n_complete, np.random.default_rng(0))
-    d, _ = cKDTree(cam.visible_points(c, sim.r, sim.obstacles)[0]).query(complete)
+    clouds = [cam.observe(s.centres(), s.r, s.obstacles, CFG.n_points) for s in (plus, minus)]
+    near = [p[np.linalg.norm(p[:, :2] - plus.xy()[sa], axis=1) < 0.02] for p in clouds]
+    assert chamfer_distance(*near) > 2e-3  # the clouds near the crossing differ
+    c = plus.centres()
+    assert np.abs(tube_sdf(clouds[0], c, plus.r)).max() < 1e-6
+    complete, _ = complete_cloud(c, plus.r, CFG.n_complete, np.random.default_rng(0))
+    d, _ = cKDTree(cam.visible_points(c, plus.r, plus.obstacles)[0]).query(complete)
     assert (d > 3e-3).mean() > 0.2  # undersides, the pole-hidden side and the crossing's under strand
     assert m.medial_axis(c, CFG.n_medial).shape == (CFG.n_medial, 3)
-
-
 # ==================================================================================================
 # 6. Tasks: sealing, installation, disentanglement as gymnasium environments
 # ==================================================================================================

@@ -632,6 +632,28 @@ def test_a_crossing_between_stretched_particles_keeps_its_entry_past_separate():
     assert sim.crossing_list() == [] and sim.crossings == {}  # no intersection rests on it: dropped
 
 
+def test_rule_5_asks_only_the_segments_next_to_an_entry_as_the_whole_diagram_would():
+    """`_needed` reads 16 segment pairs; brute force: every intersection of the whole diagram, with and without
+    the entry, on random tangled rings and tables; candidate pairs give the full diagram's hits among them."""
+    sim, rng, needed = m.BandSim(m.BAND_TYPES[0], cfg=CFG), np.random.default_rng(0), 0
+    for _ in range(40):
+        xy = np.cumsum(rng.normal(size=(sim.n, 2)), axis=0)
+        xy -= np.linspace(0, 1, sim.n)[:, None] * (xy[-1] - xy[0])  # a closed, tangled ring
+        full = m.segment_intersections(xy)
+        keys = [(int(a), int(b)) for a, b in zip(*full[:2])] + [tuple(sorted(p)) for p in rng.integers(0, sim.n, (20, 2))]
+        sim.crossings = {k: k[rng.integers(2)] for k in keys if m.cyclic_distance(*k, sim.n) > 2}
+        for key in sim.crossings:
+            rest = {k: v for k, v in sim.crossings.items() if k != key}
+            brute = any(sim._segment_order(a, b, rest) != sim._segment_order(a, b, sim.crossings)
+                        for a, b in zip(*sim._diagram_intersections(xy)))
+            assert sim._needed(key, xy) == brute
+            needed += brute
+        pairs = rng.integers(0, sim.n, (2, 200))
+        got = m.segment_intersections(xy, pairs[::-1])  # either order in, a < b out
+        want = set(zip(*full[:2])) & {tuple(sorted(p)) for p in pairs.T.tolist()}
+        assert set(zip(*got[:2])) == want
+    assert needed > 100
+
 # ==================================================================================================
 # 4. The Panda velocity interface: clamps, obstacles, yaw events, the real-robot adapter
 # ==================================================================================================

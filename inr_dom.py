@@ -268,7 +268,6 @@ class StageII:  # Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A)
     ft_bc_steps: int = 20_000  # behaviour-cloned start: steps on the demos before acting (0: warm-up)
     ft_bc_batch: int = 256  # demo transitions per clone step (fixed features: cheap)
     ft_actor_delay: int = 1_000  # after a cloned start, online updates in which the actor only clones (README)
-    ft_clone_proposes: bool = False  # IBRL: the frozen clone proposes beside the actor, the higher min Q acts (README)
     privileged_nodes: int = 16  # the privileged row's state: centres resampled along the band
 
 
@@ -340,7 +339,7 @@ ENCODER_SHAPE = section_fields(Encoder, Frame)
 STAGE1_FIXED = DATA_FIELDS | ENCODER_SHAPE | {"hyper_hidden", "hyper_layers", "siren_width", "siren_layers",
                                               "siren_omega", "seed"}
 STAGE2_FIXED = section_fields(Simulator, Gripper, Camera, Tasks) | ENCODER_SHAPE | {
-    "sac_hidden", "sac_critic_layer_norm", "ft_clone_proposes", "privileged_nodes", "ft_demos", "ft_demo_seed", "seed"}
+    "sac_hidden", "sac_critic_layer_norm", "privileged_nodes", "ft_demos", "ft_demo_seed", "seed"}
 
 
 def available_cores() -> int:
@@ -4211,19 +4210,6 @@ class SACAgent:
         self.generator = torch.Generator().manual_seed(seed)  # on the CPU: a checkpoint loads on any device
         self.n_updates = 0
         self.clone_only_updates = 0  # the first updates in which the actor only clones (fine_tune sets it)
-        self.clone = None  # the frozen cloned actor that proposes actions (freeze_clone; IBRL)
-        self.clone_picks = 0  # stochastic actions the clone won, for the training metrics
-
-    def freeze_clone(self) -> None:
-        """Keep a frozen copy of the actor as it is now (the cloned start) to propose actions (IBRL)."""
-        self.clone = copy.deepcopy(self.actor).requires_grad_(False)
-
-    def _better_of(self, x: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per row, the actor's action a or the clone's tanh(mean), whichever has the higher min Q, and
-        whether the clone's won (IBRL's proposal step). (B, A), (B,)"""
-        a_clone = torch.tanh(self.clone(x)[0])
-        won = torch.min(*self.critic(x, a_clone)) > torch.min(*self.critic(x, a))
-        return torch.where(won[:, None], a_clone, a), won
 
     def tensor(self, a) -> torch.Tensor:
         """An array as a float32 tensor on the agent's device."""
@@ -4254,9 +4240,6 @@ class SACAgent:
             a = torch.tanh(self.actor(x)[0])
         else:
             a = self.actor.sample(x, self.generator)[0]
-        if self.clone is not None:
-            a, won = self._better_of(x, a)
-            self.clone_picks += int(won.item() and not deterministic)
         return a[0].cpu().numpy().astype(np.float32)
 
     @torch.no_grad()
@@ -4287,14 +4270,10 @@ class SACAgent:
 
     def bellman_loss(self, x: torch.Tensor, a: torch.Tensor, r: torch.Tensor, done: torch.Tensor,
                      x2: torch.Tensor, x2_target: torch.Tensor) -> torch.Tensor:
-        """sum_i (Q_i(x, a) - y)^2 with y = r + gamma (1 - done) (min Q_target(x2', a2) - alpha log pi(a2 | x2));
-        with a proposing clone, the larger of that and min Q_target(x2', clone's a2) (IBRL's target)."""
+        """sum_i (Q_i(x, a) - y)^2 with y = r + gamma (1 - done) (min Q_target(x2', a2) - alpha log pi(a2 | x2))."""
         with torch.no_grad():
             a2, logp2 = self.actor.sample(x2, self.generator)
             q2_target = torch.min(*self.critic_target(x2_target, a2)) - self.alpha * logp2
-            if self.clone is not None:
-                q2_clone = torch.min(*self.critic_target(x2_target, torch.tanh(self.clone(x2)[0])))
-                q2_target = torch.maximum(q2_target, q2_clone)
             y = r + self.cfg.sac_gamma * (1.0 - done) * q2_target
         q1, q2 = self.critic(x, a)
         return F.mse_loss(q1, y) + F.mse_loss(q2, y)
@@ -4504,15 +4483,13 @@ def load_or_collect_demos(task: str, cfg: Config, log: Callable = print) -> list
 
 
 class GreedyPolicy:
-    """Policy factory of a trained agent's deterministic policy tanh(mean) (Sec. IV-A's tests), or with
-    a proposing clone the better of it and the clone's by min Q. Holds CPU copies of the networks, so it
-    pickles into evaluation workers; it rebuilds an acting agent where it first runs."""
+    """Policy factory of a trained agent's deterministic policy tanh(mean) (Sec. IV-A's tests).
+    Holds CPU copies of actor and encoder, so it pickles into evaluation workers; it rebuilds an
+    acting agent where it first runs."""
 
     def __init__(self, agent: SACAgent, privileged: bool = False):
         self.cfg, self.dims, self.embed = agent.cfg.replace(device="cpu"), (agent.proprio_dim, agent.action_dim), agent.embed
-        nets = {"actor": agent.actor} if agent.clone is None else {"actor": agent.actor, "clone": agent.clone,
-                                                                   "critic": agent.critic}
-        self.nets = {name: {k: v.detach().cpu().clone() for k, v in net.state_dict().items()} for name, net in nets.items()}
+        self.actor = {k: v.detach().cpu().clone() for k, v in agent.actor.state_dict().items()}
         self.encoder = copy.deepcopy(agent.encoder).cpu() if agent.has_encoder else None
         self.privileged, self._agent = privileged, None
 
@@ -4523,10 +4500,7 @@ class GreedyPolicy:
         if self._agent is None:
             factory = None if self.encoder is None else (lambda: self.encoder)
             self._agent = SACAgent(*self.dims, self.cfg, factory, self.embed, seed=0, optimisers=False)
-            if "clone" in self.nets:
-                self._agent.freeze_clone()
-            for name, sd in self.nets.items():
-                getattr(self._agent, name).load_state_dict(sd)
+            self._agent.actor.load_state_dict(self.actor)
         view = privileged_view(env) if self.privileged else (lambda obs: obs)
         return lambda obs: self._agent.act(view(obs), deterministic=True)
 
@@ -4565,8 +4539,6 @@ def load_checkpoint(path: str, cfg: Config, kind: str, run: dict | None = None) 
 
 def agent_state(agent: SACAgent) -> dict:
     modules = {"actor": agent.actor, "critic": agent.critic, "critic_target": agent.critic_target}
-    if agent.clone is not None:
-        modules["clone"] = agent.clone
     if agent.has_encoder:
         modules.update(encoder=agent.encoder, encoder_target=agent.encoder_target)
     return {"modules": {k: v.state_dict() for k, v in modules.items()},
@@ -4577,8 +4549,6 @@ def agent_state(agent: SACAgent) -> dict:
 
 
 def load_agent_state(agent: SACAgent, state: dict) -> None:
-    if "clone" in state["modules"]:
-        agent.freeze_clone()  # the module its weights load into
     for k, sd in state["modules"].items():
         getattr(agent, k).load_state_dict(sd)
     for k, sd in state["optims"].items():
@@ -4747,14 +4717,12 @@ def recent_metrics(recent: list) -> dict:
 
 
 def write_episode_metrics(path: str, step: int, episode: int, ret: float, info: dict, grasped: bool,
-                          update_logs: list, watch, agent: SACAgent, clone_share: float | None) -> None:
-    """One metrics.jsonl line per finished training episode: its outcome, the share of its actions the
-    proposing clone won (if any), its updates' mean logs, the demo watch."""
-    share = {} if clone_share is None else {"clone_share": clone_share}
+                          update_logs: list, watch, agent: SACAgent) -> None:
+    """One metrics.jsonl line per finished training episode: its outcome, its updates' mean logs, the demo watch."""
     with open(path, "a") as f:
         f.write(json.dumps({"step": step, "episode": episode, "return": ret,
                             "success": bool(info["success"]), "cd_check": bool(info["cd_check"]),
-                            "cd": info["cd"], "grasped": grasped, **share, **mean_logs(update_logs),
+                            "cd": info["cd"], "grasped": grasped, **mean_logs(update_logs),
                             **(watch(agent) if watch else {})}) + "\n")
 
 
@@ -4800,15 +4768,13 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
             log(f"[stage II] behaviour-cloned start: {cfg.ft_bc_steps} steps on {len(demos)} demonstrations "
                 f"({demos.n_transitions} transitions){', then no RL' if ablation == 'bc' else ''}")
             logs = clone_demos(agent, demos, cfg, rngs[0], log)
-            if cfg.ft_clone_proposes:
-                agent.freeze_clone()
     progress = Progress(steps, cfg.log_every_s, log, start=step)
     boundary = stage2_checkpoint(kind, cfg, agent, online, rngs, step, episode, logs, recent)
     save_checkpoint(ckpt_path, boundary)  # the first file in out_dir: save_checkpoint makes the directory
     try:
         while step < steps:  # one seeded training episode (seeded by index: a resume replays it)
             obs = view(env.reset(seed=cfg.seed * 100_000 + episode)[0])
-            rec, ret, grasped, update_logs, picks = EpisodeRecorder(obs), 0.0, False, [], agent.clone_picks
+            rec, ret, grasped, update_logs = EpisodeRecorder(obs), 0.0, False, []
             while True:
                 action = (rngs[0].uniform(-1, 1, agent.action_dim).astype(np.float32) if step < warmup
                           else agent.act(obs, deterministic=False))
@@ -4825,8 +4791,7 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
             online.add_episode(**rec.arrays())
             recent.append((float(info["success"]), ret, float(grasped)))
             episode += 1
-            share = None if agent.clone is None else (agent.clone_picks - picks) / len(rec)
-            write_episode_metrics(metrics_path, step, episode, ret, info, grasped, update_logs, watch, agent, share)
+            write_episode_metrics(metrics_path, step, episode, ret, info, grasped, update_logs, watch, agent)
             boundary = stage2_checkpoint(kind, cfg, agent, online, rngs, step, episode, logs, recent)
             if episode % cfg.checkpoint_every_episodes == 0:
                 save_checkpoint(ckpt_path, boundary)

@@ -2322,56 +2322,6 @@ def test_critic_target_reads_q_prime_on_the_target_encoder_and_a_prime_on_the_on
         q1, q2_online = agent.critic(torch.cat([t["proprio"], agent.encoder(t["points"])], -1), t["actions"])
     assert loss.item() == pytest.approx((((q1 - y) ** 2).mean() + ((q2_online - y) ** 2).mean()).item(), rel=1e-5)
 
-def proposing_agent():
-    """A state-only agent whose frozen clone acts unlike its actor (both perturbed apart after freezing)."""
-    agent = m.SACAgent(3, 2, CFG.replace(sac_hidden=(16,)), encoder_factory=None, seed=0)
-    agent.freeze_clone()
-    perturbed(agent.clone, 4, scale=1.0)
-    perturbed(agent.critic_target, 5)
-    return agent
-
-def test_the_proposing_clone_wins_exactly_where_its_min_q_is_higher_and_bootstraps_the_target():
-    """IBRL by hand: act() takes the clone's tanh(mean) on rows where min Q of it beats the actor's action, and the
-    Bellman target is max(min Q'(x', a') - alpha log pi, min Q'(x', clone's a')); both cases occur."""
-    agent, rng = proposing_agent(), np.random.default_rng(3)
-    x = torch.as_tensor(rng.normal(size=(64, 3)).astype(np.float32))
-    with torch.no_grad():
-        a_actor, a_clone = torch.tanh(agent.actor(x)[0]), torch.tanh(agent.clone(x)[0])
-        won = torch.min(*agent.critic(x, a_clone)) > torch.min(*agent.critic(x, a_actor))
-    assert 0 < won.sum() < len(won)
-    for row in (int(won.nonzero()[0]), int((~won).nonzero()[0])):
-        expected = (a_clone if won[row] else a_actor)[row].numpy()
-        assert np.array_equal(agent.act({"proprio": x[row].numpy()}, deterministic=True), expected)
-    t = agent._tensors(state_batch(rng, 32, terminated=[0, 1] * 16))
-    state = agent.generator.get_state()
-    loss, _ = agent.critic_loss(t)
-    agent.generator.set_state(state)
-    with torch.no_grad():
-        x2 = t["next_proprio"]
-        a2, logp2 = agent.actor.sample(x2, agent.generator)
-        soft = torch.min(*agent.critic_target(x2, a2)) - agent.alpha * logp2
-        clone = torch.min(*agent.critic_target(x2, torch.tanh(agent.clone(x2)[0])))
-        assert 0 < (clone > soft).sum() < len(soft)
-        y = t["rewards"] + CFG.sac_gamma * (1 - t["terminated"]) * torch.maximum(soft, clone)
-        q1, q2 = agent.critic(t["proprio"], t["actions"])
-    assert loss.item() == pytest.approx((((q1 - y) ** 2).mean() + ((q2 - y) ** 2).mean()).item(), rel=1e-6)
-
-def test_the_proposing_clone_stays_frozen_and_travels_with_checkpoint_and_greedy_policy():
-    """Updates move the actor, not the clone; agent_state and GreedyPolicy carry clone and critic, so a loaded agent
-    and an evaluation worker choose what the agent chooses."""
-    agent, rng = proposing_agent(), np.random.default_rng(4)
-    frozen = [p.detach().clone() for p in agent.clone.parameters()]
-    actor = [p.detach().clone() for p in agent.actor.parameters()]
-    agent.update(state_batch(rng, 8))
-    assert all(torch.equal(a, b) for a, b in zip(frozen, agent.clone.parameters(), strict=True))
-    assert not all(torch.equal(a, b) for a, b in zip(actor, agent.actor.parameters(), strict=True))
-    loaded = m.SACAgent(3, 2, agent.cfg, encoder_factory=None, seed=1)
-    m.load_agent_state(loaded, copy.deepcopy(m.agent_state(agent)))
-    greedy = m.GreedyPolicy(agent)(None)
-    for obs in ({"proprio": rng.normal(size=3).astype(np.float32)} for _ in range(16)):
-        chosen = agent.act(obs, deterministic=True)
-        assert np.array_equal(loaded.act(obs, deterministic=True), chosen) and np.array_equal(greedy(obs), chosen)
-
 def test_target_critic_moves_by_tau_toward_the_critic_after_an_update():
     """Polyak Q' <- (1 - tau) Q' + tau Q from a target perturbed away from the critic (equal, the order cannot show)."""
     agent = m.SACAgent(3, 2, CFG.replace(sac_hidden=(16,), sac_tau=0.1), encoder_factory=None, seed=0)

@@ -2227,6 +2227,20 @@ def test_sac_solves_point_mass():
     assert rollout_final_distance(lambda o: eval_rng.uniform(-1, 1, 2), seed=1234) > 0.5
     assert rollout_final_distance(lambda o: agent.act(o, True), seed=1234) < 0.1
 
+def test_layer_norm_q_heads_normalise_each_hidden_layer_before_its_relu():
+    """RLPD's critic by hand: h <- relu(g * (Wh + b - mean) / sqrt(var + eps) + beta) per hidden layer."""
+    cfg = CFG.replace(sac_hidden=(16, 8), sac_critic_layer_norm=True)
+    q = perturbed(m.TwinQ(3, 2, cfg), 6).q1  # norm gains and biases away from 1 and 0
+    x = torch.randn(5, 5, generator=torch.Generator().manual_seed(0))
+    h = x
+    for linear, norm in zip(q[:-1:3], q[1::3], strict=True):
+        u = linear(h)
+        mu, var = u.mean(-1, keepdim=True), u.var(-1, unbiased=False, keepdim=True)
+        h = torch.relu((u - mu) / torch.sqrt(var + norm.eps) * norm.weight + norm.bias)
+    torch.testing.assert_close(q(x), q[-1](h))
+    assert sum(isinstance(layer, m.LayerNorm) for layer in q) == 2
+    assert not any(isinstance(layer, nn.LayerNorm) for layer in m.TwinQ(3, 2, CFG.replace(sac_critic_layer_norm=False)).q1)
+
 def encoder_agent(seed=0, vae=False, **overrides):
     cfg = m.Config().replace(n_z=8, sac_hidden=(32, 32), cl_batch=16, cl_negatives=4, cl_top_m=2, **overrides)
     return m.SACAgent(14, 2, cfg, encoder_factory=lambda: TinyPointNet(8, vae=vae), seed=seed), cfg

@@ -239,8 +239,8 @@ class Reporting:  # how Stage I reports and is scored: no trained weight depends
 @dataclass
 class StageII:  # Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A)
     sac_hidden: tuple[int, ...] = (256, 128, 64)  # actor and critic MLP widths, ReLU (Sec. IV-A)
-    sac_critic_layer_norm: bool = False  # RLPD's LayerNorm after each hidden layer of the Q heads (README)
-    sac_bc_weight: float = 4.0  # BC on demo rows x mean |Q| (TD3+BC's 1 / alpha at alpha 0.25; README); 0 = off
+    sac_critic_layer_norm: bool = True  # RLPD's LayerNorm after each hidden layer of the Q heads (README)
+    sac_bc_weight: float = 100.0  # BC on demo rows x mean |Q| (TD3+BC's 1 / alpha at alpha 0.01; README); 0 = off
     sac_gamma: float = 0.99  # discount factor
     sac_tau: float = 0.005  # Polyak rate of the target Q heads
     sac_lr_critic: float = 3e-4  # Adam learning rate of the Q heads

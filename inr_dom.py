@@ -311,16 +311,14 @@ class Config(Seeds, Runtime, Figures, StageIIBudget, StageII, Reporting, Pretrai
         (a 384 x 384 image shows that many band pixels), PointNet's own widths 64-64-64-128-1024 (the
         paper's is "modified"), SIREN width 128 (N_theta = 41,857), 10,000 pairs per band type, and
         sealing with the whole band on the top."""
-        values = {"n_points": 1024, "cam_width": 384, "cam_height": 384, "seal_arc": 1.0,
-                  "encoder_widths": (64, 64, 64, 128, 1024), "siren_width": 128,
-                  "data_pairs_per_type": 10_000, "data_n_surface": 1024, "data_n_near": 1024,
-                  "data_n_uniform": 1024}
+        values = {"n_points": 1024, "cam_width": 384, "cam_height": 384, "seal_arc": 1.0, "siren_width": 128,
+                  "encoder_widths": (64, 64, 64, 128, 1024), "data_pairs_per_type": 10_000,
+                  **dict.fromkeys(("data_n_surface", "data_n_near", "data_n_uniform"), 1024)}
         return cls(**{**values, **overrides})
 
     def replace(self, **changes) -> Config:
         names = {f.name for f in fields(self)}
-        unknown = sorted(set(changes) - names)
-        if unknown:
+        if unknown := sorted(set(changes) - names):
             raise ValueError(f"unknown config field(s) {unknown}; valid: {sorted(names)}")
         return Config(**{**{n: getattr(self, n) for n in names}, **changes})
 
@@ -367,8 +365,6 @@ def resolve_device(cfg: Config) -> torch.device:
 
 def configure_runtime(cfg: Config) -> None:
     """Torch threads: cfg.threads, 0 = one per core (no number depends on it: MKL_CBWR above)."""
-    if cfg.threads < 0 or cfg.workers < 0:
-        raise ValueError(f"threads and workers must be >= 0 (0 = the cores), got {cfg.threads}, {cfg.workers}")
     torch.set_num_threads(cfg.threads or available_cores())
     keep_freed_memory_mapped()
 
@@ -583,9 +579,7 @@ def farthest_point_sampling(points, n, start=0):
 def chamfer_distance(a, b):
     """PCN's CD (L1 form): (mean_a min_b |a-b| + mean_b min_a |a-b|) / 2, in metres."""
     a, b = _as_points("a", a), _as_points("b", b)
-    d_ab, _ = cKDTree(b).query(a)
-    d_ba, _ = cKDTree(a).query(b)
-    return 0.5 * (d_ab.mean() + d_ba.mean())
+    return 0.5 * (cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean())
 
 
 def earth_movers_distance(a, b):
@@ -597,15 +591,13 @@ def earth_movers_distance(a, b):
     from scipy.optimize import linear_sum_assignment
 
     cost = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)  # (N, N)
-    rows, cols = linear_sum_assignment(cost)
-    return cost[rows, cols].mean()
+    return cost[linear_sum_assignment(cost)].mean()
 
 
 # ------------------------------------------------------------------------------ the tube itself
 def resample_closed_polyline(centres, m):
     """m points equally spaced by arc length along the closed loop, starting at centres[0]."""
     c = _as_points("centres", centres, min_rows=3)
-    m = int(m)
     closed = np.vstack([c, c[:1]])  # (n + 1, 3)
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))])
     s_new = np.arange(m) * (s[-1] / m)
@@ -629,8 +621,7 @@ def tube_sdf(points, centerline, radius):
     """Exact SDF (Q,) of the tube: distance to the closed polyline minus radius (< 0 inside).
 
     The distance to the nearest segment is recomputed directly, so it is exact on the surface."""
-    p = _as_points("points", points, min_rows=0)
-    c = _as_points("centerline", centerline, min_rows=3)
+    p, c = _as_points("points", points, min_rows=0), _as_points("centerline", centerline, min_rows=3)
     radius = _as_radius(radius)
     origin = c.mean(axis=0)
     p, c = p - origin, c - origin
@@ -662,9 +653,7 @@ def complete_cloud(centres, r, n_points, rng):
     """p-bar: points (n_points, 3) uniform by area on the outer tube surface and their outward
     unit normals (n_points, 3), drawn on segment cylinders and node spheres; candidates inside
     another piece (tube_sdf < -1 nm) are dropped and redrawn."""
-    c = _as_points("centres", centres, min_rows=3)
-    r = _as_radius(r)
-    n_points = int(n_points)
+    c, r, n_points = _as_points("centres", centres, min_rows=3), _as_radius(r), int(n_points)
     if n_points < 1:
         raise ValueError(f"n_points must be >= 1, got {n_points}")
     a, ab, l2 = _segments(c)
@@ -686,9 +675,7 @@ def complete_cloud(centres, r, n_points, rng):
         along = np.where(cyl, rng.random(k), 0.0)
         p = a[seg] + along[:, None] * ab[seg] + r * w  # (k, 3)
         keep = tube_sdf(p, c, r) >= -1e-9
-        pts.append(p[keep])
-        nrm.append(w[keep])
-        have += int(keep.sum())
+        pts, nrm, have = pts + [p[keep]], nrm + [w[keep]], have + int(keep.sum())
     return np.concatenate(pts)[:n_points], np.concatenate(nrm)[:n_points]
 
 
@@ -3122,11 +3109,6 @@ def stretched_loop(band: BandType, n: int, stretch: float, lobe_radius: float, h
     return c, h
 
 
-def _rotation_z(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, -s], [s, c]])
-
-
 def _translation(xy: np.ndarray, r: float, cfg: Config, rng: np.random.Generator) -> np.ndarray:
     """A random x-y shift (2,), |t_i| <= data_translation, keeping the band's box + margin in the
     frame; a band too large for that is centred in the frame instead."""
@@ -3184,11 +3166,11 @@ def random_band_state(band: BandType, cfg: Config, rng: np.random.Generator):
     centres, h = stretched_loop(band, n, stretch, rho, k)
     if centres is None:
         return None, "shape: lobes longer than the band"
-    rot = _rotation_z(rng.uniform(0.0, 2.0 * np.pi))
-    xy = centres[:, :2] @ rot.T
+    angle = rng.uniform(0.0, 2.0 * np.pi)
+    xy = rotate_xy(centres[:, :2], angle)
     t = _translation(xy, band.r, cfg, rng)
     centres = np.column_stack([xy + t, centres[:, 2]])
-    pole_xy = np.array([[-h, 0.0], [h, 0.0]]) @ rot.T + t  # (2, 2)
+    pole_xy = rotate_xy(np.array([[-h, 0.0], [h, 0.0]]), angle) + t  # (2, 2)
     obstacles = [] if free else [Obstacle("cylinder", (float(x), float(y)), radius=pole_r,
                                           z_top=cfg.data_pole_height) for x, y in pole_xy]
     try:
@@ -3295,18 +3277,15 @@ def generate_pairs(band: BandType, cfg: Config, n_pairs: int, seed: int, log=Non
             raise ValueError(f"{band}: only {len(rows)} of {n_pairs} pairs after {attempts - 1} draws; "
                              f"rejections {rejected}")
         state, reason = random_band_state(band, cfg, rng)
-        if state is not None:
+        if reason is None:
             c = state["centres"]
-            partial, visible = camera.observe(c, band.r, state["obstacles"], cfg.n_points,
-                                              return_visible_count=True)
-            if visible == 0:
-                state, reason = None, "camera: band entirely hidden"
-        if state is None:
-            rejected[reason] = rejected.get(reason, 0) + 1
-            continue
-        complete, normals = complete_cloud(c, band.r, cfg.n_complete, rng)
-        if np.abs(normalise_frame(complete, cfg.frame_center, cfg.frame_half_size)).max() > 1.0:
-            reason = "frame: band leaves the workspace frame"
+            partial, visible = camera.observe(c, band.r, state["obstacles"], cfg.n_points, return_visible_count=True)
+            reason = None if visible else "camera: band entirely hidden"
+        if reason is None:
+            complete, normals = complete_cloud(c, band.r, cfg.n_complete, rng)
+            if np.abs(normalise_frame(complete, cfg.frame_center, cfg.frame_half_size)).max() > 1.0:
+                reason = "frame: band leaves the workspace frame"
+        if reason is not None:
             rejected[reason] = rejected.get(reason, 0) + 1
             continue
         lo, hi = query_box(complete, cfg)
@@ -3326,15 +3305,10 @@ def generate_pairs(band: BandType, cfg: Config, n_pairs: int, seed: int, log=Non
     return data
 
 
-def data_config_dict(cfg: Config) -> dict:
-    """The Config fields that can change the data set (the cache key's config part)."""
-    return {k: v for k, v in asdict(cfg).items() if k in DATA_FIELDS}
-
-
 def dataset_cache_key(band: BandType, cfg: Config, n_pairs: int, seed: int) -> tuple[str, str]:
     """(canonical JSON of everything the data depend on, its 16-hex-digit SHA-256 prefix)."""
     key = json.dumps({"version": DATA_FORMAT_VERSION, "band": [band.d_id, band.d_csd],
-                      "n_pairs": int(n_pairs), "seed": int(seed), "config": data_config_dict(cfg)},
+                      "n_pairs": int(n_pairs), "seed": int(seed), "config": {k: v for k, v in asdict(cfg).items() if k in DATA_FIELDS}},
                      sort_keys=True, default=list)
     return key, hashlib.sha256(key.encode()).hexdigest()[:16]
 
@@ -3423,7 +3397,7 @@ def stage1_training_data(cfg: Config, band_types, log=print) -> dict:
 
 def make_batch(data: dict, idx, cfg: Config, rng: np.random.Generator, resample: bool = True) -> dict:
     """A Stage I batch (dict of float32 tensors (B, ., 3), normalised frame) of the pairs `idx`."""
-    parts = {k: [] for k in STAGE1_BATCH_KEYS}
+    rows = []
     for i in idx:
         if resample:
             q = sample_queries(data["complete"][i], data["normals"][i], data["box_lo"][i],
@@ -3432,15 +3406,12 @@ def make_batch(data: dict, idx, cfg: Config, rng: np.random.Generator, resample:
             q = {"surface": data["complete"][i][: cfg.data_n_surface],
                  "normals": data["normals"][i][: cfg.data_n_surface],
                  "near": data["near"][i], "uniform": data["uniform"][i]}
-        parts["partial"].append(data["partial"][i])
-        parts["complete"].append(data["complete_np"][i])
-        parts["surface"].append(q["surface"])
-        parts["normals"].append(q["normals"])
-        parts["offsurface"].append(np.concatenate([q["near"], q["uniform"]]))  # Q \ bar-Q
-        parts["medial"].append(data["medial"][i])
+        rows.append({"partial": data["partial"][i], "complete": data["complete_np"][i], "surface": q["surface"],
+                     "normals": q["normals"], "offsurface": np.concatenate([q["near"], q["uniform"]]),  # Q \ bar-Q
+                     "medial": data["medial"][i]})
     batch = {}
-    for k, v in parts.items():
-        a = np.stack(v)  # (B, ., 3)
+    for k in STAGE1_BATCH_KEYS:
+        a = np.stack([row[k] for row in rows])  # (B, ., 3)
         if k != "normals":  # normals are directions: the frame map (shift + scale) keeps them
             a = normalise_frame(a, cfg.frame_center, cfg.frame_half_size)
         batch[k] = torch.as_tensor(a, dtype=torch.float32)
@@ -3630,6 +3601,10 @@ def reconstruct(model: INR, partial: np.ndarray, cfg: Config, m: int, rng: np.ra
     return None
 
 
+def cd_emd(points: np.ndarray, target: np.ndarray) -> tuple[float, float]:
+    return chamfer_distance(points, target), earth_movers_distance(points, target)
+
+
 def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int | None = None,
                             seed: int | None = None, keep_points: bool = False) -> dict:
     """Mean CD / EMD (metres) of the INR reconstruction and of the copy-input floor on `data`.
@@ -3650,8 +3625,7 @@ def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int 
     m = int(cfg.eval_points)
     if m < 1 or cfg.eval_dense_factor < 1:
         raise ValueError(f"eval_points and eval_dense_factor must be >= 1, got {m}, {cfg.eval_dense_factor}")
-    out = {k: np.full(n, np.nan) for k in ("cd_each", "emd_each", "copy_cd_each", "copy_emd_each",
-                                            "perfect_cd_each", "perfect_emd_each")}
+    out = {f"{k}_each": np.full(n, np.nan) for k in ("cd", "emd", "copy_cd", "copy_emd", "perfect_cd", "perfect_emd")}
     kept: dict[str, list] = {"reconstructions": [], "targets": []}
     for i in range(n):
         rng = np.random.default_rng([seed, i])
@@ -3665,27 +3639,27 @@ def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int 
         copy = spread_subset(partial, m)
         if 2 * m <= len(complete):  # the rest of the true surface: a perfect reconstruction's
             perfect = spread_subset(complete[perm[m:]], m)  # score, the metric's resolution
-            out["perfect_cd_each"][i] = chamfer_distance(perfect, target)
-            out["perfect_emd_each"][i] = earth_movers_distance(perfect, target)
-        out["copy_cd_each"][i] = chamfer_distance(copy, target)
-        out["copy_emd_each"][i] = earth_movers_distance(copy, target)
-        kept["targets"].append(target)
-        kept["reconstructions"].append(None)
+            out["perfect_cd_each"][i], out["perfect_emd_each"][i] = cd_emd(perfect, target)
+        out["copy_cd_each"][i], out["copy_emd_each"][i] = cd_emd(copy, target)
         rec = None if model is None else reconstruct(model, partial, cfg, m, rng)
-        if rec is None:
-            continue
-        kept["reconstructions"][-1] = rec
-        out["cd_each"][i] = chamfer_distance(rec, target)
-        out["emd_each"][i] = earth_movers_distance(rec, target)
+        kept["targets"].append(target)
+        kept["reconstructions"].append(rec)
+        if rec is not None:
+            out["cd_each"][i], out["emd_each"][i] = cd_emd(rec, target)
     ok = np.isfinite(out["cd_each"])
     out.update(n=n, failed=int(n - ok.sum()) if model is not None else 0,
-               cd=float(out["cd_each"][ok].mean()) if ok.any() else float("nan"),
-               emd=float(out["emd_each"][ok].mean()) if ok.any() else float("nan"),
+               cd=finite_mean(out["cd_each"][ok]), emd=finite_mean(out["emd_each"][ok]),
                copy_cd=float(out["copy_cd_each"].mean()), copy_emd=float(out["copy_emd_each"].mean()),
                perfect_cd=float(np.mean(out["perfect_cd_each"])), perfect_emd=float(np.mean(out["perfect_emd_each"])))
     if keep_points:
         out.update(kept)
     return out
+
+
+def finite_mean(values) -> float:
+    """The mean of the finite values, NaN if there is none."""
+    v = np.asarray(values, dtype=float)
+    return float(v[np.isfinite(v)].mean()) if np.isfinite(v).any() else float("nan")
 
 
 def _mm(x: float, failed: int = 0) -> str:
@@ -3702,11 +3676,7 @@ def loo_table_markdown(rows: list) -> str:
     fails = {"cd": "failed", "emd": "failed", "noskel_cd": "noskel_failed", "noskel_emd": "noskel_failed"}
     body = "".join(f"| {r['band']} | " + " | ".join(_mm(r[c], r.get(fails.get(c), 0)) for c in cols)
                    + " |\n" for r in rows)
-    def mean(c):  # over the types with a score (NaN: every extraction of that type failed)
-        v = np.array([r[c] for r in rows], dtype=float)
-        return float(v[np.isfinite(v)].mean()) if np.isfinite(v).any() else float("nan")
-
-    means = [mean(c) for c in cols]
+    means = [finite_mean([r[c] for r in rows]) for c in cols]  # NaN: every extraction of that type failed
     return head + body + "| **mean** | " + " | ".join(_mm(v) for v in means) + " |\n"
 
 
@@ -3768,11 +3738,9 @@ def leave_one_out(cfg: Config, band_types=BAND_TYPES, held_out=None, steps: int 
     rows = []
     for band in held_out:
         full, noskel = scores[(band, "full")], scores[(band, "noskel")]
-        rows.append({"band": str(band), "cd": full["cd"], "emd": full["emd"], "failed": full["failed"],
-                     "noskel_cd": noskel["cd"], "noskel_emd": noskel["emd"],
-                     "noskel_failed": noskel["failed"], "copy_cd": full["copy_cd"],
-                     "copy_emd": full["copy_emd"], "perfect_cd": full["perfect_cd"],
-                     "perfect_emd": full["perfect_emd"], "n": full["n"],
+        rows.append({"band": str(band), **{k: full[k] for k in ("cd", "emd", "failed")},
+                     **{f"noskel_{k}": noskel[k] for k in ("cd", "emd", "failed")},
+                     **{k: full[k] for k in ("copy_cd", "copy_emd", "perfect_cd", "perfect_emd", "n")},
                      "seconds": full["seconds"] + noskel["seconds"]})
     table = loo_table_markdown(rows)
     log(table)
@@ -4802,6 +4770,14 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
 # ==================================================================================================
 
 
+def timed(split: dict, key: str, fn: Callable, *args):
+    """fn(*args), its wall time added to split[key]."""
+    t0 = time.perf_counter()
+    out = fn(*args)
+    split[key] += time.perf_counter() - t0
+    return out
+
+
 def bench_sim(cfg: Config, control_steps: int = 200) -> dict:
     """Physics and control-step rates of a band looped round two poles, gripper moving, observed each step."""
     band = BandType(0.10, 0.01)
@@ -4813,22 +4789,16 @@ def bench_sim(cfg: Config, control_steps: int = 200) -> dict:
     sim.gripper.position[:] = [tip[0], tip[1], sim.r]
     sim.gripper.body.position = tuple(tip)
     sim.gripper.command(np.zeros(3), np.zeros(3), True)
-    split = {"physics": 0.0, "rendering": 0.0, "sampling": 0.0}
+    split = dict.fromkeys(("physics", "rendering", "sampling"), 0.0)
     t_start = time.perf_counter()
     for k in range(control_steps):
         phase = 2 * np.pi * k / 50
         v = cfg.v_max * np.array([0.5 * np.cos(phase), 0.5 * np.sin(phase), 0.3 * np.sin(2 * phase)])
         sim.gripper.command(v, np.zeros(3), True)
-        t0 = time.perf_counter()
-        sim.step()
-        t1 = time.perf_counter()
-        pts, _ = camera.visible_points(sim.centres(), sim.r, sim.obstacles)
-        t2 = time.perf_counter()
-        camera.downsample(pts, cfg.n_points) if len(pts) else None
-        t3 = time.perf_counter()
-        split["physics"] += t1 - t0
-        split["rendering"] += t2 - t1
-        split["sampling"] += t3 - t2
+        timed(split, "physics", sim.step)
+        pts, _ = timed(split, "rendering", lambda: camera.visible_points(sim.centres(), sim.r, sim.obstacles))
+        if len(pts):
+            timed(split, "sampling", camera.downsample, pts, cfg.n_points)
     total = time.perf_counter() - t_start
     t0 = time.perf_counter()
     for _ in range(2000):
@@ -4875,14 +4845,11 @@ def bench_sac(cfg: Config, updates: int = 30, action_dim: int = 4) -> dict:
     rng = np.random.default_rng(cfg.seed)
     agent = SACAgent(PROPRIO_DIM, action_dim, cfg, lambda: FramedEncoder(cfg).eval(), seed=cfg.seed)
     buffer, no_demos = sac_bench_buffers(cfg, rng, action_dim)
-    split = {"sampling and key assignment": 0.0, "gradient steps": 0.0}
+    split = dict.fromkeys(("sampling and key assignment", "gradient steps"), 0.0)
     for _ in range(updates):
-        t0 = time.perf_counter()
-        batch, keys = buffer.sample_transitions(cfg.sac_batch_size, rng), assign_keys(buffer, no_demos, agent.key_embeddings, rng, cfg)
-        t1 = time.perf_counter()
-        agent.update(batch, keys)
-        split["sampling and key assignment"] += t1 - t0
-        split["gradient steps"] += time.perf_counter() - t1
+        batch, keys = timed(split, "sampling and key assignment", lambda: (
+            buffer.sample_transitions(cfg.sac_batch_size, rng), assign_keys(buffer, no_demos, agent.key_embeddings, rng, cfg)))
+        timed(split, "gradient steps", agent.update, batch, keys)
     return {"updates_per_s": updates / sum(split.values()),
             "ms_per_update": {k: 1e3 * v / updates for k, v in split.items()}}
 
@@ -4911,12 +4878,12 @@ def bench_stage1(cfg: Config, steps: int = 20) -> float:
 
 def print_bench_sim(cfg: Config):
     r = bench_sim(cfg)
-    print(f"band {r['band']} ({r['particles']} particles), N_p = {r['n_points']}")
-    print(f"  bare pymunk space.step       {r['bare_pymunk_steps_per_s']:9.0f} steps/s")
-    print(f"  physics step (2.5D rules)    {r['physics_steps_per_s']:9.0f} steps/s")
-    print(f"  control step + observation   {r['control_steps_per_s']:9.1f} steps/s")
     split = ", ".join(f"{k} {v:.2f} ms" for k, v in r["ms_per_control_step"].items())
-    print(f"  time per control step: {split}")
+    print(f"band {r['band']} ({r['particles']} particles), N_p = {r['n_points']}\n"
+          f"  bare pymunk space.step       {r['bare_pymunk_steps_per_s']:9.0f} steps/s\n"
+          f"  physics step (2.5D rules)    {r['physics_steps_per_s']:9.0f} steps/s\n"
+          f"  control step + observation   {r['control_steps_per_s']:9.1f} steps/s\n"
+          f"  time per control step: {split}")
     for task, rate in bench_tasks(cfg).items():
         print(f"  {task:16s} env step (random actions) {rate:7.1f} steps/s")
     sac = bench_sac(cfg)
@@ -5401,12 +5368,9 @@ def run_pipeline(task: str, cfg: Config, ablation: str, out_dir: str, resume: bo
 
 def _finished_cell(out: str, steps: int) -> dict | None:
     """The result of a Table I cell that finished at this step budget, or None (to be trained)."""
-    done = os.path.join(out, "result.json")
-    if not os.path.exists(done):
-        return None
-    with open(done) as f:
-        result = json.load(f)
-    return result if result["steps"] == steps else None
+    done = Path(out) / "result.json"
+    result = json.loads(done.read_text()) if done.exists() else None
+    return result if result is not None and result["steps"] == steps else None
 
 
 def _table1_job(job) -> dict:
@@ -5476,14 +5440,12 @@ def experiment_table1(cfg: Config, seeds=(0, 1, 2), tasks=TASKS, variants=tuple(
     table, check_table, cd_table = markdown(cells, 0), markdown(cd_check, 0), markdown(final_cd, 1)
     os.makedirs(root, exist_ok=True)
     name = "table1" if tuple(tasks) == TASKS else "table1-" + "-".join(tasks)  # a column: its own file
-    with open(os.path.join(root, f"{name}.md"), "w") as f:
-        f.write(f"Success rate [%] over {cfg.ft_eval_episodes} test episodes, mean +- std over "
-                f"seeds {list(seeds)}\n\n{table}\n\nThe paper's check, CD <= delta at the end [%], the "
-                f"same episodes\n\n{check_table}\n\nFinal CD to the goal [mm], the same episodes "
-                f"(lower is closer; progress short of success)\n\n{cd_table}\n")
-    with open(os.path.join(root, f"{name}.json"), "w") as f:
-        json.dump([{"task": j[0], "ablation": j[1], "seed": j[2], **r} for j, r in zip(jobs, results)],
-                  f, indent=1)
+    Path(root, f"{name}.md").write_text(
+        f"Success rate [%] over {cfg.ft_eval_episodes} test episodes, mean +- std over seeds {list(seeds)}\n\n"
+        f"{table}\n\nThe paper's check, CD <= delta at the end [%], the same episodes\n\n{check_table}\n\n"
+        f"Final CD to the goal [mm], the same episodes (lower is closer; progress short of success)\n\n{cd_table}\n")
+    Path(root, f"{name}.json").write_text(json.dumps(
+        [{"task": j[0], "ablation": j[1], "seed": j[2], **r} for j, r in zip(jobs, results)], indent=1))
     log(table + "\n\nthe paper's CD check [%]\n" + check_table + "\n\nfinal CD [mm]\n" + cd_table)
     return {"table": table, "cd_table": cd_table, "cells": {f"{a}/{t}": v for (a, t), v in cells.items()},
             "final_cd_mm": {f"{a}/{t}": v for (a, t), v in final_cd.items()}}
@@ -5538,9 +5500,7 @@ def parse_overrides(items: list[str]) -> dict:
         kind = type(defaults[name])
         try:
             if kind is bool:
-                if text.lower() not in ("true", "false"):
-                    raise ValueError
-                value = text.lower() == "true"
+                value = {"true": True, "false": False}[text.lower()]
             elif kind is tuple:  # numbers; as many as the default's unless annotated tuple[int, ...]
                 value = tuple(ast.literal_eval(text))
                 fixed = "..." not in annotations[name]
@@ -5549,7 +5509,7 @@ def parse_overrides(items: list[str]) -> dict:
                     raise ValueError
             else:
                 value = kind(text)
-        except (ValueError, TypeError, SyntaxError):
+        except (ValueError, TypeError, SyntaxError, KeyError):
             what = (f"tuple of {len(defaults[name])} numbers" if kind is tuple and "..." not in annotations[name]
                     else "non-empty tuple of numbers" if kind is tuple else kind.__name__)
             raise ValueError(f"{name} takes a {what}, got {text!r}") from None
@@ -5601,8 +5561,7 @@ def main(argv=None) -> int:
 def cli_config(args: argparse.Namespace) -> Config:
     """The run's Config: --seed, then --smoke, then each --set; every range checked before any stage
     starts, threads and device set up. A ValueError names a bad field or value."""
-    cfg = Config(seed=args.seed).replace(**(SMOKE if args.smoke else {}))
-    cfg = cfg.replace(**parse_overrides(args.set))
+    cfg = Config(seed=args.seed).replace(**{**(SMOKE if args.smoke else {}), **parse_overrides(args.set)})
     if any(item.partition("=")[0] == "seed" for item in args.set):
         raise ValueError("set the seed with --seed N (it also names the run's directory)")
     check_config(cfg, args.task)
@@ -5617,10 +5576,8 @@ def run_experiment(args: argparse.Namespace, cfg: Config) -> None:
         result = leave_one_out(cfg, BAND_TYPES, workers=resolve_workers(cfg))
         name = "runs/smoke-recon" if args.smoke else "runs/recon"
         os.makedirs("runs", exist_ok=True)
-        with open(f"{name}.md", "w") as f:
-            f.write(result["table"] + "\n")
-        with open(f"{name}.json", "w") as f:
-            json.dump(result["rows"], f, indent=1)
+        Path(f"{name}.md").write_text(result["table"] + "\n")
+        Path(f"{name}.json").write_text(json.dumps(result["rows"], indent=1))
         print(f"wrote {name}.md and {name}.json")
     elif args.experiment == "probe":
         experiment_probe(args.task or "disentanglement", cfg, "runs/smoke" if args.smoke else "runs")
@@ -5635,37 +5592,29 @@ def run_experiment(args: argparse.Namespace, cfg: Config) -> None:
 def run_cli(argv=None) -> int:
     """The command line (`--help`); returns the exit code: 0, 2 for bad input, 130 after Ctrl-C."""
     args = build_parser().parse_args(argv)
-    if args.seeds < 1:
-        print(f"error: --seeds must be >= 1, got {args.seeds}", file=sys.stderr)
-        return 2
+    baseline = next((flag for flag in BASELINES if getattr(args, flag.replace("-", "_")) is not None), None)
     try:
+        if args.seeds < 1:
+            raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
         cfg = cli_config(args)
-    except ValueError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    try:
         if args.bench:
             print_bench_sim(cfg)
-            return 0
-        for flag in BASELINES:
-            n = getattr(args, flag.replace("-", "_"))
-            if n is not None:
-                if args.task is None or n < 1:
-                    print(f"error: --{flag} N needs --task and N >= 1", file=sys.stderr)
-                    return 2
-                report_rollouts(args.task, flag, n, cfg, render=args.render)
-                return 0
-        if args.stage == "pretrain":
+        elif baseline is not None:
+            n = getattr(args, baseline.replace("-", "_"))
+            if args.task is None or n < 1:
+                raise ValueError(f"--{baseline} N needs --task and N >= 1")
+            report_rollouts(args.task, baseline, n, cfg, render=args.render)
+        elif args.stage == "pretrain":
             pretrain(cfg, BAND_TYPES, stage1_dir(cfg), resume=True)
-            return 0
-        if args.experiment is not None:
+        elif args.experiment is not None:
             run_experiment(args, cfg)
-            return 0
-        if args.task is not None:
+        elif args.task is not None:
             out = args.out or os.path.join("runs", ("smoke-" if args.smoke else "")
                                            + f"{args.task}-{args.ablation}-s{args.seed}")
             run_pipeline(args.task, cfg, args.ablation, out, args.resume)
-            return 0
+        else:
+            build_parser().print_help()
+        return 0
     except KeyboardInterrupt:
         again = "rerun the same command (it resumes)" if args.experiment else "rerun with --resume"
         print(f"interrupted; the last checkpoints are kept ({again})", file=sys.stderr)
@@ -5673,8 +5622,6 @@ def run_cli(argv=None) -> int:
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    build_parser().print_help()
-    return 0
 
 
 if __name__ == "__main__":

@@ -454,8 +454,7 @@ def run_logged(log_path: str, fn: Callable, *args):
 class Progress:
     """Progress lines (step, rate, ETA, metrics) at most every `every` s; a forced line: whole-run rate."""
 
-    def __init__(self, total: int, every: float, log: Callable = print, start: int = 0,
-                 unit: str = "step"):
+    def __init__(self, total: int, every: float, log: Callable = print, start: int = 0, unit: str = "step"):
         self.total, self.every, self.log, self.unit = total, every, log, unit
         self.last_time, self.last_step = time.perf_counter(), start
         self.start_time, self.start_step = self.last_time, start
@@ -508,8 +507,7 @@ def _format_eta(seconds: float) -> str:
 def _truncate_metrics(path: Path, step: int) -> None:
     if not path.exists():
         return
-    keep = [line for line in path.read_text().splitlines()
-            if line.strip() and json.loads(line)["step"] <= step]
+    keep = [line for line in path.read_text().splitlines() if line.strip() and json.loads(line)["step"] <= step]
     path.write_text("".join(line + "\n" for line in keep))
 
 
@@ -774,9 +772,8 @@ class BandType:
 
     def __post_init__(self):
         if not (0.06 - 1e-9 <= self.d_id <= 0.14 + 1e-9 and 0.01 - 1e-9 <= self.d_csd <= 0.03 + 1e-9):
-            raise ValueError(
-                f"unknown band size d_ID={self.d_id} m, d_CSD={self.d_csd} m: the paper's test set "
-                "spans d_ID in [0.06, 0.14] m and d_CSD in [0.01, 0.03] m")
+            raise ValueError(f"unknown band size d_ID={self.d_id} m, d_CSD={self.d_csd} m: the paper's test set "
+                             "spans d_ID in [0.06, 0.14] m and d_CSD in [0.01, 0.03] m")
 
     @property
     def r(self) -> float:  # particle radius = half the cross-section
@@ -837,11 +834,9 @@ class Footprints:
 
     @classmethod
     def of(cls, obstacles) -> Footprints:
-        return cls(np.array([o.center for o in obstacles], dtype=float).reshape(-1, 2),
-                   np.array([o.radius for o in obstacles], dtype=float),
-                   np.array([o.half_size for o in obstacles], dtype=float).reshape(-1, 2),
-                   np.array([o.kind == "cylinder" for o in obstacles], dtype=bool),
-                   frozenset(o.kind for o in obstacles))
+        column = lambda field, dtype=float: np.array([getattr(o, field) for o in obstacles], dtype=dtype)
+        return cls(column("center").reshape(-1, 2), column("radius"), column("half_size").reshape(-1, 2),
+                   column("kind", str) == "cylinder", frozenset(o.kind for o in obstacles))
 
 
 def footprint_distances(xy: np.ndarray, f: Footprints) -> np.ndarray:
@@ -1072,8 +1067,7 @@ class BandSim:
             self._lingering.discard((i, j))  # in contact again: `separate` decides it afresh
             arbiter.process_collision = False
             return
-        jaws = (self._lifted_with_grasp(j) and self._in_jaws(i)) or \
-               (self._lifted_with_grasp(i) and self._in_jaws(j))
+        jaws = (self._lifted_with_grasp(j) and self._in_jaws(i)) or (self._lifted_with_grasp(i) and self._in_jaws(j))
         if jaws or cyclic_distance(i, j, self.n) < MIN_LOOP:  # rule 4
             return
         order = self._inherited_order(i, j)
@@ -1274,8 +1268,7 @@ class BandSim:
         if self._leak:
             self.truncation = "topology: a strand passed through another (intersection, no entry)"
         elif t != self.twist_count + self.gripper.pending_twist_change:
-            self.truncation = (f"topology: twist changed from {self.twist_count} to {t} "
-                               "without a jaw event")
+            self.truncation = f"topology: twist changed from {self.twist_count} to {t} without a jaw event"
         self.twist_count = t
         self.gripper.pending_twist_change = 0
 
@@ -1755,11 +1748,8 @@ class DepthCamera:
         self.focal = 0.5 * self.height / np.tan(np.radians(cfg.cam_fov_y_deg) / 2.0)  # pixels
         self.cx, self.cy = 0.5 * self.width, 0.5 * self.height
         v, u = np.mgrid[0 : self.height, 0 : self.width]
-        d = (
-            self.forward
-            + ((u.ravel() + 0.5 - self.cx) / self.focal)[:, None] * self.right
-            + ((v.ravel() + 0.5 - self.cy) / self.focal)[:, None] * self.down
-        )  # (H*W, 3) ray directions, raster order
+        d = (self.forward + ((u.ravel() + 0.5 - self.cx) / self.focal)[:, None] * self.right
+             + ((v.ravel() + 0.5 - self.cy) / self.focal)[:, None] * self.down)  # (H*W, 3) ray directions, raster order
         self.rays = d / np.linalg.norm(d, axis=1, keepdims=True)
         self.cos_axis = self.rays @ self.forward  # (H*W,) range -> z-depth factor
 
@@ -2035,8 +2025,7 @@ class BandTaskEnv(gymnasium.Env):
         return True
 
     def _cloud(self, centres: np.ndarray) -> np.ndarray:
-        return self.camera.observe(centres, self.sim.r, self.sim.obstacles,
-                                   self.cfg.n_points).astype(np.float32)
+        return self.camera.observe(centres, self.sim.r, self.sim.obstacles, self.cfg.n_points).astype(np.float32)
 
     def _observation(self) -> dict:
         return {"proprio": self.sim.gripper.proprio(), "points": self._cloud(self.sim.centres())}
@@ -2050,9 +2039,9 @@ class BandTaskEnv(gymnasium.Env):
     def _info(self, obs) -> dict:
         cd = float(chamfer_distance(obs["points"], self.p_des))
         state = self.task_state()
+        sim = self.sim
         return {"success": bool(self.success(state)), "cd": cd, "cd_check": cd <= self.delta,
-                "truncation": self.sim.truncation, "yaw": self.sim.gripper.yaw_status,
-                "band": str(self.sim.band), **state}
+                "truncation": sim.truncation, "yaw": sim.gripper.yaw_status, "band": str(sim.band), **state}
 
     # --- pictures ----------------------------------------------------------------------------------
     def render(self):
@@ -2136,10 +2125,8 @@ class SealingEnv(BandTaskEnv):
         out = h_in + width + wall / 2  # centre of the outer walls
         block = Obstacle("box", (0.0, 0.0), half_size=(h_in, h_in), z_top=top)
         rim = 2 * top  # outer walls higher than the block: a band lifted off it is not draped over them
-        walls = [Obstacle("box", (0.0, s * out), half_size=(out + wall / 2, wall / 2), z_top=rim)
-                 for s in (-1, 1)]
-        walls += [Obstacle("box", (s * out, 0.0), half_size=(wall / 2, out - wall / 2), z_top=rim)
-                  for s in (-1, 1)]
+        walls = [Obstacle("box", (0.0, s * out), half_size=(out + wall / 2, wall / 2), z_top=rim) for s in (-1, 1)]
+        walls += [Obstacle("box", (s * out, 0.0), half_size=(wall / 2, out - wall / 2), z_top=rim) for s in (-1, 1)]
         n = particle_count(band, self.cfg)
         side = h_in + band.r  # half side of the channel's centre line
         if self.cfg.seal_arc >= 1.0:  # the whole band on the block's top, randomly placed
@@ -2184,8 +2171,7 @@ def square_loop(u: np.ndarray, half: float) -> np.ndarray:
     """Points at arc fractions u in [0, 1) along the square of half side `half` (m, 2)."""
     s = (u % 1.0) * 8 * half  # arc length from (half, -half), counter-clockwise
     side, t = np.floor_divide(s, 2 * half), np.mod(s, 2 * half) - half
-    corners = {0: lambda t: (half, t), 1: lambda t: (-t, half), 2: lambda t: (-half, -t),
-               3: lambda t: (t, -half)}
+    corners = {0: lambda t: (half, t), 1: lambda t: (-t, half), 2: lambda t: (-half, -t), 3: lambda t: (t, -half)}
     return np.array([corners[int(k) % 4](tt) for k, tt in zip(side, t)])
 
 
@@ -2200,8 +2186,7 @@ class InstallationEnv(BandTaskEnv):
         band = sample_band(rng, self.cfg)
         ring_radius = band.rest_length / (2 * np.pi)
         radius = self.cfg.install_stretch * ring_radius - band.r  # ring around it: stretched
-        cylinder = Obstacle("cylinder", (0.0, 0.0), radius=radius, z_top=self.cfg.cylinder_height,
-                            rounded_rim=True)
+        cylinder = Obstacle("cylinder", (0.0, 0.0), radius=radius, z_top=self.cfg.cylinder_height, rounded_rim=True)
         n = particle_count(band, self.cfg, radius)
         gap = rng.uniform(0.002, 0.01)  # the ring lies beside the cylinder on the +x axis
         centre = (radius + ring_radius + band.r + gap, float(rng.uniform(-0.005, 0.005)))
@@ -2239,8 +2224,7 @@ class DisentanglementEnv(BandTaskEnv):
         k = int(self.options.get("half_twists", k))  # reset(options={"half_twists": k}) fixes it
         lobe = self.cfg.pole_radius + band.r + 0.003
         # the strands between the poles as long as the band at `loop_stretch`
-        half_gap = max((self.cfg.loop_stretch * band.rest_length - 2 * np.pi * lobe) / 4,
-                       lobe + band.d_csd)
+        half_gap = max((self.cfg.loop_stretch * band.rest_length - 2 * np.pi * lobe) / 4, lobe + band.d_csd)
         poles = [Obstacle("cylinder", (s * half_gap, 0.0), radius=self.cfg.pole_radius,
                           z_top=self.cfg.pole_height) for s in (-1, 1)]
         n = particle_count(band, self.cfg, self.cfg.pole_radius)
@@ -2255,8 +2239,7 @@ class DisentanglementEnv(BandTaskEnv):
             raise ValueError(f"disentanglement's only reset option is 'half_twists', got {unknown}")
         k = options.get("half_twists", START_TWISTS[0])
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k not in START_TWISTS:
-            raise ValueError(f"half_twists must be an integer in {START_TWISTS} (a twisted start), "
-                             f"got {k!r}")
+            raise ValueError(f"half_twists must be an integer in {START_TWISTS} (a twisted start), got {k!r}")
 
     def task_state(self):
         xy = self.sim.xy()
@@ -2268,8 +2251,7 @@ class DisentanglementEnv(BandTaskEnv):
         return state["twist"] == 0 and state["around_poles"] and not self.sim.on_obstacle_top().any()
 
 
-TASK_ENVS = {"sealing": SealingEnv, "installation": InstallationEnv,
-             "disentanglement": DisentanglementEnv}
+TASK_ENVS = {"sealing": SealingEnv, "installation": InstallationEnv, "disentanglement": DisentanglementEnv}
 for _name, _cls in TASK_ENVS.items():
     _id = f"inr_dom/{_name.capitalize()}-v0"
     if _id not in gymnasium.registry:
@@ -2361,10 +2343,10 @@ class SealingExpert(ScriptedExpert):
         i = middle_of_longest_run(unseated)
         p = xy[i]
         dest = p * (h_in + width / 2) / np.abs(p).max()  # out along its ray to the channel
-        return [move([here[0], here[1], max(here[2], travel)], False), move([p[0], p[1], travel], False),
-                move([p[0], p[1], sim.z[i]], False), move([p[0], p[1], sim.z[i]], True),
-                move([dest[0], dest[1], up], True), move([dest[0], dest[1], sim.r], True),
-                move([dest[0], dest[1], sim.r], False)]
+        (x, y), (dx, dy) = p, dest
+        return [move([here[0], here[1], max(here[2], travel)], False), move([x, y, travel], False),
+                move([x, y, sim.z[i]], False), move([x, y, sim.z[i]], True), move([dx, dy, up], True),
+                move([dx, dy, sim.r], True), move([dx, dy, sim.r], False)]
 
 
 def middle_of_longest_run(mask: np.ndarray) -> int:
@@ -2411,9 +2393,8 @@ class InstallationExpert(ScriptedExpert):
         zs = cyl.z_top + sim.r + cfg.install_clearance \
             + cfg.install_arch_gain * np.sqrt(np.maximum(rim ** 2 - xs ** 2, 0.0))
         arch = [move([x, 0.0, z], True) for x, z in zip(xs, zs)]
-        return [move([x0, 0.0, hover], False), move([x0, 0.0, sim.r], False),
-                move([x0, 0.0, sim.r], True), *arch, move([x1, 0.0, sim.r], True),
-                move([x1, 0.0, sim.r], False), move([x1, 0.0, hover], False)]
+        return [move([x0, 0.0, hover], False), move([x0, 0.0, sim.r], False), move([x0, 0.0, sim.r], True), *arch,
+                move([x1, 0.0, sim.r], True), move([x1, 0.0, sim.r], False), move([x1, 0.0, hover], False)]
 
 
 class DisentanglementExpert(ScriptedExpert):
@@ -2450,8 +2431,7 @@ class DisentanglementExpert(ScriptedExpert):
                 move([xy[i, 0], xy[i, 1], clear], True)]
 
 
-EXPERTS = {"sealing": SealingExpert, "installation": InstallationExpert,
-           "disentanglement": DisentanglementExpert}
+EXPERTS = {"sealing": SealingExpert, "installation": InstallationExpert, "disentanglement": DisentanglementExpert}
 
 
 def expert_policy(env) -> Callable:
@@ -2525,10 +2505,10 @@ def summarise_rollouts(results: list) -> dict:
 def rollout_summary_line(summary: dict) -> str:
     """One line: success, whether it held, the paper's CD check beside it, then the end state."""
     state = " ".join(f"{k[6:]} {v:.2f}" for k, v in summary.items() if k.startswith("final_") and k != "final_cd")
-    line = (f"success {summary['success']:.2f} (held {summary['held']:.2f}; paper's CD check "
-            f"{summary['cd_check']:.2f}), mean return {summary['return']:.1f} (max "
-            f"{summary['max_return']:.1f}), mean length {summary['length']:.1f} steps, final CD "
-            f"{1e3 * summary['final_cd']:.1f} mm")
+    s = summary
+    line = (f"success {s['success']:.2f} (held {s['held']:.2f}; paper's CD check {s['cd_check']:.2f}), mean return "
+            f"{s['return']:.1f} (max {s['max_return']:.1f}), mean length {s['length']:.1f} steps, final CD "
+            f"{1e3 * s['final_cd']:.1f} mm")
     return f"{line}, {state}" if state else line
 
 
@@ -2599,8 +2579,7 @@ class TearPolicy(ScriptedExpert):
                 move([xy[i, 0], xy[i, 1], sim.z[i]], False), move([xy[i, 0], xy[i, 1], sim.z[i]], True)]
 
 
-BASELINES = {"expert": expert_policy, "random": random_policy, "do-nothing": do_nothing_policy,
-             "tear": TearPolicy}
+BASELINES = {"expert": expert_policy, "random": random_policy, "do-nothing": do_nothing_policy, "tear": TearPolicy}
 
 
 def report_rollouts(task: str, policy: str, episodes: int, cfg: Config, out_dir: str = "runs",
@@ -2878,12 +2857,8 @@ def sdf_loss_terms(f_surface, grad_surface, normals, f_off, grad_off, cfg: Confi
     # SIREN's 1 - cos(grad f, n): the literal 1 - grad f . n is unbounded below (README, Deviations)
     normal = (1.0 - F.cosine_similarity(grad_surface, normals, dim=-1)).mean()  # Eq. (3)
     offsurface = torch.exp(-cfg.sdf_alpha * f_off.abs()).mean()  # Eq. (3), third integral
-    return {
-        "sdf_eikonal": cfg.sdf_w_eikonal * eikonal,
-        "sdf_value": cfg.sdf_w_value * value,
-        "sdf_normal": cfg.sdf_w_normal * normal,
-        "sdf_offsurface": cfg.sdf_w_offsurface * offsurface,
-    }
+    return {"sdf_eikonal": cfg.sdf_w_eikonal * eikonal, "sdf_value": cfg.sdf_w_value * value,
+            "sdf_normal": cfg.sdf_w_normal * normal, "sdf_offsurface": cfg.sdf_w_offsurface * offsurface}
 
 
 def loss_skel(lap_medial: torch.Tensor, cfg: Config) -> torch.Tensor:
@@ -3029,8 +3004,7 @@ def extraction_box(partial: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.nda
     return np.maximum(partial.min(axis=0) - m, -b), np.minimum(partial.max(axis=0) + m, b)
 
 
-def extract_surface_points(model: INR, partial, cfg: Config, n_points: int,
-                           rng: np.random.Generator) -> np.ndarray:
+def extract_surface_points(model: INR, partial, cfg: Config, n_points: int, rng: np.random.Generator) -> np.ndarray:
     """Points on the zero level set of Omega(., Phi(partial)) (normalised frame), (n_points, 3).
 
     Stands in for marching cubes (Sec. IV-A): n_points * extract_candidates points uniform in
@@ -3196,9 +3170,8 @@ def random_band_state(band: BandType, cfg: Config, rng: np.random.Generator):
     poles = np.zeros((2, 3))
     if not free:
         poles[:, :2], poles[:, 2] = pole_xy, pole_r
-    return {"centres": sim.centres(), "obstacles": obstacles, "poles": poles, "twist": k,
-            "stretch": final_stretch, "free": free, "pulls": pulls,
-            "held": bool(sim.gripper.closed and sim.held.any())}, None
+    return {"centres": sim.centres(), "obstacles": obstacles, "poles": poles, "twist": k, "stretch": final_stretch,
+            "free": free, "pulls": pulls, "held": bool(sim.gripper.closed and sim.held.any())}, None
 
 
 # ------------------------------------------------------------------------------ queries
@@ -3220,21 +3193,17 @@ def sample_queries(complete, normals, box_lo, box_hi, cfg: Config, rng: np.rando
     n_box = cfg.data_n_uniform - n_frame
     s = rng.choice(m, size=cfg.data_n_surface, replace=False)
     near = rng.choice(m, size=cfg.data_n_near, replace=cfg.data_n_near > m)
-    return {
-        "surface": complete[s],
-        "normals": normals[s],
-        "near": complete[near] + cfg.data_near_sigma * rng.standard_normal((cfg.data_n_near, 3)),
-        "uniform": np.concatenate([rng.uniform(centre - half, centre + half, size=(n_frame, 3)),  # far field
-                                   rng.uniform(box_lo, box_hi, size=(n_box, 3))]),
-    }
+    return {"surface": complete[s], "normals": normals[s],
+            "near": complete[near] + cfg.data_near_sigma * rng.standard_normal((cfg.data_n_near, 3)),
+            "uniform": np.concatenate([rng.uniform(centre - half, centre + half, size=(n_frame, 3)),  # far field
+                                       rng.uniform(box_lo, box_hi, size=(n_box, 3))])}
 
 
 # ------------------------------------------------------------------------------ the data set
 def check_data_config(cfg: Config) -> None:
     """ValueError naming the first data-set field out of its range."""
     lo, hi = cfg.data_pole_radius
-    checks = [
-        (cfg.data_max_stretch >= 1.0, f"data_max_stretch must be >= 1, got {cfg.data_max_stretch}"),
+    checks = [(cfg.data_max_stretch >= 1.0, f"data_max_stretch must be >= 1, got {cfg.data_max_stretch}"),
         (0 < lo <= hi, f"data_pole_radius must be (lo, hi) with 0 < lo <= hi, got {cfg.data_pole_radius}"),
         (0.0 <= cfg.data_free_fraction <= 1.0, f"data_free_fraction must be in [0, 1], got {cfg.data_free_fraction}"),
         (0.0 <= cfg.data_uniform_frame_fraction <= 1.0,
@@ -3244,8 +3213,7 @@ def check_data_config(cfg: Config) -> None:
         (cfg.data_n_surface <= cfg.n_complete,
          f"data_n_surface ({cfg.data_n_surface}) exceeds n_complete ({cfg.n_complete})"),
         (cfg.data_max_half_twists >= 0 and cfg.data_max_pulls >= 0 and cfg.data_pull_steps >= 1,
-         "data_max_half_twists, data_max_pulls must be >= 0 and data_pull_steps >= 1"),
-    ]
+         "data_max_half_twists, data_max_pulls must be >= 0 and data_pull_steps >= 1")]
     for ok, message in checks:
         if not ok:
             raise ValueError(message)
@@ -3290,13 +3258,11 @@ def generate_pairs(band: BandType, cfg: Config, n_pairs: int, seed: int, log=Non
             continue
         lo, hi = query_box(complete, cfg)
         q = sample_queries(complete, normals, lo, hi, cfg, rng)
-        rows.append({
-            "partial": partial, "visible": visible, "complete": complete, "normals": normals,
-            "complete_np": complete[farthest_point_sampling(complete, cfg.n_points)],
-            "medial": medial_axis(c, cfg.n_medial), "near": q["near"], "uniform": q["uniform"],
-            "box_lo": lo, "box_hi": hi, "centres": c, "poles": state["poles"],
-            "twist": state["twist"], "stretch": state["stretch"], "free": state["free"],
-            "pulls": state["pulls"], "held": state["held"]})
+        rows.append({"partial": partial, "visible": visible, "complete": complete, "normals": normals,
+                     "complete_np": complete[farthest_point_sampling(complete, cfg.n_points)],
+                     "medial": medial_axis(c, cfg.n_medial), "near": q["near"], "uniform": q["uniform"],
+                     "box_lo": lo, "box_hi": hi, "centres": c,
+                     **{k: state[k] for k in ("poles", "twist", "stretch", "free", "pulls", "held")}})
     data = {k: np.stack([np.asarray(r[k]) for r in rows]) for k in rows[0]}
     data["rejections"] = np.array(json.dumps(rejected, sort_keys=True))
     if log:
@@ -3364,8 +3330,7 @@ def load_or_generate_dataset(band: BandType, cfg: Config, n_pairs: int | None = 
 #   saved; a second Ctrl-C stops at once.
 STAGE1_KIND = "inr-dom-stage1-checkpoint-v1"
 CHECKPOINT_NAME, METRICS_NAME = "stage1.pt", "stage1_metrics.jsonl"
-_TRAIN_KEYS = ("partial", "complete", "normals", "complete_np", "medial", "near", "uniform",
-               "box_lo", "box_hi")
+_TRAIN_KEYS = ("partial", "complete", "normals", "complete_np", "medial", "near", "uniform", "box_lo", "box_hi")
 
 
 def stage1_dir(cfg: Config, root: str = "runs") -> str:
@@ -3400,8 +3365,7 @@ def make_batch(data: dict, idx, cfg: Config, rng: np.random.Generator, resample:
     rows = []
     for i in idx:
         if resample:
-            q = sample_queries(data["complete"][i], data["normals"][i], data["box_lo"][i],
-                               data["box_hi"][i], cfg, rng)
+            q = sample_queries(data["complete"][i], data["normals"][i], data["box_lo"][i], data["box_hi"][i], cfg, rng)
         else:
             q = {"surface": data["complete"][i][: cfg.data_n_surface],
                  "normals": data["normals"][i][: cfg.data_n_surface],
@@ -3427,8 +3391,7 @@ def check_stage1_config(cfg: Config) -> None:
     if cfg.pretrain_batch < 1 or cfg.pretrain_log_every < 1 or cfg.pretrain_ckpt_every < 1:
         raise ValueError("pretrain_batch, pretrain_log_every and pretrain_ckpt_every must be >= 1")
     if cfg.stage1_lr_schedule not in STAGE1_LR_SCHEDULES:
-        raise ValueError(f"stage1_lr_schedule must be one of {STAGE1_LR_SCHEDULES}, "
-                         f"got {cfg.stage1_lr_schedule!r}")
+        raise ValueError(f"stage1_lr_schedule must be one of {STAGE1_LR_SCHEDULES}, got {cfg.stage1_lr_schedule!r}")
     if min(cfg.n_z, cfg.n_medial, cfg.n_complete, *cfg.encoder_widths, cfg.siren_width, cfg.hyper_hidden) < 1 \
             or not cfg.encoder_widths:
         raise ValueError("n_z, n_medial, n_complete, encoder_widths (non-empty), siren_width and hyper_hidden must be >= 1")
@@ -3720,13 +3683,11 @@ def leave_one_out(cfg: Config, band_types=BAND_TYPES, held_out=None, steps: int 
             raise ValueError(f"held-out type {band} is not among the band types")
     for band in band_types:  # build the data caches here, so that no two workers write one
         load_or_generate_dataset(band, cfg, log=log)
-    jobs = [(band, variant, cfg, band_types, out_dir, steps, seed)
-            for band in held_out for variant in LOO_VARIANTS]
+    jobs = [(band, variant, cfg, band_types, out_dir, steps, seed) for band in held_out for variant in LOO_VARIANTS]
     if workers > 1:
         log(f"[loo] {len(jobs)} trainings of {steps} steps, {workers} at a time; each logs to "
             f"{out_dir}/<type>/<variant>/log.txt")
-    runs = (parallel_map(_loo_job, jobs, workers) if workers > 1
-            else (loo_run(*job, log=log) for job in jobs))
+    runs = (parallel_map(_loo_job, jobs, workers) if workers > 1 else (loo_run(*job, log=log) for job in jobs))
     scores, t0 = {}, time.perf_counter()
     for k, (job, ev) in enumerate(zip(jobs, runs), 1):
         band, variant = job[:2]
@@ -5060,8 +5021,7 @@ def ridge_predict(w: np.ndarray, x: np.ndarray) -> np.ndarray:
     return np.column_stack([x, np.ones(len(x))]) @ w
 
 
-def probe_scores(z: np.ndarray, states: dict, penalty: float, top_m: int = 5, n_frames: int = 8,
-                 seed: int = 0) -> dict:
+def probe_scores(z: np.ndarray, states: dict, penalty: float, top_m: int = 5, n_frames: int = 8, seed: int = 0) -> dict:
     """What z (S, D) tells of the true state: a progress read-out fitted on all blocks of four
     episodes but one and scored on it (mean and sd over the blocks); the progress gap to the
     z-nearest state of another band's episode (a same-band mirror start would be a free match); and
@@ -5109,8 +5069,7 @@ def paired_starts(cfg: Config, pairs: int) -> dict:
     return {"points": np.stack(points), "sign": np.array(sign, dtype=float), "pair": np.repeat(np.arange(pairs), 2)}
 
 
-def paired_sign_accuracy(z: np.ndarray, sign: np.ndarray, pair: np.ndarray, penalty: float,
-                         folds: int = 10) -> dict:
+def paired_sign_accuracy(z: np.ndarray, sign: np.ndarray, pair: np.ndarray, penalty: float, folds: int = 10) -> dict:
     """The twist sign read out of z (2P, D) by a ridge fit on the other folds of pairs (a start and its
     mirror are never split), scored on the held-out fold; the accuracy with a 95 % interval from the
     spread of the pairs' scores (each pair 0, 1/2 or 1)."""
@@ -5353,13 +5312,11 @@ SMOKE = {  # `--smoke`: every stage at a tiny size, end to end
     "workers": 1}  # two episodes do not pay for starting worker processes
 
 
-def run_pipeline(task: str, cfg: Config, ablation: str, out_dir: str, resume: bool,
-                 log: Callable = print) -> dict:
+def run_pipeline(task: str, cfg: Config, ablation: str, out_dir: str, resume: bool, log: Callable = print) -> dict:
     """`python inr_dom.py --task TASK`: Stage I (or its cached checkpoint), Stage II, evaluation."""
     encoder_state = None
     if ablation in PRETRAINED:
-        log(f"[stage I] pre-training on the nine band types ({cfg.pretrain_steps} steps; "
-            "reused when cached)")
+        log(f"[stage I] pre-training on the nine band types ({cfg.pretrain_steps} steps; reused when cached)")
         model, _ = pretrain(cfg, BAND_TYPES, stage1_dir(cfg), resume=True, log=log)
         encoder_state = model.encoder.state_dict()
     log(f"[stage II] fine-tuning on {task} ({cfg.ft_steps} env steps, ablation {ablation})")

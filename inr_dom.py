@@ -1036,16 +1036,12 @@ class BandSim:
         for a, b in zip(i, j):
             self.crossings[(a, b)] = a if centres[a, 2] >= centres[b, 2] else b
 
-    def _in_jaws(self, i: int) -> bool:
-        """Particle i is held, or within `jaw_margin` particles of a held one."""
-        if not self.held.any():
-            return False
+    def _in_grasp(self, i: int, j: int) -> bool:
+        """Particle j hangs in the tent of the grasp (raised above its resting height) and particle i is
+        held, or within `jaw_margin` particles of a held one."""
         held = np.flatnonzero(self.held)
-        return bool(cyclic_distance(held, i, self.n).min() <= self.cfg.jaw_margin)
-
-    def _lifted_with_grasp(self, i: int) -> bool:
-        """Particle i hangs in the tent of the grasp (raised above its resting height)."""
-        return bool(self.held.any() and self.z[i] > self._floor[i] + 1e-4)
+        return bool(len(held) and self.z[j] > self._floor[j] + 1e-4
+                    and cyclic_distance(held, i, self.n).min() <= self.cfg.jaw_margin)
 
     def _inherited_order(self, i: int, j: int):
         """Rules 2-3: the over particle (i, j) inherits from neighbouring entries, None, or "conflict"."""
@@ -1067,7 +1063,7 @@ class BandSim:
             self._lingering.discard((i, j))  # in contact again: `separate` decides it afresh
             arbiter.process_collision = False
             return
-        jaws = (self._lifted_with_grasp(j) and self._in_jaws(i)) or (self._lifted_with_grasp(i) and self._in_jaws(j))
+        jaws = self._in_grasp(i, j) or self._in_grasp(j, i)
         if jaws or cyclic_distance(i, j, self.n) < MIN_LOOP:  # rule 4
             return
         order = self._inherited_order(i, j)
@@ -1273,14 +1269,6 @@ class BandSim:
         self.gripper.pending_twist_change = 0
 
     # --- jaw events: yaw acts on the band as a discrete half twist (README, Deviations) ------------
-    def _strand_offsets(self):
-        """Ends h0, h1 of the held run; the strands leave the jaws as A(k) = h1 + k, B(k) = h0 - k."""
-        held, n = self.held, self.n
-        starts = np.flatnonzero(held & ~np.roll(held, 1))
-        h0 = int(starts[0])
-        h1 = int((h0 + held.sum() - 1) % n)
-        return h0, h1
-
     def _nearest_crossing(self, h0: int, h1: int):
         """X, the crossing nearest the jaws between their two strands: (ka, kb, sign, entries) or None."""
         n, best = self.n, None
@@ -1338,8 +1326,10 @@ class BandSim:
         return True
 
     def _strands(self):
-        """Particle k along strand A (leaving the jaws with the index) and strand B (against it)."""
-        h0, h1 = self._strand_offsets()
+        """Particle k along strand A (leaving the jaws with the index) and strand B (against it), and the
+        ends h0, h1 of the held run: A(k) = h1 + k, B(k) = h0 - k."""
+        h0 = int(np.flatnonzero(self.held & ~np.roll(self.held, 1))[0])
+        h1 = int((h0 + self.held.sum() - 1) % self.n)
         return (lambda k: (h1 + k) % self.n), (lambda k: (h0 - k) % self.n), h0, h1
 
     def _plan_lobe(self, xy: np.ndarray, direction: int):
@@ -2528,21 +2518,16 @@ def write_png(path, img, fps: int = 10) -> None:
     def pixels(frame):  # filter byte 0 per row
         return zlib.compress(b"".join(b"\x00" + frame[y].tobytes() for y in range(h)), 6)
 
-    out, seq = [b"\x89PNG\r\n\x1a\n", chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))], 0
+    out, seq = [b"\x89PNG\r\n\x1a\n", chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))], itertools.count()
     animated = len(frames) > 1
     if animated:
         out.append(chunk(b"acTL", struct.pack(">II", len(frames), 0)))  # 0 plays: loop forever
     for k, frame in enumerate(frames):
         if animated:  # frame control: the whole picture, shown 1 / fps s
-            out.append(chunk(b"fcTL", struct.pack(">IIIIIHHBB", seq, w, h, 0, 0, 1, fps, 0, 0)))
-            seq += 1
-        if k == 0:
-            out.append(chunk(b"IDAT", pixels(frame)))
-        else:
-            out.append(chunk(b"fdAT", struct.pack(">I", seq) + pixels(frame)))
-            seq += 1
-    with open(path, "wb") as f:
-        f.write(b"".join(out) + chunk(b"IEND", b""))
+            out.append(chunk(b"fcTL", struct.pack(">IIIIIHHBB", next(seq), w, h, 0, 0, 1, fps, 0, 0)))
+        out.append(chunk(b"IDAT", pixels(frame)) if k == 0 else
+                   chunk(b"fdAT", struct.pack(">I", next(seq)) + pixels(frame)))
+    Path(path).write_bytes(b"".join(out) + chunk(b"IEND", b""))
 
 
 def write_episode_animation(task: str, policy_factory: Callable, cfg: Config, out_dir: str) -> str:
@@ -3443,10 +3428,9 @@ def resume_stage1(ckpt_path: Path, metrics_path: Path, cfg: Config, band_types: 
     step, window = ckpt["step"], {k: list(v) for k, v in ckpt.get("window", {}).items()}
     horizon = int(ckpt.get("lr_horizon", steps))
     if cfg.stage1_lr_schedule != "constant" and step < steps != horizon:
-        raise ValueError(f"checkpoint {ckpt_path} was planned for {horizon} steps and its "
-                         f"{cfg.stage1_lr_schedule} learning rate ends there; continuing it to "
-                         f"{steps} would change the schedule: resume with {horizon} steps, or "
-                         f"use another out_dir or resume=False")
+        raise ValueError(f"checkpoint {ckpt_path} was planned for {horizon} steps and its {cfg.stage1_lr_schedule} "
+                         f"learning rate ends there; continuing it to {steps} would change the schedule: resume "
+                         f"with {horizon} steps, or use another out_dir or resume=False")
     _truncate_metrics(metrics_path, step)
     log(f"[stage1] resumed from {ckpt_path} at step {step}")
     if step > steps:
@@ -3470,9 +3454,8 @@ def write_stage1_record(metrics, step: int, steps: int, window: dict, t_start: f
            **{k: float(np.mean(v)) for k, v in window.items()}}
     metrics.write(json.dumps(rec) + "\n")
     metrics.flush()
-    log(f"[stage1] step {step}/{steps}  {rate:.2f} it/s  ETA "
-        f"{_format_eta((steps - step) / max(rate, 1e-9))}  loss {rec['total']:.2f} "
-        f"(sdf {rec['sdf']:.2f} skel {rec['skel']:.3f} kl {rec['kl']:.2f} "
+    log(f"[stage1] step {step}/{steps}  {rate:.2f} it/s  ETA {_format_eta((steps - step) / max(rate, 1e-9))}  "
+        f"loss {rec['total']:.2f} (sdf {rec['sdf']:.2f} skel {rec['skel']:.3f} kl {rec['kl']:.2f} "
         f"weight {rec['weight']:.4f} cns {rec['cns']:.4f})")
 
 
@@ -4765,12 +4748,10 @@ def bench_sim(cfg: Config, control_steps: int = 200) -> dict:
     for _ in range(2000):
         sim.space.step(cfg.dt)
     bare = 2000 / (time.perf_counter() - t0)
-    return {"band": str(band), "particles": sim.n, "n_points": cfg.n_points,
-            "bare_pymunk_steps_per_s": bare,
+    return {"band": str(band), "particles": sim.n, "n_points": cfg.n_points, "bare_pymunk_steps_per_s": bare,
             "physics_steps_per_s": control_steps * cfg.substeps / split["physics"],
-            "control_steps_per_s": control_steps / total,
-            "ms_per_control_step": {k: 1e3 * v / control_steps for k, v in split.items()},
-            "truncation": sim.truncation}
+            "control_steps_per_s": control_steps / total, "truncation": sim.truncation,
+            "ms_per_control_step": {k: 1e3 * v / control_steps for k, v in split.items()}}
 
 
 def bench_tasks(cfg: Config, steps: int = 60) -> dict:
@@ -4818,8 +4799,7 @@ def bench_sac(cfg: Config, updates: int = 30, action_dim: int = 4) -> dict:
 def random_stage1_batch(cfg: Config, generator: torch.Generator) -> dict:
     """A Stage I batch of cfg's sizes with random points in the frame cube (for timing)."""
     sizes = {"partial": cfg.n_points, "complete": cfg.n_points, "surface": cfg.data_n_surface,
-             "normals": cfg.data_n_surface, "offsurface": cfg.data_n_near + cfg.data_n_uniform,
-             "medial": cfg.n_medial}
+             "normals": cfg.data_n_surface, "offsurface": cfg.data_n_near + cfg.data_n_uniform, "medial": cfg.n_medial}
     batch = {k: torch.rand(cfg.pretrain_batch, n, 3, generator=generator) - 0.5 for k, n in sizes.items()}
     batch["normals"] = F.normalize(batch["normals"], dim=-1)
     return batch
@@ -5304,11 +5284,10 @@ SMOKE = {  # `--smoke`: every stage at a tiny size, end to end
     "encoder_widths": (16, 32), "hyper_hidden": 32, "siren_width": 16, "pretrain_steps": 4,
     "pretrain_batch": 2, "pretrain_log_every": 2, "pretrain_ckpt_every": 2, "eval_points": 32,
     "eval_samples": 2, "probe_pairs": 10, "ft_steps": 100, "ft_warmup": 20, "ft_demos": 2, "ft_bc_steps": 4,
-    "ft_actor_delay": 20, "ft_eval_episodes": 2,
-    "max_episode_steps": 80, "sac_batch_size": 16, "cl_batch": 4, "cl_negatives": 2, "cl_top_m": 2,
-    "cl_pool": 4, "cl_frames": 4, "replay_capacity_episodes": 10, "log_every_s": 1.0, "data_cache_dir": "runs/smoke/data",
-    "demo_cache_dir": "runs/smoke/demos",
-    "loo_dir": "runs/smoke/loo", "fig_dir": "runs/smoke/figures",  # a smoke run leaves the real runs alone
+    "ft_actor_delay": 20, "ft_eval_episodes": 2, "max_episode_steps": 80, "sac_batch_size": 16, "cl_batch": 4,
+    "cl_negatives": 2, "cl_top_m": 2, "cl_pool": 4, "cl_frames": 4, "replay_capacity_episodes": 10, "log_every_s": 1.0,
+    "data_cache_dir": "runs/smoke/data", "demo_cache_dir": "runs/smoke/demos",  # a smoke run leaves the real runs
+    "loo_dir": "runs/smoke/loo", "fig_dir": "runs/smoke/figures",  # ... alone
     "workers": 1}  # two episodes do not pay for starting worker processes
 
 
@@ -5409,34 +5388,31 @@ def experiment_table1(cfg: Config, seeds=(0, 1, 2), tasks=TASKS, variants=tuple(
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="inr_dom.py", description="INR-DOM reference at CPU scale. `--task TASK` alone runs "
-        "the whole pipeline: Stage I pre-training (cached), Stage II fine-tuning, evaluation.")
+    p = argparse.ArgumentParser(prog="inr_dom.py", description="INR-DOM reference at CPU scale. `--task TASK` alone "
+                                "runs the whole pipeline: Stage I pre-training (cached), Stage II fine-tuning, evaluation.")
     p.add_argument("--task", choices=TASKS, help="the task to train, or to roll out with --expert")
-    p.add_argument("--ablation", choices=ABLATIONS, default="none",
-                   help="none = INR-DOM, no-pretrain = INR-DOM -p, no-contrastive = INR-DOM -cl; reference "
-                   "rows: bc = the demos cloned into encoder and actor, no RL; privileged = the same SAC on "
-                   "the simulator's true state, no camera or encoder")
+    p.add_argument("--ablation", choices=ABLATIONS, default="none", help="none = INR-DOM, no-pretrain = INR-DOM -p, "
+                   "no-contrastive = INR-DOM -cl; reference rows: bc = the demos cloned into encoder and actor, no RL; "
+                   "privileged = the same SAC on the simulator's true state, no camera or encoder")
     p.add_argument("--stage", choices=["pretrain"], help="run only Stage I pre-training")
-    p.add_argument("--experiment", choices=["recon", "table1", "figures", "probe"], help="recon: the "
-                   "leave-one-out reconstruction table (INR-DOM, -skel, copy-the-input floor); table1: "
-                   "the three variants x three tasks (or --task's column) x --seeds, to runs/table1/; "
-                   "figures: reward curves (of table1), a reconstruction panel, the latent map, to "
-                   "runs/figures/; probe: linear read-outs of twist sign and progress from z, and "
-                   "cross-episode alignment, for each encoder found (--task, default disentanglement)")
+    p.add_argument("--experiment", choices=["recon", "table1", "figures", "probe"], help="recon: the leave-one-out "
+                   "reconstruction table (INR-DOM, -skel, copy-the-input floor); table1: the three variants x three "
+                   "tasks (or --task's column) x --seeds, to runs/table1/; figures: reward curves (of table1), a "
+                   "reconstruction panel, the latent map, to runs/figures/; probe: linear read-outs of twist sign and "
+                   "progress from z, and cross-episode alignment, for each encoder found (--task, default disentanglement)")
     p.add_argument("--seeds", type=int, default=3, help="training seeds of --experiment table1")
     p.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
     p.add_argument("--smoke", action="store_true", help="every stage at a tiny size (< 1 min)")
     p.add_argument("--out", default=None, help="output directory (default runs/TASK-ABLATION-sSEED)")
-    p.add_argument("--expert", type=int, metavar="N", help="run the scripted expert for N seeded "
-                   "episodes of --task and print its success rate")
+    p.add_argument("--expert", type=int, metavar="N", help="run the scripted expert for N seeded episodes of --task "
+                   "and print its success rate")
     p.add_argument("--random", type=int, metavar="N", help="the same for a uniform random policy")
-    p.add_argument("--do-nothing", type=int, metavar="N", help="the same for a policy that keeps "
-                   "the jaws open and does not move")
-    p.add_argument("--tear", type=int, metavar="N", help="the same for a policy that drags the band "
-                   "until it overstretches (a guard's ending never pays)")
-    p.add_argument("--render", action="store_true", help="with a baseline flag: write a picture "
-                   "strip of the first episode under runs/")
+    p.add_argument("--do-nothing", type=int, metavar="N", help="the same for a policy that keeps the jaws open and "
+                   "does not move")
+    p.add_argument("--tear", type=int, metavar="N", help="the same for a policy that drags the band until it "
+                   "overstretches (a guard's ending never pays)")
+    p.add_argument("--render", action="store_true", help="with a baseline flag: write a picture strip of the first "
+                   "episode under runs/")
     p.add_argument("--bench", choices=["sim"], help="sim: simulator, observation, SAC-update and Stage I "
                    "rates (their top costs: python -m cProfile, README)")
     p.add_argument("--seed", type=int, default=Config.seed, help="master seed")

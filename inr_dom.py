@@ -900,7 +900,6 @@ class BandSim:
         r_min = min([o.radius for o in self.obstacles if o.kind == "cylinder"] + [0.01])
         self.n = n or (len(centres) if centres is not None else particle_count(band, cfg, r_min))
         self.r = band.r
-        self.rest_spacing = band.rest_length / self.n
         if centres is None:
             centres = circle_centres(band, self.n)
         centres = np.asarray(centres, dtype=float)
@@ -1493,25 +1492,19 @@ class SimGripper(VelocityInterface):
 
     def __init__(self, sim: BandSim, position=(0.0, 0.0, 0.1)):
         self.sim, self.cfg = sim, sim.cfg
-        self.position = np.array(position, dtype=float)
-        self.rotation = Rotation.identity()
+        self.position, self.rotation, self.closed = np.array(position, dtype=float), Rotation.identity(), False
         self.v, self.w, self._spin = np.zeros(3), np.zeros(3), None
         self._velocity, self._mask = (0.0, 0.0), 0  # what pymunk holds, so as to set only changes
         self._workspace = np.array(self.cfg.workspace_lo), np.array(self.cfg.workspace_hi)
-        self.closed = False
         self.body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
         self.body.position = tuple(self.position[:2])
         self.shape = pymunk.Circle(self.body, self.cfg.gripper_radius)
         self.shape.filter = pymunk.ShapeFilter(categories=self.GRIPPER_BIT, mask=0)
         sim.space.add(self.body, self.shape)
-        self.pins: list = []
+        self.pins, self.pending_passages, self.pending_twist_change = [], [], 0
         self.offsets = np.zeros((0, 3))  # held particles' offsets from the tip at the grasp
-        self.grasp_rotation = Rotation.identity()
-        self.yaw_since_grasp = 0.0
-        self.pending_passages: list = []
-        self.pending_twist_change = 0
+        self.grasp_rotation, self.yaw_since_grasp, self._tilt = Rotation.identity(), 0.0, None
         self.yaw_status: str | None = None  # this control step's word on the yaw (info["yaw"])
-        self._tilt = None
 
     # --- VelocityInterface --------------------------------------------------------------------------
     def command(self, v, w, close: bool) -> None:
@@ -1624,10 +1617,7 @@ class SimGripper(VelocityInterface):
                 held[i] = True
                 i = (i + step) % sim.n
         sim.held = held
-        self.grasp_rotation = self.rotation
-        self._tilt = None
-        self.yaw_since_grasp = 0.0
-        self.pending_passages = []
+        self.grasp_rotation, self.yaw_since_grasp, self._tilt, self.pending_passages = self.rotation, 0.0, None, []
         idx = np.flatnonzero(held)
         self.offsets = np.column_stack([xy[idx] - self.position[:2], sim.z[idx] - self.position[2]])
         self.offsets[:, 2] = np.maximum(self.offsets[:, 2], -sim.r)  # held no lower than the tip
@@ -1644,8 +1634,7 @@ class SimGripper(VelocityInterface):
         self.offsets[:, :2] = xy[idx] - self.position[:2]
         for i, off in zip(idx, self.offsets):
             pin = pymunk.PivotJoint(self.body, sim.bodies[i], tuple(off[:2]), (0.0, 0.0))
-            pin.max_force = self.cfg.grasp_max_force
-            pin.collide_bodies = False
+            pin.max_force, pin.collide_bodies = self.cfg.grasp_max_force, False
             sim.space.add(pin)
             self.pins.append(pin)
 
@@ -1657,10 +1646,8 @@ class SimGripper(VelocityInterface):
         self.closed = False
         for pin in self.pins:
             self.sim.space.remove(pin)
-        self.pins = []
+        self.pins, self.pending_passages, self.offsets = [], [], np.zeros((0, 3))
         self.sim.held = np.zeros(self.sim.n, dtype=bool)
-        self.offsets = np.zeros((0, 3))
-        self.pending_passages = []
 
 
 class RealRobotAdapter(VelocityInterface):
@@ -1678,8 +1665,7 @@ class RealRobotAdapter(VelocityInterface):
         self.send_twist, self.read_state, self.clock, self.sleep = send_twist, read_state, clock, sleep
         self.last_command = self.clock()
         self.next_tick = self.last_command + 1.0 / self.cfg.control_hz
-        self.closed = False
-        self.watchdog_fired = 0
+        self.closed, self.watchdog_fired = False, 0
 
     def command(self, v, w, close: bool) -> None:
         v, w = clamp_twist(v, w, self.cfg)
@@ -1741,7 +1727,6 @@ class DepthCamera:
         d = (self.forward + ((u.ravel() + 0.5 - self.cx) / self.focal)[:, None] * self.right
              + ((v.ravel() + 0.5 - self.cy) / self.focal)[:, None] * self.down)  # (H*W, 3) ray directions, raster order
         self.rays = d / np.linalg.norm(d, axis=1, keepdims=True)
-        self.cos_axis = self.rays @ self.forward  # (H*W,) range -> z-depth factor
 
     # ------------------------------------------------------------------------------- geometry
     def _band_hits(self, c, r):
@@ -2674,35 +2659,23 @@ class PointNetVAE(nn.Module):
     def forward(self, points: torch.Tensor, generator: torch.Generator | None = None):
         """(z, mu, logvar); z = mu + sigma * eps in training mode, z = mu in eval mode."""
         mu, logvar = self.moments(points)
-        if self.training:  # reparameterisation trick
-            eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype).to(mu.device)  # a CPU generator
-            z = mu + torch.exp(0.5 * logvar) * eps
-        else:
-            z = mu
-        return z, mu, logvar
+        if not self.training:
+            return mu, mu, logvar
+        eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype).to(mu.device)  # a CPU generator
+        return mu + torch.exp(0.5 * logvar) * eps, mu, logvar  # reparameterisation trick
 
 
 # ------------------------------------------------------------------------------ SIREN Omega
 def siren_layer_shapes(cfg: Config) -> list[tuple[int, int]]:
     """(out, in) of every SIREN layer: siren_layers sine layers, then the linear output layer."""
     w = cfg.siren_width
-    shapes = [(w, 3 + cfg.n_z)] + [(w, w)] * (cfg.siren_layers - 1) + [(1, w)]
-    return shapes
+    return [(w, 3 + cfg.n_z)] + [(w, w)] * (cfg.siren_layers - 1) + [(1, w)]
 
 
 def split_theta(theta: torch.Tensor, shapes: list[tuple[int, int]]):
     """theta (B, N_theta) -> [(W (B, out, in), b (B, out)), ...]; layout per layer: W row-major, b."""
-    B = theta.shape[0]
-    params, k = [], 0
-    for out_f, in_f in shapes:
-        W = theta[:, k:k + out_f * in_f].reshape(B, out_f, in_f)  # (B, out, in)
-        k += out_f * in_f
-        b = theta[:, k:k + out_f]  # (B, out)
-        k += out_f
-        params.append((W, b))
-    if k != theta.shape[1]:
-        raise ValueError(f"theta has {theta.shape[1]} entries, the SIREN needs {k}")
-    return params
+    chunks = theta.split([n for out_f, in_f in shapes for n in (out_f * in_f, out_f)], dim=1)
+    return [(W.reshape(-1, out_f, in_f), b) for (out_f, in_f), W, b in zip(shapes, chunks[::2], chunks[1::2])]
 
 
 class ConditionedSiren(nn.Module):
@@ -2716,7 +2689,6 @@ class ConditionedSiren(nn.Module):
         self.shapes = siren_layer_shapes(cfg)
         self.n_theta = sum(o * i + o for o, i in self.shapes)
         self.omega = cfg.siren_omega
-        self.n_z = cfg.n_z
 
     def forward(self, x: torch.Tensor, z: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
         params = split_theta(theta, self.shapes)
@@ -2808,7 +2780,6 @@ class INR(nn.Module):
             self.hyper = HyperNetwork(cfg)
             self.siren = ConditionedSiren(cfg)
         self.n_theta = self.siren.n_theta
-        self.n_z = cfg.n_z
 
     def encode(self, points: torch.Tensor, generator: torch.Generator | None = None):
         """(z, mu, logvar) of a cloud (B, N, 3); z is sampled in training mode, = mu in eval mode."""
@@ -2817,12 +2788,6 @@ class INR(nn.Module):
     def embed(self, points: torch.Tensor) -> torch.Tensor:
         """The state embedding mu of a cloud (B, N, 3) -> (B, N_z), in either mode (no sampling)."""
         return self.encoder.moments(points)[0]
-
-    def sdf(self, x: torch.Tensor, z: torch.Tensor, theta: torch.Tensor | None = None) -> torch.Tensor:
-        """Omega_theta(x, z) (B, Q, 1); theta = Psi(z) unless given."""
-        if theta is None:
-            theta = self.hyper(z)
-        return self.siren(x, z, theta)
 
     def forward(self, points: torch.Tensor, x: torch.Tensor, generator: torch.Generator | None = None):
         z, mu, logvar = self.encode(points, generator)
@@ -2905,12 +2870,9 @@ def stage1_losses(model: INR, batch: dict, cfg: Config, generator: torch.Generat
     grads = torch.autograd.grad(f, (surface, off), torch.ones_like(f), create_graph=True)
     lap_medial = model.siren.laplacian(batch["medial"], z, theta)  # (B, N_m, 1)
     terms = sdf_loss_terms(f_surface, grads[0], batch["normals"], f_off, grads[1], cfg)
-    out = dict(terms)
-    out["sdf"] = sum(terms.values())  # Eq. (3)
-    out["skel"] = loss_skel(lap_medial, cfg)  # Eq. (4)
-    out["kl"] = loss_kl(mu, logvar)
-    out["weight"] = loss_weight(theta)
-    out["cns"] = loss_cns(mu, z_bar)  # posterior means: a sampled z would add a pull on sigma vs L_KL
+    out = {**terms, "sdf": sum(terms.values()), "skel": loss_skel(lap_medial, cfg),  # Eq. (3), (4)
+           "kl": loss_kl(mu, logvar), "weight": loss_weight(theta),
+           "cns": loss_cns(mu, z_bar)}  # posterior means: a sampled z would add a pull on sigma vs L_KL
     out["total"] = total_loss(out["sdf"], out["skel"], out["kl"], out["weight"], out["cns"], cfg)  # Eq. (2)
     return out
 
@@ -2997,9 +2959,7 @@ def extract_surface_points(model: INR, partial, cfg: Config, n_points: int, rng:
     are Newton-projected; those with |f| < extract_tol on a component touching the observed cloud
     (`observed_components`) are kept, n_points drawn without replacement. `partial` (N, 3) or
     (1, N, 3), normalised frame. Raises ValueError if fewer than n_points survive."""
-    partial = torch.as_tensor(partial, dtype=torch.float32)
-    if partial.ndim == 2:
-        partial = partial.unsqueeze(0)  # (1, N, 3)
+    partial = torch.as_tensor(partial, dtype=torch.float32).reshape(1, -1, 3)
     was_training = model.training
     model.eval()
     try:
@@ -3093,22 +3053,18 @@ def _pull(sim: BandSim, cfg: Config, rng: np.random.Generator) -> str | None:
     heading = rng.uniform(0.0, 2.0 * np.pi)
     speed = cfg.v_max * rng.uniform(0.3, 1.0)
     v = speed * np.array([math.cos(heading), math.sin(heading), rng.uniform(0.0, 1.0)])
-    for _ in range(int(rng.integers(1, cfg.data_pull_steps + 1))):
+    for _ in range(int(rng.integers(1, cfg.data_pull_steps + 1))):  # once truncated, a step does nothing
         sim.gripper.command(v, np.zeros(3), True)
-        reason = sim.step()
-        if reason:
-            return reason
+        sim.step()
     sim.gripper.command(np.zeros(3), np.zeros(3), True)
-    return None
+    return sim.truncation
 
 
 def _release(sim: BandSim, cfg: Config) -> str | None:
     sim.gripper.command(np.zeros(3), np.zeros(3), False)
     for _ in range(cfg.data_settle_steps):
-        reason = sim.step()
-        if reason:
-            return reason
-    return None
+        sim.step()
+    return sim.truncation
 
 
 def random_band_state(band: BandType, cfg: Config, rng: np.random.Generator):
@@ -4890,8 +4846,7 @@ def expert_states(task: str, cfg: Config, episodes: int) -> dict:
 
 def latent_map(encoder: nn.Module, states: dict) -> dict:
     """PCA map and the two statistics of the latent-map figure for one encoder."""
-    with torch.no_grad():
-        z = embed_mean(encoder, torch.as_tensor(states["points"], dtype=torch.float32)).numpy()  # (S, N_z)
+    z = embed_numpy(encoder, states["points"])  # (S, N_z)
     ep, t = states["episode"], states["t"]
     first = np.array([np.flatnonzero(ep == e)[0] for e in np.unique(ep)])
     last = np.array([np.flatnonzero(ep == e)[-1] for e in np.unique(ep)])
@@ -5227,8 +5182,9 @@ def plot_figures(result: dict, out: Path, log: Callable = print) -> list[str]:
         return []
     written = []
 
-    def save(fig, name):
-        fig.tight_layout()
+    def save(fig, name, tight=True):
+        if tight:  # (the latent map's shared colour bar does not take tight_layout)
+            fig.tight_layout()
         fig.savefig(out / name, dpi=120)
         plt.close(fig)
         written.append(str(out / name))
@@ -5267,9 +5223,7 @@ def plot_figures(result: dict, out: Path, log: Callable = print) -> list[str]:
         ax.set_title(f"{name}\nconvergence {mp['convergence']:.2f}", fontsize=9)  # two lines: panels side by side
         ax.set(xlabel="PC 1", ylabel="PC 2")
     fig.colorbar(dots, ax=axes[0].tolist(), label="twist count T (half twists)")
-    fig.savefig(out / "latent_map.png", dpi=120)
-    plt.close(fig)
-    written.append(str(out / "latent_map.png"))
+    save(fig, "latent_map.png", tight=False)
     return written
 
 

@@ -58,7 +58,7 @@ def depth_image(cam, centres, r, obstacles=()):
     ranges = cam._obstacle_ranges(np.arange(cam.width * cam.height), list(obstacles))
     pix, t = cam._band_hits(m._as_points("centres", centres, min_rows=3), m._as_radius(r))
     ranges[pix] = np.minimum(ranges[pix], t)
-    return (ranges * cam.cos_axis).reshape(cam.height, cam.width)  # range -> z-depth
+    return (ranges * (cam.rays @ cam.forward)).reshape(cam.height, cam.width)  # range -> z-depth
 
 def gradient(y, x):
     """grad_x y for y (B, Q, 1) of x (B, Q, 3): (B, Q, 3), graph kept."""
@@ -931,7 +931,7 @@ def test_depth_image_matches_sphere_tracing():
     t, state = sphere_trace(cam, c, r, obstacles)
     depth, hit, esc = depth_image(cam, c, r, obstacles).ravel(), state == 1, state == 2
     assert (state == 0).mean() < 0.01 and hit.sum() > 200 and esc.sum() > 200  # a few grazing rays may not converge
-    assert np.abs(depth[hit] - t[hit] * cam.cos_axis[hit]).max() < 1e-6 and np.isinf(depth[esc]).all()
+    assert np.abs(depth[hit] - t[hit] * (cam.rays @ cam.forward)[hit]).max() < 1e-6 and np.isinf(depth[esc]).all()
     _, pix = cam.visible_points(c, r, obstacles)  # the band's visible pixels: the traced hits on the band
     band = hit & (np.abs(tube_sdf(cam.origin + t[:, None] * cam.rays, c, r)) < 1e-8)
     assert set(np.flatnonzero(band).tolist()) <= set(pix.tolist()) <= set(np.flatnonzero(band | (state == 0)).tolist())
@@ -945,7 +945,7 @@ def test_band_reaching_behind_the_camera_is_rendered_exactly():
     t, state = sphere_trace(cam, c, 0.008, [])
     depth, hit = depth_image(cam, c, 0.008, []).ravel(), state == 1
     assert hit.sum() > 20 and (state == 0).mean() < 0.01
-    assert np.abs(depth[hit] - t[hit] * cam.cos_axis[hit]).max() < 1e-6 and np.isinf(depth[state == 2]).all()
+    assert np.abs(depth[hit] - t[hit] * (cam.rays @ cam.forward)[hit]).max() < 1e-6 and np.isinf(depth[state == 2]).all()
 
 def test_observation_lies_on_the_camera_facing_surface_is_deterministic_and_handles_too_few_pixels():
     cam, c, r = DepthCamera(CAM), ring(), 0.005

@@ -907,8 +907,7 @@ class BandSim:
             raise ValueError(f"centres must be a finite ({self.n}, 2) or ({self.n}, 3) array, "
                              f"got shape {centres.shape}")
         self.space = space = pymunk.Space()
-        space.collision_slop = cfg.collision_slop
-        space.damping = cfg.space_damping
+        space.collision_slop, space.damping = cfg.collision_slop, cfg.space_damping
         self._add_obstacles(space)
         self._add_band(space, centres)
         # Per-particle state of the half dimension.
@@ -1973,8 +1972,7 @@ class BandTaskEnv(gymnasium.Env):
         if self.ended:
             raise RuntimeError(f"the episode has ended ({self.ended}): call reset() before step()")
         a = np.clip(a, -1.0, 1.0)
-        v, w = self._to_command(a)
-        self.sim.gripper.command(v, w, bool(a[-1] > 0))
+        self.sim.gripper.command(*self._to_command(a), bool(a[-1] > 0))
         guard = self.sim.step()
         self.t += 1
         obs = self._observation()
@@ -4831,8 +4829,7 @@ def expert_states(task: str, cfg: Config, episodes: int) -> dict:
         starts.add(obs["points"].tobytes())
         policy, t, done = expert_policy(env), 0, False
         while True:
-            for k, v in (("points", obs["points"]), ("twist", info.get("twist", 0)), ("episode", e),
-                         ("band", repr(env.sim.band)), ("t", t)):
+            for k, v in zip(out, (obs["points"], info.get("twist", 0), e, repr(env.sim.band), t)):
                 out[k].append(v)
             if done:
                 break
@@ -4920,13 +4917,12 @@ def experiment_figures(cfg: Config, table1_root: str = "runs/table1", log: Calla
     encoders["Stage I encoder"].phi.load_state_dict(model.encoder.state_dict())
     tuned = Path(table1_root) / f"disentanglement-none-s{cfg.seed}" / "checkpoint.pt"
     try:  # the encoder table1 fine-tuned from this Stage I model, if that run exists
-        state = load_checkpoint(str(tuned), cfg, kind="stage2-disentanglement-none") if tuned.exists() else None
+        if tuned.exists():
+            state = load_checkpoint(str(tuned), cfg, kind="stage2-disentanglement-none")
+            encoders["fine-tuned encoder"] = FramedEncoder(cfg)
+            encoders["fine-tuned encoder"].load_state_dict(state["agent"]["modules"]["encoder"])
     except ValueError as error:  # e.g. table1 ran with another Stage I budget: say so, map the rest
         log(f"[figures] no fine-tuned encoder map: {error}")
-        state = None
-    if state is not None:
-        encoders["fine-tuned encoder"] = FramedEncoder(cfg)
-        encoders["fine-tuned encoder"].load_state_dict(state["agent"]["modules"]["encoder"])
     result["latent_maps"] = {name: latent_map(enc.eval(), states) for name, enc in encoders.items()}
     for name, mp in result["latent_maps"].items():
         log(f"[figures] {name}: convergence (last / first pairwise distance) {mp['convergence']:.2f}")
@@ -5048,12 +5044,12 @@ def probe_encoders(task: str, cfg: Config, root: str = "runs") -> dict:
         if ablation == "privileged":  # no encoder
             continue
         run = Path(root) / f"{task}-{ablation}-s{cfg.seed}" / "checkpoint.pt"
-        if not run.exists():
+        if run.exists():
+            state = load_checkpoint(str(run), cfg, kind=f"stage2-{task}-{ablation}")
+            found[name] = FramedEncoder(cfg)
+            found[name].load_state_dict(state["agent"]["modules"]["encoder"])
+        else:
             found[name] = f"no run at {run} (python inr_dom.py --task {task} --ablation {ablation})"
-            continue
-        state = load_checkpoint(str(run), cfg, kind=f"stage2-{task}-{ablation}")
-        found[name] = FramedEncoder(cfg)
-        found[name].load_state_dict(state["agent"]["modules"]["encoder"])
     return found
 
 
@@ -5118,12 +5114,9 @@ def probe_table(rows: dict, cfg: Config, twisted: bool) -> str:
               f"R^2 | alignment error, other bands (chance {cell(first['alignment_chance'], d=3)}) | DTW positive "
               f"starts with the query's twist sign (chance {cell(first['key_same_sign_chance'])}) |")
     lines = [header, "|---|---|---|---|---|"]
-    for name, r in rows.items():
-        if "missing" in r:
-            lines.append(f"| {name} | {r['missing']} | | | |")
-        else:
-            lines.append(f"| {name} | {sign(r)} | {cell(r['progress_r2'], r['progress_r2_sd'])} | "
-                         f"{cell(r['alignment_error'], d=3)} | {cell(r['key_same_sign'])} |")
+    lines += [f"| {name} | {r['missing']} | | | |" if "missing" in r else
+              f"| {name} | {sign(r)} | {cell(r['progress_r2'], r['progress_r2_sd'])} | "
+              f"{cell(r['alignment_error'], d=3)} | {cell(r['key_same_sign'])} |" for name, r in rows.items()]
     return "\n".join(lines)
 
 

@@ -1263,8 +1263,7 @@ class BandSim:
             self.truncation = "topology: a strand passed through another (intersection, no entry)"
         elif t != self.twist_count + self.gripper.pending_twist_change:
             self.truncation = f"topology: twist changed from {self.twist_count} to {t} without a jaw event"
-        self.twist_count = t
-        self.gripper.pending_twist_change = 0
+        self.twist_count, self.gripper.pending_twist_change = t, 0
 
     # --- jaw events: yaw acts on the band as a discrete half twist (README, Deviations) ------------
     def _nearest_crossing(self, h0: int, h1: int):
@@ -1717,8 +1716,7 @@ class DepthCamera:
         right = np.cross(fwd, [0.0, 0.0, 1.0])
         if np.linalg.norm(fwd) == 0.0 or np.linalg.norm(right) < 1e-9 * np.linalg.norm(fwd):
             raise ValueError("camera must look at a target off its position and not straight down")
-        self.forward = fwd / np.linalg.norm(fwd)
-        self.right = right / np.linalg.norm(right)
+        self.forward, self.right = fwd / np.linalg.norm(fwd), right / np.linalg.norm(right)
         self.down = np.cross(self.forward, self.right)
         self.focal = 0.5 * self.height / np.tan(np.radians(cfg.cam_fov_y_deg) / 2.0)  # pixels
         self.cx, self.cy = 0.5 * self.width, 0.5 * self.height
@@ -1884,8 +1882,7 @@ class BandTaskEnv(gymnasium.Env):
         self.cfg = cfg = cfg or Config()
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.render_mode = render_mode
-        self.camera = DepthCamera(cfg)
+        self.render_mode, self.camera = render_mode, DepthCamera(cfg)
         bound = np.float32(1.0)  # metres: every cloud point lies well inside +-1 m
         self.observation_space = spaces.Dict({
             "proprio": spaces.Box(-2.0, 2.0, (PROPRIO_DIM,), np.float32),  # m, unit quat, m/s, rad/s
@@ -2049,8 +2046,7 @@ def render_top_down(sim: BandSim, goal: np.ndarray, cfg: Config, size: int = 240
 
     def disc(cx, cy, radius, colour, ring=False):
         d = np.hypot(px - cx, py - cy)
-        mask = (d <= radius) & ((d >= radius - 0.0015) if ring else True)
-        img[mask] = colour
+        img[(d <= radius) & ((d >= radius - 0.0015) if ring else True)] = colour
 
     grid = np.stack([px.ravel(), py.ravel()], 1)
     for o in sorted(sim.obstacles, key=lambda o: o.z_top):
@@ -2201,8 +2197,7 @@ class DisentanglementEnv(BandTaskEnv):
         poles = [Obstacle("cylinder", (s * half_gap, 0.0), radius=self.cfg.pole_radius,
                           z_top=self.cfg.pole_height) for s in (-1, 1)]
         n = particle_count(band, self.cfg, self.cfg.pole_radius)
-        centres = looped_centres(n, half_gap, lobe, k)
-        goal = looped_centres(n, half_gap, lobe, 0)
+        centres, goal = looped_centres(n, half_gap, lobe, k), looped_centres(n, half_gap, lobe, 0)
         goal[:, 2] = band.r
         return band, poles, centres, goal, np.array([0.0, -0.1, 0.08])
 
@@ -2347,9 +2342,7 @@ class InstallationExpert(ScriptedExpert):
         return np.clip(np.r_[v[0], v[2], 0.0, 1.0 if close else -1.0], -1, 1).astype(np.float32)
 
     def replan(self, sim):
-        cfg = self.env.cfg
-        cyl = sim.obstacles[0]
-        here = sim.gripper.position
+        cfg, cyl, here = self.env.cfg, sim.obstacles[0], sim.gripper.position
         hover = cyl.z_top + sim.r + cfg.install_hover
         if sim.gripper.closed:  # let go where the jaws are, then clear the ring
             return [move(here, False), move([here[0], 0.0, hover], False)]
@@ -2379,8 +2372,7 @@ class DisentanglementExpert(ScriptedExpert):
         return np.clip(np.r_[v, yaw, 1.0 if close else -1.0], -1, 1).astype(np.float32)
 
     def replan(self, sim):
-        cfg = self.env.cfg
-        here = sim.gripper.position
+        cfg, here = self.env.cfg, sim.gripper.position
         clear = cfg.pole_height + sim.r + 0.007
         if sim.twist_count == 0:
             if sim.gripper.closed:  # out beyond the pole first, so the lobe comes down around it
@@ -2774,9 +2766,7 @@ class INR(nn.Module):
         with torch.random.fork_rng(devices=[]):
             if seed is not None:
                 torch.manual_seed(seed)
-            self.encoder = PointNetVAE(cfg)
-            self.hyper = HyperNetwork(cfg)
-            self.siren = ConditionedSiren(cfg)
+            self.encoder, self.hyper, self.siren = PointNetVAE(cfg), HyperNetwork(cfg), ConditionedSiren(cfg)
         self.n_theta = self.siren.n_theta
 
     def encode(self, points: torch.Tensor, generator: torch.Generator | None = None):
@@ -3048,8 +3038,7 @@ def _pull(sim: BandSim, cfg: Config, rng: np.random.Generator) -> str | None:
     sim.gripper.command(np.zeros(3), np.zeros(3), True)
     if not sim.held.any():
         return "grasp: no particle between the jaws"
-    heading = rng.uniform(0.0, 2.0 * np.pi)
-    speed = cfg.v_max * rng.uniform(0.3, 1.0)
+    heading, speed = rng.uniform(0.0, 2.0 * np.pi), cfg.v_max * rng.uniform(0.3, 1.0)
     v = speed * np.array([math.cos(heading), math.sin(heading), rng.uniform(0.0, 1.0)])
     for _ in range(int(rng.integers(1, cfg.data_pull_steps + 1))):  # once truncated, a step does nothing
         sim.gripper.command(v, np.zeros(3), True)
@@ -3174,8 +3163,7 @@ def generate_pairs(band: BandType, cfg: Config, n_pairs: int, seed: int, log=Non
     if n_pairs < 1:
         raise ValueError(f"n_pairs must be >= 1, got {n_pairs}")
     check_data_config(cfg)
-    rng = _band_rng(band, seed)
-    camera = DepthCamera(cfg)
+    rng, camera = _band_rng(band, seed), DepthCamera(cfg)
     rows, rejected, attempts = [], {}, 0
     t0 = time.perf_counter()
     while len(rows) < n_pairs:
@@ -3212,9 +3200,9 @@ def generate_pairs(band: BandType, cfg: Config, n_pairs: int, seed: int, log=Non
 
 def dataset_cache_key(band: BandType, cfg: Config, n_pairs: int, seed: int) -> tuple[str, str]:
     """(canonical JSON of everything the data depend on, its 16-hex-digit SHA-256 prefix)."""
-    key = json.dumps({"version": DATA_FORMAT_VERSION, "band": [band.d_id, band.d_csd],
-                      "n_pairs": int(n_pairs), "seed": int(seed), "config": {k: v for k, v in asdict(cfg).items() if k in DATA_FIELDS}},
-                     sort_keys=True, default=list)
+    config = {k: v for k, v in asdict(cfg).items() if k in DATA_FIELDS}  # the fields that can change the data
+    key = json.dumps({"version": DATA_FORMAT_VERSION, "band": [band.d_id, band.d_csd], "n_pairs": int(n_pairs),
+                      "seed": int(seed), "config": config}, sort_keys=True, default=list)
     return key, hashlib.sha256(key.encode()).hexdigest()[:16]
 
 
@@ -3285,20 +3273,6 @@ def _dataset_job(job) -> None:
     load_or_generate_dataset(band, cfg)  # writes the cache file the parent then reads
 
 
-def stage1_training_data(cfg: Config, band_types, log=print) -> dict:
-    """The training arrays of all `band_types`, concatenated along the pair axis (metres)."""
-    band_types = list(band_types)
-    if not band_types:
-        raise ValueError("pretrain needs at least one band type")
-    missing = [b for b in band_types if not dataset_path(b, cfg).exists()]
-    workers = min(resolve_workers(cfg), len(missing))
-    if workers > 1:  # each band type has its own generator (`_band_rng`): the sets do not depend on this
-        log(f"[data] generating {len(missing)} band types' data sets, {workers} at a time")
-        list(parallel_map(_dataset_job, [(b, cfg) for b in missing], workers))
-    sets = [load_or_generate_dataset(b, cfg, log=log) for b in band_types]
-    return {k: np.concatenate([s[k] for s in sets]) for k in _TRAIN_KEYS}
-
-
 def make_batch(data: dict, idx, cfg: Config, rng: np.random.Generator, resample: bool = True) -> dict:
     """A Stage I batch (dict of float32 tensors (B, ., 3), normalised frame) of the pairs `idx`."""
     rows = []
@@ -3337,14 +3311,23 @@ def check_stage1_config(cfg: Config) -> None:
 
 
 def stage1_data(cfg: Config, band_types: list, out_dir, steps: int, log: Callable) -> tuple[dict, Path, Path]:
-    """Stage I's training data and out_dir's checkpoint and metrics paths, after the checks: a ValueError
-    for a negative step count, a field out of its range, or a batch larger than the data set."""
+    """Stage I's training arrays of all `band_types`, concatenated along the pair axis (metres), and
+    out_dir's checkpoint and metrics paths, after the checks: a ValueError for a negative step count, no
+    band type, a field out of its range, or a batch larger than the data set."""
     if steps < 0:
         raise ValueError(f"steps must be >= 0, got {steps}")
     check_stage1_config(cfg)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    data = stage1_training_data(cfg, band_types, log=log)
+    if not band_types:
+        raise ValueError("pretrain needs at least one band type")
+    missing = [b for b in band_types if not dataset_path(b, cfg).exists()]
+    workers = min(resolve_workers(cfg), len(missing))
+    if workers > 1:  # each band type has its own generator (`_band_rng`): the sets do not depend on this
+        log(f"[data] generating {len(missing)} band types' data sets, {workers} at a time")
+        list(parallel_map(_dataset_job, [(b, cfg) for b in missing], workers))
+    sets = [load_or_generate_dataset(b, cfg, log=log) for b in band_types]
+    data = {k: np.concatenate([s[k] for s in sets]) for k in _TRAIN_KEYS}
     if cfg.pretrain_batch > len(data["partial"]):
         raise ValueError(f"pretrain_batch ({cfg.pretrain_batch}) exceeds the data set ({len(data['partial'])} pairs)")
     return data, out / CHECKPOINT_NAME, out / METRICS_NAME
@@ -3354,10 +3337,8 @@ def stage1_learner(cfg: Config, seed: int):
     """The INR on its device, its Adam, and the two generators a step draws from (Sec. III-B)."""
     device = resolve_device(cfg)
     model = INR(cfg, seed).to(device)
-    optimiser = make_stage1_optimiser(model, cfg)
-    rng = np.random.default_rng(seed)  # batches and their queries
-    generator = torch.Generator().manual_seed(seed)  # on the CPU: a checkpoint loads on any device
-    return model, optimiser, rng, generator, device
+    return (model, make_stage1_optimiser(model, cfg), np.random.default_rng(seed),  # batches and their queries
+            torch.Generator().manual_seed(seed), device)  # the generator on the CPU: a checkpoint loads on any device
 
 
 def stage1_checkpoint(cfg: Config, band_types: list, seed: int, step: int, model: INR, optimiser, rng, generator,
@@ -3612,12 +3593,10 @@ def leave_one_out(cfg: Config, band_types=BAND_TYPES, held_out=None, steps: int 
     held_out = band_types if held_out is None else list(held_out)
     steps = cfg.pretrain_steps if steps is None else int(steps)
     seed = cfg.seed if seed is None else int(seed)
-    if out_dir is None:
-        out_dir = stage1_dir(cfg.replace(pretrain_steps=steps, seed=seed), cfg.loo_dir)
-    out_dir = Path(out_dir)
-    for band in held_out:
-        if band not in band_types:
-            raise ValueError(f"held-out type {band} is not among the band types")
+    out_dir = Path(out_dir if out_dir is not None
+                   else stage1_dir(cfg.replace(pretrain_steps=steps, seed=seed), cfg.loo_dir))
+    if unknown := [band for band in held_out if band not in band_types]:
+        raise ValueError(f"held-out type {unknown[0]} is not among the band types")
     for band in band_types:  # build the data caches here, so that no two workers write one
         load_or_generate_dataset(band, cfg, log=log)
     jobs = [(band, variant, cfg, band_types, out_dir, steps, seed) for band in held_out for variant in LOO_VARIANTS]
@@ -3626,8 +3605,7 @@ def leave_one_out(cfg: Config, band_types=BAND_TYPES, held_out=None, steps: int 
             f"{out_dir}/<type>/<variant>/log.txt")
     runs = (parallel_map(_loo_job, jobs, workers) if workers > 1 else (loo_run(*job, log=log) for job in jobs))
     scores, t0 = {}, time.perf_counter()
-    for k, (job, ev) in enumerate(zip(jobs, runs), 1):
-        band, variant = job[:2]
+    for k, ((band, variant, *_), ev) in enumerate(zip(jobs, runs), 1):
         scores[(band, variant)] = ev
         eta = (len(jobs) - k) * (time.perf_counter() - t0) / k / 60
         log(f"[loo] {k}/{len(jobs)} {band} {variant}: CD {_mm(ev['cd'], ev['failed'])} / EMD "
@@ -4863,8 +4841,7 @@ def reward_curves(root: str, bins: int = 20) -> dict:
         rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
         if not rows:
             continue
-        steps = np.array([r["step"] for r in rows])
-        returns = np.array([r["return"] for r in rows])
+        steps, returns = np.array([r["step"] for r in rows]), np.array([r["return"] for r in rows])
         edges = np.linspace(0, steps.max(), bins + 1)
         which = np.clip(np.searchsorted(edges, steps, side="left") - 1, 0, bins - 1)
         binned = [returns[which == b].mean() if (which == b).any() else np.nan for b in range(bins)]
@@ -4948,8 +4925,10 @@ def ridge_fit(x: np.ndarray, y: np.ndarray, penalty: float) -> np.ndarray:
     return np.linalg.solve(xb.T @ xb + reg, xb.T @ y)
 
 
-def ridge_predict(w: np.ndarray, x: np.ndarray) -> np.ndarray:
-    return np.column_stack([x, np.ones(len(x))]) @ w
+def ridge_readout(z: np.ndarray, y: np.ndarray, fit: np.ndarray, score: np.ndarray, penalty: float) -> np.ndarray:
+    """The `score` rows' predictions of a ridge fit of y on the `fit` rows of z, z standardised by those rows."""
+    zs = (z - z[fit].mean(0)) / (z[fit].std(0) + 1e-8)
+    return np.column_stack([zs[score], np.ones(score.sum())]) @ ridge_fit(zs[fit], y[fit], penalty)
 
 
 def probe_scores(z: np.ndarray, states: dict, penalty: float, top_m: int = 5, n_frames: int = 8, seed: int = 0) -> dict:
@@ -4961,8 +4940,7 @@ def probe_scores(z: np.ndarray, states: dict, penalty: float, top_m: int = 5, n_
     block, r2 = ep // 4, []  # each block of four episodes starts with T = -2, -1, 1, 2
     for b in np.unique(block):
         fit, score = block != b, block == b
-        zs = (z - z[fit].mean(0)) / (z[fit].std(0) + 1e-8)  # standardised by the fitting episodes
-        residual = progress[score] - ridge_predict(ridge_fit(zs[fit], progress[fit], penalty), zs[score])
+        residual = progress[score] - ridge_readout(z, progress, fit, score, penalty)
         r2.append(1 - (residual ** 2).sum() / ((progress[score] - progress[score].mean()) ** 2).sum())
     nan = float("nan")
     out = {"progress_r2": float(np.mean(r2)), "progress_r2_sd": float(np.std(r2))}
@@ -5007,9 +4985,7 @@ def paired_sign_accuracy(z: np.ndarray, sign: np.ndarray, pair: np.ndarray, pena
     fold, hit = pair % folds, np.zeros(len(sign))
     for f in range(folds):
         fit, score = fold != f, fold == f
-        mu, sd = z[fit].mean(0), z[fit].std(0) + 1e-8  # standardised by the fitting pairs
-        w = ridge_fit((z[fit] - mu) / sd, sign[fit], penalty)
-        hit[score] = np.sign(ridge_predict(w, (z[score] - mu) / sd)) == sign[score]
+        hit[score] = np.sign(ridge_readout(z, sign, fit, score, penalty)) == sign[score]
     per_pair = np.bincount(pair, weights=hit) / np.bincount(pair)  # (P,)
     half = 1.96 * per_pair.std(ddof=1) / math.sqrt(len(per_pair))
     return {"accuracy": float(per_pair.mean()), "low": float(per_pair.mean() - half),

@@ -1538,8 +1538,7 @@ class SimGripper(VelocityInterface):
                 else:
                     self.pending_passages.append(passage)
         # Open jaws lowered below r/2 push the band like a finger; otherwise they straddle it or hold it.
-        low = self.position[2] < 0.5 * self.sim.r
-        mask = BAND if (low and not self.closed) else 0
+        mask = BAND if (self.position[2] < 0.5 * self.sim.r and not self.closed) else 0
         if self._mask != mask:
             self.shape.filter = pymunk.ShapeFilter(categories=self.GRIPPER_BIT, mask=mask)
             self._mask = mask
@@ -1814,9 +1813,7 @@ class DepthCamera:
     # ----------------------------------------------------------------------------- public API
     def visible_points(self, centres, r, obstacles=()):
         """Visible band pixels back-projected to 3D (M, 3), in raster order, and their pixel ids (M,)."""
-        c = _as_points("centres", centres, min_rows=3)
-        r = _as_radius(r)
-        pix, t = self._band_hits(c, r)
+        pix, t = self._band_hits(_as_points("centres", centres, min_rows=3), _as_radius(r))
         seen = t < self._obstacle_ranges(pix, list(obstacles))
         pix, t = pix[seen], t[seen]
         return self.origin + t[:, None] * self.rays[pix], pix
@@ -2009,9 +2006,9 @@ class BandTaskEnv(gymnasium.Env):
     def _info(self, obs) -> dict:
         cd = float(chamfer_distance(obs["points"], self.p_des))
         state = self.task_state()
-        sim = self.sim
         return {"success": bool(self.success(state)), "cd": cd, "cd_check": cd <= self.delta,
-                "truncation": sim.truncation, "yaw": sim.gripper.yaw_status, "band": str(sim.band), **state}
+                "truncation": self.sim.truncation, "yaw": self.sim.gripper.yaw_status,
+                "band": str(self.sim.band), **state}
 
     # --- pictures ----------------------------------------------------------------------------------
     def render(self):
@@ -2202,8 +2199,7 @@ class DisentanglementEnv(BandTaskEnv):
         return band, poles, centres, goal, np.array([0.0, -0.1, 0.08])
 
     def _check_options(self, options):
-        unknown = sorted(set(options) - {"half_twists"})
-        if unknown:
+        if unknown := sorted(set(options) - {"half_twists"}):
             raise ValueError(f"disentanglement's only reset option is 'half_twists', got {unknown}")
         k = options.get("half_twists", START_TWISTS[0])
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k not in START_TWISTS:
@@ -2311,10 +2307,10 @@ class SealingExpert(ScriptedExpert):
         i = middle_of_longest_run(unseated)
         p = xy[i]
         dest = p * (h_in + width / 2) / np.abs(p).max()  # out along its ray to the channel
-        (x, y), (dx, dy) = p, dest
-        return [move([here[0], here[1], max(here[2], travel)], False), move([x, y, travel], False),
-                move([x, y, sim.z[i]], False), move([x, y, sim.z[i]], True), move([dx, dy, up], True),
-                move([dx, dy, sim.r], True), move([dx, dy, sim.r], False)]
+        return [move([here[0], here[1], max(here[2], travel)], False), move([p[0], p[1], travel], False),
+                move([p[0], p[1], sim.z[i]], False), move([p[0], p[1], sim.z[i]], True),
+                move([dest[0], dest[1], up], True), move([dest[0], dest[1], sim.r], True),
+                move([dest[0], dest[1], sim.r], False)]
 
 
 def middle_of_longest_run(mask: np.ndarray) -> int:
@@ -2470,10 +2466,10 @@ def summarise_rollouts(results: list) -> dict:
 def rollout_summary_line(summary: dict) -> str:
     """One line: success, whether it held, the paper's CD check beside it, then the end state."""
     state = " ".join(f"{k[6:]} {v:.2f}" for k, v in summary.items() if k.startswith("final_") and k != "final_cd")
-    s = summary
-    line = (f"success {s['success']:.2f} (held {s['held']:.2f}; paper's CD check {s['cd_check']:.2f}), mean return "
-            f"{s['return']:.1f} (max {s['max_return']:.1f}), mean length {s['length']:.1f} steps, final CD "
-            f"{1e3 * s['final_cd']:.1f} mm")
+    line = (f"success {summary['success']:.2f} (held {summary['held']:.2f}; paper's CD check "
+            f"{summary['cd_check']:.2f}), mean return {summary['return']:.1f} (max "
+            f"{summary['max_return']:.1f}), mean length {summary['length']:.1f} steps, final CD "
+            f"{1e3 * summary['final_cd']:.1f} mm")
     return f"{line}, {state}" if state else line
 
 
@@ -2552,8 +2548,7 @@ def report_rollouts(task: str, policy: str, episodes: int, cfg: Config, out_dir:
     steps = sum(r["steps"] for r in results)
     print(f"{task}, {policy} policy, {episodes} seeded episodes (seeds {cfg.seed}..{cfg.seed + episodes - 1}): "
           f"{rollout_summary_line(summary)} ({steps / (time.perf_counter() - t0):.0f} env steps/s)")
-    truncations = [r["truncation"].split(":")[0] for r in results if r["truncation"]]
-    if truncations:
+    if truncations := [r["truncation"].split(":")[0] for r in results if r["truncation"]]:
         counts = {k: truncations.count(k) for k in sorted(set(truncations))}
         print(f"  guards (episodes ended early, as failures, by the simulator's guards): {counts}")
     if render and frames:
@@ -2831,8 +2826,7 @@ STAGE1_BATCH_KEYS = ("partial", "complete", "surface", "normals", "offsurface", 
 
 def check_stage1_batch(batch: dict) -> None:
     """ValueError unless batch holds the six (B, ., 3) finite tensors with a common B."""
-    missing = [k for k in STAGE1_BATCH_KEYS if k not in batch]
-    if missing:
+    if missing := [k for k in STAGE1_BATCH_KEYS if k not in batch]:
         raise ValueError(f"Stage I batch is missing {missing}")
     for k in STAGE1_BATCH_KEYS:
         check_points(batch[k], k)
@@ -3089,7 +3083,7 @@ def random_band_state(band: BandType, cfg: Config, rng: np.random.Generator):
         if reason is None and (p < pulls - 1 or rng.random() < 0.5):
             reason = _release(sim, cfg)
         if reason:
-            return None, reason.split(":")[0] if ":" in reason else reason
+            return None, reason.split(":")[0]
     final_stretch = sim.band_length() / band.rest_length
     if final_stretch > cfg.data_max_stretch + 1e-6:
         return None, "stretch: pulled beyond data_max_stretch"
@@ -3483,6 +3477,7 @@ def reconstruct(model: INR, partial: np.ndarray, cfg: Config, m: int, rng: np.ra
 
 
 def cd_emd(points: np.ndarray, target: np.ndarray) -> tuple[float, float]:
+    """CD and EMD (metres) of a scored set against the target."""
     return chamfer_distance(points, target), earth_movers_distance(points, target)
 
 
@@ -4752,11 +4747,11 @@ def bench_stage1(cfg: Config, steps: int = 20) -> float:
 def print_bench_sim(cfg: Config):
     r = bench_sim(cfg)
     split = ", ".join(f"{k} {v:.2f} ms" for k, v in r["ms_per_control_step"].items())
-    print(f"band {r['band']} ({r['particles']} particles), N_p = {r['n_points']}\n"
-          f"  bare pymunk space.step       {r['bare_pymunk_steps_per_s']:9.0f} steps/s\n"
-          f"  physics step (2.5D rules)    {r['physics_steps_per_s']:9.0f} steps/s\n"
-          f"  control step + observation   {r['control_steps_per_s']:9.1f} steps/s\n"
-          f"  time per control step: {split}")
+    print(f"band {r['band']} ({r['particles']} particles), N_p = {r['n_points']}")
+    print(f"  bare pymunk space.step       {r['bare_pymunk_steps_per_s']:9.0f} steps/s")
+    print(f"  physics step (2.5D rules)    {r['physics_steps_per_s']:9.0f} steps/s")
+    print(f"  control step + observation   {r['control_steps_per_s']:9.1f} steps/s")
+    print(f"  time per control step: {split}")
     for task, rate in bench_tasks(cfg).items():
         print(f"  {task:16s} env step (random actions) {rate:7.1f} steps/s")
     sac = bench_sac(cfg)
@@ -5158,8 +5153,7 @@ def plot_figures(result: dict, out: Path, log: Callable = print) -> list[str]:
         plt.close(fig)
         written.append(str(out / name))
 
-    curves = result["reward_curves"]
-    if curves:
+    if curves := result["reward_curves"]:
         fig, axes = plt.subplots(1, len(curves), figsize=(4.2 * len(curves), 3.2), squeeze=False)
         for ax, task in zip(axes[0], [t for t in TASKS if t in curves]):
             for k, variant in enumerate(VARIANTS.values()):  # one colour per variant in every panel

@@ -4716,8 +4716,9 @@ def bench_sac(cfg: Config, updates: int = 30, action_dim: int = 4) -> dict:
     buffer, no_demos = sac_bench_buffers(cfg, rng, action_dim)
     split = dict.fromkeys(("sampling and key assignment", "gradient steps"), 0.0)
     for _ in range(updates):
-        batch, keys = timed(split, "sampling and key assignment", lambda: (
-            buffer.sample_transitions(cfg.sac_batch_size, rng), assign_keys(buffer, no_demos, agent.key_embeddings, rng, cfg)))
+        keyed = "sampling and key assignment"
+        batch = timed(split, keyed, buffer.sample_transitions, cfg.sac_batch_size, rng)
+        keys = timed(split, keyed, assign_keys, buffer, no_demos, agent.key_embeddings, rng, cfg)
         timed(split, "gradient steps", agent.update, batch, keys)
     return {"updates_per_s": updates / sum(split.values()),
             "ms_per_update": {k: 1e3 * v / updates for k, v in split.items()}}
@@ -5147,7 +5148,7 @@ def plot_figures(result: dict, out: Path, log: Callable = print) -> list[str]:
     written = []
 
     def save(fig, name, tight=True):
-        if tight:  # (the latent map's shared colour bar does not take tight_layout)
+        if tight:  # (not the latent map: its colour bar spans the panels)
             fig.tight_layout()
         fig.savefig(out / name, dpi=120)
         plt.close(fig)
@@ -5305,8 +5306,9 @@ def experiment_table1(cfg: Config, seeds=(0, 1, 2), tasks=TASKS, variants=tuple(
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="inr_dom.py", description="INR-DOM reference at CPU scale. `--task TASK` alone "
-                                "runs the whole pipeline: Stage I pre-training (cached), Stage II fine-tuning, evaluation.")
+    p = argparse.ArgumentParser(prog="inr_dom.py", description="INR-DOM reference at CPU scale. `--task TASK` "
+                                "alone runs the whole pipeline: Stage I pre-training (cached), Stage II fine-tuning, "
+                                "evaluation.")
     p.add_argument("--task", choices=TASKS, help="the task to train, or to roll out with --expert")
     p.add_argument("--ablation", choices=ABLATIONS, default="none", help="none = INR-DOM, no-pretrain = INR-DOM -p, "
                    "no-contrastive = INR-DOM -cl; reference rows: bc = the demos cloned into encoder and actor, no RL; "
@@ -5316,7 +5318,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "reconstruction table (INR-DOM, -skel, copy-the-input floor); table1: the three variants x three "
                    "tasks (or --task's column) x --seeds, to runs/table1/; figures: reward curves (of table1), a "
                    "reconstruction panel, the latent map, to runs/figures/; probe: linear read-outs of twist sign and "
-                   "progress from z, and cross-episode alignment, for each encoder found (--task, default disentanglement)")
+                   "progress from z, and cross-episode alignment, for each encoder found (--task, default "
+                   "disentanglement)")
     p.add_argument("--seeds", type=int, default=3, help="training seeds of --experiment table1")
     p.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
     p.add_argument("--smoke", action="store_true", help="every stage at a tiny size (< 1 min)")

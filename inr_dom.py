@@ -3125,7 +3125,8 @@ def sample_queries(complete, normals, box_lo, box_hi, cfg: Config, rng: np.rando
 def check_data_config(cfg: Config) -> None:
     """ValueError naming the first data-set field out of its range."""
     lo, hi = cfg.data_pole_radius
-    checks = [(cfg.data_max_stretch >= 1.0, f"data_max_stretch must be >= 1, got {cfg.data_max_stretch}"),
+    checks = [
+        (cfg.data_max_stretch >= 1.0, f"data_max_stretch must be >= 1, got {cfg.data_max_stretch}"),
         (0 < lo <= hi, f"data_pole_radius must be (lo, hi) with 0 < lo <= hi, got {cfg.data_pole_radius}"),
         (0.0 <= cfg.data_free_fraction <= 1.0, f"data_free_fraction must be in [0, 1], got {cfg.data_free_fraction}"),
         (0.0 <= cfg.data_uniform_frame_fraction <= 1.0,
@@ -3135,7 +3136,8 @@ def check_data_config(cfg: Config) -> None:
         (cfg.data_n_surface <= cfg.n_complete,
          f"data_n_surface ({cfg.data_n_surface}) exceeds n_complete ({cfg.n_complete})"),
         (cfg.data_max_half_twists >= 0 and cfg.data_max_pulls >= 0 and cfg.data_pull_steps >= 1,
-         "data_max_half_twists, data_max_pulls must be >= 0 and data_pull_steps >= 1")]
+         "data_max_half_twists, data_max_pulls must be >= 0 and data_pull_steps >= 1"),
+    ]
     for ok, message in checks:
         if not ok:
             raise ValueError(message)
@@ -5204,8 +5206,8 @@ SMOKE = {  # `--smoke`: every stage at a tiny size, end to end
     "eval_samples": 2, "probe_pairs": 10, "ft_steps": 100, "ft_warmup": 20, "ft_demos": 2, "ft_bc_steps": 4,
     "ft_actor_delay": 20, "ft_eval_episodes": 2, "max_episode_steps": 80, "sac_batch_size": 16, "cl_batch": 4,
     "cl_negatives": 2, "cl_top_m": 2, "cl_pool": 4, "cl_frames": 4, "replay_capacity_episodes": 10, "log_every_s": 1.0,
-    "data_cache_dir": "runs/smoke/data", "demo_cache_dir": "runs/smoke/demos",  # a smoke run leaves the real runs
-    "loo_dir": "runs/smoke/loo", "fig_dir": "runs/smoke/figures",  # ... alone
+    "data_cache_dir": "runs/smoke/data", "demo_cache_dir": "runs/smoke/demos", "loo_dir": "runs/smoke/loo",
+    "fig_dir": "runs/smoke/figures",  # a smoke run leaves the real runs alone
     "workers": 1}  # two episodes do not pay for starting worker processes
 
 

@@ -312,16 +312,14 @@ class Config(Seeds, Runtime, Figures, StageIIBudget, StageII, Reporting, Pretrai
         (a 384 x 384 image shows that many band pixels), PointNet's own widths 64-64-64-128-1024 (the
         paper's is "modified"), SIREN width 128 (N_theta = 41,857), 10,000 pairs per band type, and
         sealing with the whole band on the top."""
-        values = {"n_points": 1024, "cam_width": 384, "cam_height": 384, "seal_arc": 1.0,
-                  "encoder_widths": (64, 64, 64, 128, 1024), "siren_width": 128,
-                  "data_pairs_per_type": 10_000, "data_n_surface": 1024, "data_n_near": 1024,
-                  "data_n_uniform": 1024}
+        values = {"n_points": 1024, "cam_width": 384, "cam_height": 384, "seal_arc": 1.0, "siren_width": 128,
+                  "encoder_widths": (64, 64, 64, 128, 1024), "data_pairs_per_type": 10_000,
+                  **dict.fromkeys(("data_n_surface", "data_n_near", "data_n_uniform"), 1024)}
         return cls(**{**values, **overrides})
 
     def replace(self, **changes) -> Config:
         names = {f.name for f in fields(self)}
-        unknown = sorted(set(changes) - names)
-        if unknown:
+        if unknown := sorted(set(changes) - names):
             raise ValueError(f"unknown config field(s) {unknown}; valid: {sorted(names)}")
         return Config(**{**{n: getattr(self, n) for n in names}, **changes})
 
@@ -368,8 +366,6 @@ def resolve_device(cfg: Config) -> torch.device:
 
 def configure_runtime(cfg: Config) -> None:
     """Torch threads: cfg.threads, 0 = one per core (no number depends on it: MKL_CBWR above)."""
-    if cfg.threads < 0 or cfg.workers < 0:
-        raise ValueError(f"threads and workers must be >= 0 (0 = the cores), got {cfg.threads}, {cfg.workers}")
     torch.set_num_threads(cfg.threads or available_cores())
     keep_freed_memory_mapped()
 
@@ -459,8 +455,7 @@ def run_logged(log_path: str, fn: Callable, *args):
 class Progress:
     """Progress lines (step, rate, ETA, metrics) at most every `every` s; a forced line: whole-run rate."""
 
-    def __init__(self, total: int, every: float, log: Callable = print, start: int = 0,
-                 unit: str = "step"):
+    def __init__(self, total: int, every: float, log: Callable = print, start: int = 0, unit: str = "step"):
         self.total, self.every, self.log, self.unit = total, every, log, unit
         self.last_time, self.last_step = time.perf_counter(), start
         self.start_time, self.start_step = self.last_time, start
@@ -513,8 +508,7 @@ def _format_eta(seconds: float) -> str:
 def _truncate_metrics(path: Path, step: int) -> None:
     if not path.exists():
         return
-    keep = [line for line in path.read_text().splitlines()
-            if line.strip() and json.loads(line)["step"] <= step]
+    keep = [line for line in path.read_text().splitlines() if line.strip() and json.loads(line)["step"] <= step]
     path.write_text("".join(line + "\n" for line in keep))
 
 
@@ -584,9 +578,7 @@ def farthest_point_sampling(points, n, start=0):
 def chamfer_distance(a, b):
     """PCN's CD (L1 form): (mean_a min_b |a-b| + mean_b min_a |a-b|) / 2, in metres."""
     a, b = _as_points("a", a), _as_points("b", b)
-    d_ab, _ = cKDTree(b).query(a)
-    d_ba, _ = cKDTree(a).query(b)
-    return 0.5 * (d_ab.mean() + d_ba.mean())
+    return 0.5 * (cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean())
 
 
 def earth_movers_distance(a, b):
@@ -598,15 +590,13 @@ def earth_movers_distance(a, b):
     from scipy.optimize import linear_sum_assignment
 
     cost = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)  # (N, N)
-    rows, cols = linear_sum_assignment(cost)
-    return cost[rows, cols].mean()
+    return cost[linear_sum_assignment(cost)].mean()
 
 
 # ------------------------------------------------------------------------------ the tube itself
 def resample_closed_polyline(centres, m):
     """m points equally spaced by arc length along the closed loop, starting at centres[0]."""
     c = _as_points("centres", centres, min_rows=3)
-    m = int(m)
     closed = np.vstack([c, c[:1]])  # (n + 1, 3)
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))])
     s_new = np.arange(m) * (s[-1] / m)
@@ -630,8 +620,7 @@ def tube_sdf(points, centerline, radius):
     """Exact SDF (Q,) of the tube: distance to the closed polyline minus radius (< 0 inside).
 
     The distance to the nearest segment is recomputed directly, so it is exact on the surface."""
-    p = _as_points("points", points, min_rows=0)
-    c = _as_points("centerline", centerline, min_rows=3)
+    p, c = _as_points("points", points, min_rows=0), _as_points("centerline", centerline, min_rows=3)
     radius = _as_radius(radius)
     origin = c.mean(axis=0)
     p, c = p - origin, c - origin
@@ -663,9 +652,7 @@ def complete_cloud(centres, r, n_points, rng):
     """p-bar: points (n_points, 3) uniform by area on the outer tube surface and their outward
     unit normals (n_points, 3), drawn on segment cylinders and node spheres; candidates inside
     another piece (tube_sdf < -1 nm) are dropped and redrawn."""
-    c = _as_points("centres", centres, min_rows=3)
-    r = _as_radius(r)
-    n_points = int(n_points)
+    c, r, n_points = _as_points("centres", centres, min_rows=3), _as_radius(r), int(n_points)
     if n_points < 1:
         raise ValueError(f"n_points must be >= 1, got {n_points}")
     a, ab, l2 = _segments(c)
@@ -687,9 +674,7 @@ def complete_cloud(centres, r, n_points, rng):
         along = np.where(cyl, rng.random(k), 0.0)
         p = a[seg] + along[:, None] * ab[seg] + r * w  # (k, 3)
         keep = tube_sdf(p, c, r) >= -1e-9
-        pts.append(p[keep])
-        nrm.append(w[keep])
-        have += int(keep.sum())
+        pts, nrm, have = pts + [p[keep]], nrm + [w[keep]], have + int(keep.sum())
     return np.concatenate(pts)[:n_points], np.concatenate(nrm)[:n_points]
 
 
@@ -788,9 +773,8 @@ class BandType:
 
     def __post_init__(self):
         if not (0.06 - 1e-9 <= self.d_id <= 0.14 + 1e-9 and 0.01 - 1e-9 <= self.d_csd <= 0.03 + 1e-9):
-            raise ValueError(
-                f"unknown band size d_ID={self.d_id} m, d_CSD={self.d_csd} m: the paper's test set "
-                "spans d_ID in [0.06, 0.14] m and d_CSD in [0.01, 0.03] m")
+            raise ValueError(f"unknown band size d_ID={self.d_id} m, d_CSD={self.d_csd} m: the paper's test set "
+                             "spans d_ID in [0.06, 0.14] m and d_CSD in [0.01, 0.03] m")
 
     @property
     def r(self) -> float:  # particle radius = half the cross-section
@@ -851,11 +835,9 @@ class Footprints:
 
     @classmethod
     def of(cls, obstacles) -> Footprints:
-        return cls(np.array([o.center for o in obstacles], dtype=float).reshape(-1, 2),
-                   np.array([o.radius for o in obstacles], dtype=float),
-                   np.array([o.half_size for o in obstacles], dtype=float).reshape(-1, 2),
-                   np.array([o.kind == "cylinder" for o in obstacles], dtype=bool),
-                   frozenset(o.kind for o in obstacles))
+        column = lambda field, dtype=float: np.array([getattr(o, field) for o in obstacles], dtype=dtype)
+        return cls(column("center").reshape(-1, 2), column("radius"), column("half_size").reshape(-1, 2),
+                   column("kind", str) == "cylinder", frozenset(o.kind for o in obstacles))
 
 
 def footprint_distances(xy: np.ndarray, f: Footprints) -> np.ndarray:
@@ -919,7 +901,6 @@ class BandSim:
         r_min = min([o.radius for o in self.obstacles if o.kind == "cylinder"] + [0.01])
         self.n = n or (len(centres) if centres is not None else particle_count(band, cfg, r_min))
         self.r = band.r
-        self.rest_spacing = band.rest_length / self.n
         if centres is None:
             centres = circle_centres(band, self.n)
         centres = np.asarray(centres, dtype=float)
@@ -927,8 +908,7 @@ class BandSim:
             raise ValueError(f"centres must be a finite ({self.n}, 2) or ({self.n}, 3) array, "
                              f"got shape {centres.shape}")
         self.space = space = pymunk.Space()
-        space.collision_slop = cfg.collision_slop
-        space.damping = cfg.space_damping
+        space.collision_slop, space.damping = cfg.collision_slop, cfg.space_damping
         self._add_obstacles(space)
         self._add_band(space, centres)
         # Per-particle state of the half dimension.
@@ -1055,16 +1035,12 @@ class BandSim:
         for a, b in zip(i, j):
             self.crossings[(a, b)] = a if centres[a, 2] >= centres[b, 2] else b
 
-    def _in_jaws(self, i: int) -> bool:
-        """Particle i is held, or within `jaw_margin` particles of a held one."""
-        if not self.held.any():
-            return False
+    def _in_grasp(self, i: int, j: int) -> bool:
+        """Particle j hangs in the tent of the grasp (raised above its resting height) and particle i is
+        held, or within `jaw_margin` particles of a held one."""
         held = np.flatnonzero(self.held)
-        return bool(cyclic_distance(held, i, self.n).min() <= self.cfg.jaw_margin)
-
-    def _lifted_with_grasp(self, i: int) -> bool:
-        """Particle i hangs in the tent of the grasp (raised above its resting height)."""
-        return bool(self.held.any() and self.z[i] > self._floor[i] + 1e-4)
+        return bool(len(held) and self.z[j] > self._floor[j] + 1e-4
+                    and cyclic_distance(held, i, self.n).min() <= self.cfg.jaw_margin)
 
     def _inherited_order(self, i: int, j: int):
         """Rules 2-3: the over particle (i, j) inherits from neighbouring entries, None, or "conflict"."""
@@ -1086,8 +1062,7 @@ class BandSim:
             self._lingering.discard((i, j))  # in contact again: `separate` decides it afresh
             arbiter.process_collision = False
             return
-        jaws = (self._lifted_with_grasp(j) and self._in_jaws(i)) or \
-               (self._lifted_with_grasp(i) and self._in_jaws(j))
+        jaws = self._in_grasp(i, j) or self._in_grasp(j, i)
         if jaws or cyclic_distance(i, j, self.n) < MIN_LOOP:  # rule 4
             return
         order = self._inherited_order(i, j)
@@ -1288,20 +1263,10 @@ class BandSim:
         if self._leak:
             self.truncation = "topology: a strand passed through another (intersection, no entry)"
         elif t != self.twist_count + self.gripper.pending_twist_change:
-            self.truncation = (f"topology: twist changed from {self.twist_count} to {t} "
-                               "without a jaw event")
-        self.twist_count = t
-        self.gripper.pending_twist_change = 0
+            self.truncation = f"topology: twist changed from {self.twist_count} to {t} without a jaw event"
+        self.twist_count, self.gripper.pending_twist_change = t, 0
 
     # --- jaw events: yaw acts on the band as a discrete half twist (README, Deviations) ------------
-    def _strand_offsets(self):
-        """Ends h0, h1 of the held run; the strands leave the jaws as A(k) = h1 + k, B(k) = h0 - k."""
-        held, n = self.held, self.n
-        starts = np.flatnonzero(held & ~np.roll(held, 1))
-        h0 = int(starts[0])
-        h1 = int((h0 + held.sum() - 1) % n)
-        return h0, h1
-
     def _nearest_crossing(self, h0: int, h1: int):
         """X, the crossing nearest the jaws between their two strands: (ka, kb, sign, entries) or None."""
         n, best = self.n, None
@@ -1359,8 +1324,10 @@ class BandSim:
         return True
 
     def _strands(self):
-        """Particle k along strand A (leaving the jaws with the index) and strand B (against it)."""
-        h0, h1 = self._strand_offsets()
+        """Particle k along strand A (leaving the jaws with the index) and strand B (against it), and the
+        ends h0, h1 of the held run: A(k) = h1 + k, B(k) = h0 - k."""
+        h0 = int(np.flatnonzero(self.held & ~np.roll(self.held, 1))[0])
+        h1 = int((h0 + self.held.sum() - 1) % self.n)
         return (lambda k: (h1 + k) % self.n), (lambda k: (h0 - k) % self.n), h0, h1
 
     def _plan_lobe(self, xy: np.ndarray, direction: int):
@@ -1524,25 +1491,19 @@ class SimGripper(VelocityInterface):
 
     def __init__(self, sim: BandSim, position=(0.0, 0.0, 0.1)):
         self.sim, self.cfg = sim, sim.cfg
-        self.position = np.array(position, dtype=float)
-        self.rotation = Rotation.identity()
+        self.position, self.rotation, self.closed = np.array(position, dtype=float), Rotation.identity(), False
         self.v, self.w, self._spin = np.zeros(3), np.zeros(3), None
         self._velocity, self._mask = (0.0, 0.0), 0  # what pymunk holds, so as to set only changes
         self._workspace = np.array(self.cfg.workspace_lo), np.array(self.cfg.workspace_hi)
-        self.closed = False
         self.body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
         self.body.position = tuple(self.position[:2])
         self.shape = pymunk.Circle(self.body, self.cfg.gripper_radius)
         self.shape.filter = pymunk.ShapeFilter(categories=self.GRIPPER_BIT, mask=0)
         sim.space.add(self.body, self.shape)
-        self.pins: list = []
+        self.pins, self.pending_passages, self.pending_twist_change = [], [], 0
         self.offsets = np.zeros((0, 3))  # held particles' offsets from the tip at the grasp
-        self.grasp_rotation = Rotation.identity()
-        self.yaw_since_grasp = 0.0
-        self.pending_passages: list = []
-        self.pending_twist_change = 0
+        self.grasp_rotation, self.yaw_since_grasp, self._tilt = Rotation.identity(), 0.0, None
         self.yaw_status: str | None = None  # this control step's word on the yaw (info["yaw"])
-        self._tilt = None
 
     # --- VelocityInterface --------------------------------------------------------------------------
     def command(self, v, w, close: bool) -> None:
@@ -1578,8 +1539,7 @@ class SimGripper(VelocityInterface):
                 else:
                     self.pending_passages.append(passage)
         # Open jaws lowered below r/2 push the band like a finger; otherwise they straddle it or hold it.
-        low = self.position[2] < 0.5 * self.sim.r
-        mask = BAND if (low and not self.closed) else 0
+        mask = BAND if (self.position[2] < 0.5 * self.sim.r and not self.closed) else 0
         if self._mask != mask:
             self.shape.filter = pymunk.ShapeFilter(categories=self.GRIPPER_BIT, mask=mask)
             self._mask = mask
@@ -1655,10 +1615,7 @@ class SimGripper(VelocityInterface):
                 held[i] = True
                 i = (i + step) % sim.n
         sim.held = held
-        self.grasp_rotation = self.rotation
-        self._tilt = None
-        self.yaw_since_grasp = 0.0
-        self.pending_passages = []
+        self.grasp_rotation, self.yaw_since_grasp, self._tilt, self.pending_passages = self.rotation, 0.0, None, []
         idx = np.flatnonzero(held)
         self.offsets = np.column_stack([xy[idx] - self.position[:2], sim.z[idx] - self.position[2]])
         self.offsets[:, 2] = np.maximum(self.offsets[:, 2], -sim.r)  # held no lower than the tip
@@ -1675,8 +1632,7 @@ class SimGripper(VelocityInterface):
         self.offsets[:, :2] = xy[idx] - self.position[:2]
         for i, off in zip(idx, self.offsets):
             pin = pymunk.PivotJoint(self.body, sim.bodies[i], tuple(off[:2]), (0.0, 0.0))
-            pin.max_force = self.cfg.grasp_max_force
-            pin.collide_bodies = False
+            pin.max_force, pin.collide_bodies = self.cfg.grasp_max_force, False
             sim.space.add(pin)
             self.pins.append(pin)
 
@@ -1688,10 +1644,8 @@ class SimGripper(VelocityInterface):
         self.closed = False
         for pin in self.pins:
             self.sim.space.remove(pin)
-        self.pins = []
+        self.pins, self.pending_passages, self.offsets = [], [], np.zeros((0, 3))
         self.sim.held = np.zeros(self.sim.n, dtype=bool)
-        self.offsets = np.zeros((0, 3))
-        self.pending_passages = []
 
 
 class RealRobotAdapter(VelocityInterface):
@@ -1709,8 +1663,7 @@ class RealRobotAdapter(VelocityInterface):
         self.send_twist, self.read_state, self.clock, self.sleep = send_twist, read_state, clock, sleep
         self.last_command = self.clock()
         self.next_tick = self.last_command + 1.0 / self.cfg.control_hz
-        self.closed = False
-        self.watchdog_fired = 0
+        self.closed, self.watchdog_fired = False, 0
 
     def command(self, v, w, close: bool) -> None:
         v, w = clamp_twist(v, w, self.cfg)
@@ -1763,19 +1716,14 @@ class DepthCamera:
         right = np.cross(fwd, [0.0, 0.0, 1.0])
         if np.linalg.norm(fwd) == 0.0 or np.linalg.norm(right) < 1e-9 * np.linalg.norm(fwd):
             raise ValueError("camera must look at a target off its position and not straight down")
-        self.forward = fwd / np.linalg.norm(fwd)
-        self.right = right / np.linalg.norm(right)
+        self.forward, self.right = fwd / np.linalg.norm(fwd), right / np.linalg.norm(right)
         self.down = np.cross(self.forward, self.right)
         self.focal = 0.5 * self.height / np.tan(np.radians(cfg.cam_fov_y_deg) / 2.0)  # pixels
         self.cx, self.cy = 0.5 * self.width, 0.5 * self.height
         v, u = np.mgrid[0 : self.height, 0 : self.width]
-        d = (
-            self.forward
-            + ((u.ravel() + 0.5 - self.cx) / self.focal)[:, None] * self.right
-            + ((v.ravel() + 0.5 - self.cy) / self.focal)[:, None] * self.down
-        )  # (H*W, 3) ray directions, raster order
+        d = (self.forward + ((u.ravel() + 0.5 - self.cx) / self.focal)[:, None] * self.right
+             + ((v.ravel() + 0.5 - self.cy) / self.focal)[:, None] * self.down)  # (H*W, 3) ray directions, raster order
         self.rays = d / np.linalg.norm(d, axis=1, keepdims=True)
-        self.cos_axis = self.rays @ self.forward  # (H*W,) range -> z-depth factor
 
     # ------------------------------------------------------------------------------- geometry
     def _band_hits(self, c, r):
@@ -1866,9 +1814,7 @@ class DepthCamera:
     # ----------------------------------------------------------------------------- public API
     def visible_points(self, centres, r, obstacles=()):
         """Visible band pixels back-projected to 3D (M, 3), in raster order, and their pixel ids (M,)."""
-        c = _as_points("centres", centres, min_rows=3)
-        r = _as_radius(r)
-        pix, t = self._band_hits(c, r)
+        pix, t = self._band_hits(_as_points("centres", centres, min_rows=3), _as_radius(r))
         seen = t < self._obstacle_ranges(pix, list(obstacles))
         pix, t = pix[seen], t[seen]
         return self.origin + t[:, None] * self.rays[pix], pix
@@ -1934,8 +1880,7 @@ class BandTaskEnv(gymnasium.Env):
         self.cfg = cfg = cfg or Config()
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.render_mode = render_mode
-        self.camera = DepthCamera(cfg)
+        self.render_mode, self.camera = render_mode, DepthCamera(cfg)
         bound = np.float32(1.0)  # metres: every cloud point lies well inside +-1 m
         self.observation_space = spaces.Dict({
             "proprio": spaces.Box(-2.0, 2.0, (PROPRIO_DIM,), np.float32),  # m, unit quat, m/s, rad/s
@@ -2022,8 +1967,7 @@ class BandTaskEnv(gymnasium.Env):
         if self.ended:
             raise RuntimeError(f"the episode has ended ({self.ended}): call reset() before step()")
         a = np.clip(a, -1.0, 1.0)
-        v, w = self._to_command(a)
-        self.sim.gripper.command(v, w, bool(a[-1] > 0))
+        self.sim.gripper.command(*self._to_command(a), bool(a[-1] > 0))
         guard = self.sim.step()
         self.t += 1
         obs = self._observation()
@@ -2049,8 +1993,7 @@ class BandTaskEnv(gymnasium.Env):
         return True
 
     def _cloud(self, centres: np.ndarray) -> np.ndarray:
-        return self.camera.observe(centres, self.sim.r, self.sim.obstacles,
-                                   self.cfg.n_points).astype(np.float32)
+        return self.camera.observe(centres, self.sim.r, self.sim.obstacles, self.cfg.n_points).astype(np.float32)
 
     def _observation(self) -> dict:
         return {"proprio": self.sim.gripper.proprio(), "points": self._cloud(self.sim.centres())}
@@ -2101,8 +2044,7 @@ def render_top_down(sim: BandSim, goal: np.ndarray, cfg: Config, size: int = 240
 
     def disc(cx, cy, radius, colour, ring=False):
         d = np.hypot(px - cx, py - cy)
-        mask = (d <= radius) & ((d >= radius - 0.0015) if ring else True)
-        img[mask] = colour
+        img[(d <= radius) & ((d >= radius - 0.0015) if ring else True)] = colour
 
     grid = np.stack([px.ravel(), py.ravel()], 1)
     for o in sorted(sim.obstacles, key=lambda o: o.z_top):
@@ -2150,10 +2092,8 @@ class SealingEnv(BandTaskEnv):
         out = h_in + width + wall / 2  # centre of the outer walls
         block = Obstacle("box", (0.0, 0.0), half_size=(h_in, h_in), z_top=top)
         rim = 2 * top  # outer walls higher than the block: a band lifted off it is not draped over them
-        walls = [Obstacle("box", (0.0, s * out), half_size=(out + wall / 2, wall / 2), z_top=rim)
-                 for s in (-1, 1)]
-        walls += [Obstacle("box", (s * out, 0.0), half_size=(wall / 2, out - wall / 2), z_top=rim)
-                  for s in (-1, 1)]
+        walls = [Obstacle("box", (0.0, s * out), half_size=(out + wall / 2, wall / 2), z_top=rim) for s in (-1, 1)]
+        walls += [Obstacle("box", (s * out, 0.0), half_size=(wall / 2, out - wall / 2), z_top=rim) for s in (-1, 1)]
         n = particle_count(band, self.cfg)
         side = h_in + band.r  # half side of the channel's centre line
         if self.cfg.seal_arc >= 1.0:  # the whole band on the block's top, randomly placed
@@ -2198,8 +2138,7 @@ def square_loop(u: np.ndarray, half: float) -> np.ndarray:
     """Points at arc fractions u in [0, 1) along the square of half side `half` (m, 2)."""
     s = (u % 1.0) * 8 * half  # arc length from (half, -half), counter-clockwise
     side, t = np.floor_divide(s, 2 * half), np.mod(s, 2 * half) - half
-    corners = {0: lambda t: (half, t), 1: lambda t: (-t, half), 2: lambda t: (-half, -t),
-               3: lambda t: (t, -half)}
+    corners = {0: lambda t: (half, t), 1: lambda t: (-t, half), 2: lambda t: (-half, -t), 3: lambda t: (t, -half)}
     return np.array([corners[int(k) % 4](tt) for k, tt in zip(side, t)])
 
 
@@ -2214,8 +2153,7 @@ class InstallationEnv(BandTaskEnv):
         band = sample_band(rng, self.cfg)
         ring_radius = band.rest_length / (2 * np.pi)
         radius = self.cfg.install_stretch * ring_radius - band.r  # ring around it: stretched
-        cylinder = Obstacle("cylinder", (0.0, 0.0), radius=radius, z_top=self.cfg.cylinder_height,
-                            rounded_rim=True)
+        cylinder = Obstacle("cylinder", (0.0, 0.0), radius=radius, z_top=self.cfg.cylinder_height, rounded_rim=True)
         n = particle_count(band, self.cfg, radius)
         gap = rng.uniform(0.002, 0.01)  # the ring lies beside the cylinder on the +x axis
         centre = (radius + ring_radius + band.r + gap, float(rng.uniform(-0.005, 0.005)))
@@ -2253,24 +2191,20 @@ class DisentanglementEnv(BandTaskEnv):
         k = int(self.options.get("half_twists", k))  # reset(options={"half_twists": k}) fixes it
         lobe = self.cfg.pole_radius + band.r + 0.003
         # the strands between the poles as long as the band at `loop_stretch`
-        half_gap = max((self.cfg.loop_stretch * band.rest_length - 2 * np.pi * lobe) / 4,
-                       lobe + band.d_csd)
+        half_gap = max((self.cfg.loop_stretch * band.rest_length - 2 * np.pi * lobe) / 4, lobe + band.d_csd)
         poles = [Obstacle("cylinder", (s * half_gap, 0.0), radius=self.cfg.pole_radius,
                           z_top=self.cfg.pole_height) for s in (-1, 1)]
         n = particle_count(band, self.cfg, self.cfg.pole_radius)
-        centres = looped_centres(n, half_gap, lobe, k)
-        goal = looped_centres(n, half_gap, lobe, 0)
+        centres, goal = looped_centres(n, half_gap, lobe, k), looped_centres(n, half_gap, lobe, 0)
         goal[:, 2] = band.r
         return band, poles, centres, goal, np.array([0.0, -0.1, 0.08])
 
     def _check_options(self, options):
-        unknown = sorted(set(options) - {"half_twists"})
-        if unknown:
+        if unknown := sorted(set(options) - {"half_twists"}):
             raise ValueError(f"disentanglement's only reset option is 'half_twists', got {unknown}")
         k = options.get("half_twists", START_TWISTS[0])
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k not in START_TWISTS:
-            raise ValueError(f"half_twists must be an integer in {START_TWISTS} (a twisted start), "
-                             f"got {k!r}")
+            raise ValueError(f"half_twists must be an integer in {START_TWISTS} (a twisted start), got {k!r}")
 
     def task_state(self):
         xy = self.sim.xy()
@@ -2282,8 +2216,7 @@ class DisentanglementEnv(BandTaskEnv):
         return state["twist"] == 0 and state["around_poles"] and not self.sim.on_obstacle_top().any()
 
 
-TASK_ENVS = {"sealing": SealingEnv, "installation": InstallationEnv,
-             "disentanglement": DisentanglementEnv}
+TASK_ENVS = {"sealing": SealingEnv, "installation": InstallationEnv, "disentanglement": DisentanglementEnv}
 for _name, _cls in TASK_ENVS.items():
     _id = f"inr_dom/{_name.capitalize()}-v0"
     if _id not in gymnasium.registry:
@@ -2406,9 +2339,7 @@ class InstallationExpert(ScriptedExpert):
         return np.clip(np.r_[v[0], v[2], 0.0, 1.0 if close else -1.0], -1, 1).astype(np.float32)
 
     def replan(self, sim):
-        cfg = self.env.cfg
-        cyl = sim.obstacles[0]
-        here = sim.gripper.position
+        cfg, cyl, here = self.env.cfg, sim.obstacles[0], sim.gripper.position
         hover = cyl.z_top + sim.r + cfg.install_hover
         if sim.gripper.closed:  # let go where the jaws are, then clear the ring
             return [move(here, False), move([here[0], 0.0, hover], False)]
@@ -2425,9 +2356,8 @@ class InstallationExpert(ScriptedExpert):
         zs = cyl.z_top + sim.r + cfg.install_clearance \
             + cfg.install_arch_gain * np.sqrt(np.maximum(rim ** 2 - xs ** 2, 0.0))
         arch = [move([x, 0.0, z], True) for x, z in zip(xs, zs)]
-        return [move([x0, 0.0, hover], False), move([x0, 0.0, sim.r], False),
-                move([x0, 0.0, sim.r], True), *arch, move([x1, 0.0, sim.r], True),
-                move([x1, 0.0, sim.r], False), move([x1, 0.0, hover], False)]
+        return [move([x0, 0.0, hover], False), move([x0, 0.0, sim.r], False), move([x0, 0.0, sim.r], True), *arch,
+                move([x1, 0.0, sim.r], True), move([x1, 0.0, sim.r], False), move([x1, 0.0, hover], False)]
 
 
 class DisentanglementExpert(ScriptedExpert):
@@ -2439,8 +2369,7 @@ class DisentanglementExpert(ScriptedExpert):
         return np.clip(np.r_[v, yaw, 1.0 if close else -1.0], -1, 1).astype(np.float32)
 
     def replan(self, sim):
-        cfg = self.env.cfg
-        here = sim.gripper.position
+        cfg, here = self.env.cfg, sim.gripper.position
         clear = cfg.pole_height + sim.r + 0.007
         if sim.twist_count == 0:
             if sim.gripper.closed:  # out beyond the pole first, so the lobe comes down around it
@@ -2464,8 +2393,7 @@ class DisentanglementExpert(ScriptedExpert):
                 move([xy[i, 0], xy[i, 1], clear], True)]
 
 
-EXPERTS = {"sealing": SealingExpert, "installation": InstallationExpert,
-           "disentanglement": DisentanglementExpert}
+EXPERTS = {"sealing": SealingExpert, "installation": InstallationExpert, "disentanglement": DisentanglementExpert}
 
 
 def expert_policy(env) -> Callable:
@@ -2562,21 +2490,16 @@ def write_png(path, img, fps: int = 10) -> None:
     def pixels(frame):  # filter byte 0 per row
         return zlib.compress(b"".join(b"\x00" + frame[y].tobytes() for y in range(h)), 6)
 
-    out, seq = [b"\x89PNG\r\n\x1a\n", chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))], 0
+    out, seq = [b"\x89PNG\r\n\x1a\n", chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))], itertools.count()
     animated = len(frames) > 1
     if animated:
         out.append(chunk(b"acTL", struct.pack(">II", len(frames), 0)))  # 0 plays: loop forever
     for k, frame in enumerate(frames):
         if animated:  # frame control: the whole picture, shown 1 / fps s
-            out.append(chunk(b"fcTL", struct.pack(">IIIIIHHBB", seq, w, h, 0, 0, 1, fps, 0, 0)))
-            seq += 1
-        if k == 0:
-            out.append(chunk(b"IDAT", pixels(frame)))
-        else:
-            out.append(chunk(b"fdAT", struct.pack(">I", seq) + pixels(frame)))
-            seq += 1
-    with open(path, "wb") as f:
-        f.write(b"".join(out) + chunk(b"IEND", b""))
+            out.append(chunk(b"fcTL", struct.pack(">IIIIIHHBB", next(seq), w, h, 0, 0, 1, fps, 0, 0)))
+        out.append(chunk(b"IDAT", pixels(frame)) if k == 0 else
+                   chunk(b"fdAT", struct.pack(">I", next(seq)) + pixels(frame)))
+    Path(path).write_bytes(b"".join(out) + chunk(b"IEND", b""))
 
 
 def write_episode_animation(task: str, policy_factory: Callable, cfg: Config, out_dir: str) -> str:
@@ -2613,8 +2536,7 @@ class TearPolicy(ScriptedExpert):
                 move([xy[i, 0], xy[i, 1], sim.z[i]], False), move([xy[i, 0], xy[i, 1], sim.z[i]], True)]
 
 
-BASELINES = {"expert": expert_policy, "random": random_policy, "do-nothing": do_nothing_policy,
-             "tear": TearPolicy}
+BASELINES = {"expert": expert_policy, "random": random_policy, "do-nothing": do_nothing_policy, "tear": TearPolicy}
 
 
 def report_rollouts(task: str, policy: str, episodes: int, cfg: Config, out_dir: str = "runs",
@@ -2627,8 +2549,7 @@ def report_rollouts(task: str, policy: str, episodes: int, cfg: Config, out_dir:
     steps = sum(r["steps"] for r in results)
     print(f"{task}, {policy} policy, {episodes} seeded episodes (seeds {cfg.seed}..{cfg.seed + episodes - 1}): "
           f"{rollout_summary_line(summary)} ({steps / (time.perf_counter() - t0):.0f} env steps/s)")
-    truncations = [r["truncation"].split(":")[0] for r in results if r["truncation"]]
-    if truncations:
+    if truncations := [r["truncation"].split(":")[0] for r in results if r["truncation"]]:
         counts = {k: truncations.count(k) for k in sorted(set(truncations))}
         print(f"  guards (episodes ended early, as failures, by the simulator's guards): {counts}")
     if render and frames:
@@ -2724,35 +2645,23 @@ class PointNetVAE(nn.Module):
     def forward(self, points: torch.Tensor, generator: torch.Generator | None = None):
         """(z, mu, logvar); z = mu + sigma * eps in training mode, z = mu in eval mode."""
         mu, logvar = self.moments(points)
-        if self.training:  # reparameterisation trick
-            eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype).to(mu.device)  # a CPU generator
-            z = mu + torch.exp(0.5 * logvar) * eps
-        else:
-            z = mu
-        return z, mu, logvar
+        if not self.training:
+            return mu, mu, logvar
+        eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype).to(mu.device)  # a CPU generator
+        return mu + torch.exp(0.5 * logvar) * eps, mu, logvar  # reparameterisation trick
 
 
 # ------------------------------------------------------------------------------ SIREN Omega
 def siren_layer_shapes(cfg: Config) -> list[tuple[int, int]]:
     """(out, in) of every SIREN layer: siren_layers sine layers, then the linear output layer."""
     w = cfg.siren_width
-    shapes = [(w, 3 + cfg.n_z)] + [(w, w)] * (cfg.siren_layers - 1) + [(1, w)]
-    return shapes
+    return [(w, 3 + cfg.n_z)] + [(w, w)] * (cfg.siren_layers - 1) + [(1, w)]
 
 
 def split_theta(theta: torch.Tensor, shapes: list[tuple[int, int]]):
     """theta (B, N_theta) -> [(W (B, out, in), b (B, out)), ...]; layout per layer: W row-major, b."""
-    B = theta.shape[0]
-    params, k = [], 0
-    for out_f, in_f in shapes:
-        W = theta[:, k:k + out_f * in_f].reshape(B, out_f, in_f)  # (B, out, in)
-        k += out_f * in_f
-        b = theta[:, k:k + out_f]  # (B, out)
-        k += out_f
-        params.append((W, b))
-    if k != theta.shape[1]:
-        raise ValueError(f"theta has {theta.shape[1]} entries, the SIREN needs {k}")
-    return params
+    chunks = theta.split([n for out_f, in_f in shapes for n in (out_f * in_f, out_f)], dim=1)
+    return [(W.reshape(-1, out_f, in_f), b) for (out_f, in_f), W, b in zip(shapes, chunks[::2], chunks[1::2])]
 
 
 class ConditionedSiren(nn.Module):
@@ -2766,7 +2675,6 @@ class ConditionedSiren(nn.Module):
         self.shapes = siren_layer_shapes(cfg)
         self.n_theta = sum(o * i + o for o, i in self.shapes)
         self.omega = cfg.siren_omega
-        self.n_z = cfg.n_z
 
     def forward(self, x: torch.Tensor, z: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
         params = split_theta(theta, self.shapes)
@@ -2854,11 +2762,8 @@ class INR(nn.Module):
         with torch.random.fork_rng(devices=[]):
             if seed is not None:
                 torch.manual_seed(seed)
-            self.encoder = PointNetVAE(cfg)
-            self.hyper = HyperNetwork(cfg)
-            self.siren = ConditionedSiren(cfg)
+            self.encoder, self.hyper, self.siren = PointNetVAE(cfg), HyperNetwork(cfg), ConditionedSiren(cfg)
         self.n_theta = self.siren.n_theta
-        self.n_z = cfg.n_z
 
     def encode(self, points: torch.Tensor, generator: torch.Generator | None = None):
         """(z, mu, logvar) of a cloud (B, N, 3); z is sampled in training mode, = mu in eval mode."""
@@ -2867,12 +2772,6 @@ class INR(nn.Module):
     def embed(self, points: torch.Tensor) -> torch.Tensor:
         """The state embedding mu of a cloud (B, N, 3) -> (B, N_z), in either mode (no sampling)."""
         return self.encoder.moments(points)[0]
-
-    def sdf(self, x: torch.Tensor, z: torch.Tensor, theta: torch.Tensor | None = None) -> torch.Tensor:
-        """Omega_theta(x, z) (B, Q, 1); theta = Psi(z) unless given."""
-        if theta is None:
-            theta = self.hyper(z)
-        return self.siren(x, z, theta)
 
     def forward(self, points: torch.Tensor, x: torch.Tensor, generator: torch.Generator | None = None):
         z, mu, logvar = self.encode(points, generator)
@@ -2892,12 +2791,8 @@ def sdf_loss_terms(f_surface, grad_surface, normals, f_off, grad_off, cfg: Confi
     # SIREN's 1 - cos(grad f, n): the literal 1 - grad f . n is unbounded below (README, Deviations)
     normal = (1.0 - F.cosine_similarity(grad_surface, normals, dim=-1)).mean()  # Eq. (3)
     offsurface = torch.exp(-cfg.sdf_alpha * f_off.abs()).mean()  # Eq. (3), third integral
-    return {
-        "sdf_eikonal": cfg.sdf_w_eikonal * eikonal,
-        "sdf_value": cfg.sdf_w_value * value,
-        "sdf_normal": cfg.sdf_w_normal * normal,
-        "sdf_offsurface": cfg.sdf_w_offsurface * offsurface,
-    }
+    return {"sdf_eikonal": cfg.sdf_w_eikonal * eikonal, "sdf_value": cfg.sdf_w_value * value,
+            "sdf_normal": cfg.sdf_w_normal * normal, "sdf_offsurface": cfg.sdf_w_offsurface * offsurface}
 
 
 def loss_skel(lap_medial: torch.Tensor, cfg: Config) -> torch.Tensor:
@@ -2932,8 +2827,7 @@ STAGE1_BATCH_KEYS = ("partial", "complete", "surface", "normals", "offsurface", 
 
 def check_stage1_batch(batch: dict) -> None:
     """ValueError unless batch holds the six (B, ., 3) finite tensors with a common B."""
-    missing = [k for k in STAGE1_BATCH_KEYS if k not in batch]
-    if missing:
+    if missing := [k for k in STAGE1_BATCH_KEYS if k not in batch]:
         raise ValueError(f"Stage I batch is missing {missing}")
     for k in STAGE1_BATCH_KEYS:
         check_points(batch[k], k)
@@ -2959,12 +2853,9 @@ def stage1_losses(model: INR, batch: dict, cfg: Config, generator: torch.Generat
     grads = torch.autograd.grad(f, (surface, off), torch.ones_like(f), create_graph=True)
     lap_medial = model.siren.laplacian(batch["medial"], z, theta)  # (B, N_m, 1)
     terms = sdf_loss_terms(f_surface, grads[0], batch["normals"], f_off, grads[1], cfg)
-    out = dict(terms)
-    out["sdf"] = sum(terms.values())  # Eq. (3)
-    out["skel"] = loss_skel(lap_medial, cfg)  # Eq. (4)
-    out["kl"] = loss_kl(mu, logvar)
-    out["weight"] = loss_weight(theta)
-    out["cns"] = loss_cns(mu, z_bar)  # posterior means: a sampled z would add a pull on sigma vs L_KL
+    out = {**terms, "sdf": sum(terms.values()), "skel": loss_skel(lap_medial, cfg),  # Eq. (3), (4)
+           "kl": loss_kl(mu, logvar), "weight": loss_weight(theta),
+           "cns": loss_cns(mu, z_bar)}  # posterior means: a sampled z would add a pull on sigma vs L_KL
     out["total"] = total_loss(out["sdf"], out["skel"], out["kl"], out["weight"], out["cns"], cfg)  # Eq. (2)
     return out
 
@@ -3043,8 +2934,7 @@ def extraction_box(partial: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.nda
     return np.maximum(partial.min(axis=0) - m, -b), np.minimum(partial.max(axis=0) + m, b)
 
 
-def extract_surface_points(model: INR, partial, cfg: Config, n_points: int,
-                           rng: np.random.Generator) -> np.ndarray:
+def extract_surface_points(model: INR, partial, cfg: Config, n_points: int, rng: np.random.Generator) -> np.ndarray:
     """Points on the zero level set of Omega(., Phi(partial)) (normalised frame), (n_points, 3).
 
     Stands in for marching cubes (Sec. IV-A): n_points * extract_candidates points uniform in
@@ -3052,9 +2942,7 @@ def extract_surface_points(model: INR, partial, cfg: Config, n_points: int,
     are Newton-projected; those with |f| < extract_tol on a component touching the observed cloud
     (`observed_components`) are kept, n_points drawn without replacement. `partial` (N, 3) or
     (1, N, 3), normalised frame. Raises ValueError if fewer than n_points survive."""
-    partial = torch.as_tensor(partial, dtype=torch.float32)
-    if partial.ndim == 2:
-        partial = partial.unsqueeze(0)  # (1, N, 3)
+    partial = torch.as_tensor(partial, dtype=torch.float32).reshape(1, -1, 3)
     was_training = model.training
     model.eval()
     try:
@@ -3123,11 +3011,6 @@ def stretched_loop(band: BandType, n: int, stretch: float, lobe_radius: float, h
     return c, h
 
 
-def _rotation_z(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, -s], [s, c]])
-
-
 def _translation(xy: np.ndarray, r: float, cfg: Config, rng: np.random.Generator) -> np.ndarray:
     """A random x-y shift (2,), |t_i| <= data_translation, keeping the band's box + margin in the
     frame; a band too large for that is centred in the frame instead."""
@@ -3150,25 +3033,20 @@ def _pull(sim: BandSim, cfg: Config, rng: np.random.Generator) -> str | None:
     sim.gripper.command(np.zeros(3), np.zeros(3), True)
     if not sim.held.any():
         return "grasp: no particle between the jaws"
-    heading = rng.uniform(0.0, 2.0 * np.pi)
-    speed = cfg.v_max * rng.uniform(0.3, 1.0)
+    heading, speed = rng.uniform(0.0, 2.0 * np.pi), cfg.v_max * rng.uniform(0.3, 1.0)
     v = speed * np.array([math.cos(heading), math.sin(heading), rng.uniform(0.0, 1.0)])
-    for _ in range(int(rng.integers(1, cfg.data_pull_steps + 1))):
+    for _ in range(int(rng.integers(1, cfg.data_pull_steps + 1))):  # once truncated, a step does nothing
         sim.gripper.command(v, np.zeros(3), True)
-        reason = sim.step()
-        if reason:
-            return reason
+        sim.step()
     sim.gripper.command(np.zeros(3), np.zeros(3), True)
-    return None
+    return sim.truncation
 
 
 def _release(sim: BandSim, cfg: Config) -> str | None:
     sim.gripper.command(np.zeros(3), np.zeros(3), False)
     for _ in range(cfg.data_settle_steps):
-        reason = sim.step()
-        if reason:
-            return reason
-    return None
+        sim.step()
+    return sim.truncation
 
 
 def random_band_state(band: BandType, cfg: Config, rng: np.random.Generator):
@@ -3185,11 +3063,11 @@ def random_band_state(band: BandType, cfg: Config, rng: np.random.Generator):
     centres, h = stretched_loop(band, n, stretch, rho, k)
     if centres is None:
         return None, "shape: lobes longer than the band"
-    rot = _rotation_z(rng.uniform(0.0, 2.0 * np.pi))
-    xy = centres[:, :2] @ rot.T
+    angle = rng.uniform(0.0, 2.0 * np.pi)
+    xy = rotate_xy(centres[:, :2], angle)
     t = _translation(xy, band.r, cfg, rng)
     centres = np.column_stack([xy + t, centres[:, 2]])
-    pole_xy = np.array([[-h, 0.0], [h, 0.0]]) @ rot.T + t  # (2, 2)
+    pole_xy = rotate_xy(np.array([[-h, 0.0], [h, 0.0]]), angle) + t  # (2, 2)
     obstacles = [] if free else [Obstacle("cylinder", (float(x), float(y)), radius=pole_r,
                                           z_top=cfg.data_pole_height) for x, y in pole_xy]
     try:
@@ -3206,7 +3084,7 @@ def random_band_state(band: BandType, cfg: Config, rng: np.random.Generator):
         if reason is None and (p < pulls - 1 or rng.random() < 0.5):
             reason = _release(sim, cfg)
         if reason:
-            return None, reason.split(":")[0] if ":" in reason else reason
+            return None, reason.split(":")[0]
     final_stretch = sim.band_length() / band.rest_length
     if final_stretch > cfg.data_max_stretch + 1e-6:
         return None, "stretch: pulled beyond data_max_stretch"
@@ -3215,9 +3093,8 @@ def random_band_state(band: BandType, cfg: Config, rng: np.random.Generator):
     poles = np.zeros((2, 3))
     if not free:
         poles[:, :2], poles[:, 2] = pole_xy, pole_r
-    return {"centres": sim.centres(), "obstacles": obstacles, "poles": poles, "twist": k,
-            "stretch": final_stretch, "free": free, "pulls": pulls,
-            "held": bool(sim.gripper.closed and sim.held.any())}, None
+    return {"centres": sim.centres(), "obstacles": obstacles, "poles": poles, "twist": k, "stretch": final_stretch,
+            "free": free, "pulls": pulls, "held": bool(sim.gripper.closed and sim.held.any())}, None
 
 
 # ------------------------------------------------------------------------------ queries
@@ -3239,13 +3116,10 @@ def sample_queries(complete, normals, box_lo, box_hi, cfg: Config, rng: np.rando
     n_box = cfg.data_n_uniform - n_frame
     s = rng.choice(m, size=cfg.data_n_surface, replace=False)
     near = rng.choice(m, size=cfg.data_n_near, replace=cfg.data_n_near > m)
-    return {
-        "surface": complete[s],
-        "normals": normals[s],
-        "near": complete[near] + cfg.data_near_sigma * rng.standard_normal((cfg.data_n_near, 3)),
-        "uniform": np.concatenate([rng.uniform(centre - half, centre + half, size=(n_frame, 3)),  # far field
-                                   rng.uniform(box_lo, box_hi, size=(n_box, 3))]),
-    }
+    return {"surface": complete[s], "normals": normals[s],
+            "near": complete[near] + cfg.data_near_sigma * rng.standard_normal((cfg.data_n_near, 3)),
+            "uniform": np.concatenate([rng.uniform(centre - half, centre + half, size=(n_frame, 3)),  # far field
+                                       rng.uniform(box_lo, box_hi, size=(n_box, 3))])}
 
 
 # ------------------------------------------------------------------------------ the data set
@@ -3286,8 +3160,7 @@ def generate_pairs(band: BandType, cfg: Config, n_pairs: int, seed: int, log=Non
     if n_pairs < 1:
         raise ValueError(f"n_pairs must be >= 1, got {n_pairs}")
     check_data_config(cfg)
-    rng = _band_rng(band, seed)
-    camera = DepthCamera(cfg)
+    rng, camera = _band_rng(band, seed), DepthCamera(cfg)
     rows, rejected, attempts = [], {}, 0
     t0 = time.perf_counter()
     while len(rows) < n_pairs:
@@ -3296,29 +3169,24 @@ def generate_pairs(band: BandType, cfg: Config, n_pairs: int, seed: int, log=Non
             raise ValueError(f"{band}: only {len(rows)} of {n_pairs} pairs after {attempts - 1} draws; "
                              f"rejections {rejected}")
         state, reason = random_band_state(band, cfg, rng)
-        if state is not None:
+        if reason is None:
             c = state["centres"]
-            partial, visible = camera.observe(c, band.r, state["obstacles"], cfg.n_points,
-                                              return_visible_count=True)
-            if visible == 0:
-                state, reason = None, "camera: band entirely hidden"
-        if state is None:
-            rejected[reason] = rejected.get(reason, 0) + 1
-            continue
-        complete, normals = complete_cloud(c, band.r, cfg.n_complete, rng)
-        if np.abs(normalise_frame(complete, cfg.frame_center, cfg.frame_half_size)).max() > 1.0:
-            reason = "frame: band leaves the workspace frame"
+            partial, visible = camera.observe(c, band.r, state["obstacles"], cfg.n_points, return_visible_count=True)
+            reason = None if visible else "camera: band entirely hidden"
+        if reason is None:
+            complete, normals = complete_cloud(c, band.r, cfg.n_complete, rng)
+            if np.abs(normalise_frame(complete, cfg.frame_center, cfg.frame_half_size)).max() > 1.0:
+                reason = "frame: band leaves the workspace frame"
+        if reason is not None:
             rejected[reason] = rejected.get(reason, 0) + 1
             continue
         lo, hi = query_box(complete, cfg)
         q = sample_queries(complete, normals, lo, hi, cfg, rng)
-        rows.append({
-            "partial": partial, "visible": visible, "complete": complete, "normals": normals,
-            "complete_np": complete[farthest_point_sampling(complete, cfg.n_points)],
-            "medial": medial_axis(c, cfg.n_medial), "near": q["near"], "uniform": q["uniform"],
-            "box_lo": lo, "box_hi": hi, "centres": c, "poles": state["poles"],
-            "twist": state["twist"], "stretch": state["stretch"], "free": state["free"],
-            "pulls": state["pulls"], "held": state["held"]})
+        rows.append({"partial": partial, "visible": visible, "complete": complete, "normals": normals,
+                     "complete_np": complete[farthest_point_sampling(complete, cfg.n_points)],
+                     "medial": medial_axis(c, cfg.n_medial), "near": q["near"], "uniform": q["uniform"],
+                     "box_lo": lo, "box_hi": hi, "centres": c,
+                     **{k: state[k] for k in ("poles", "twist", "stretch", "free", "pulls", "held")}})
     data = {k: np.stack([np.asarray(r[k]) for r in rows]) for k in rows[0]}
     data["rejections"] = np.array(json.dumps(rejected, sort_keys=True))
     if log:
@@ -3327,16 +3195,11 @@ def generate_pairs(band: BandType, cfg: Config, n_pairs: int, seed: int, log=Non
     return data
 
 
-def data_config_dict(cfg: Config) -> dict:
-    """The Config fields that can change the data set (the cache key's config part)."""
-    return {k: v for k, v in asdict(cfg).items() if k in DATA_FIELDS}
-
-
 def dataset_cache_key(band: BandType, cfg: Config, n_pairs: int, seed: int) -> tuple[str, str]:
     """(canonical JSON of everything the data depend on, its 16-hex-digit SHA-256 prefix)."""
-    key = json.dumps({"version": DATA_FORMAT_VERSION, "band": [band.d_id, band.d_csd],
-                      "n_pairs": int(n_pairs), "seed": int(seed), "config": data_config_dict(cfg)},
-                     sort_keys=True, default=list)
+    config = {k: v for k, v in asdict(cfg).items() if k in DATA_FIELDS}  # the fields that can change the data
+    key = json.dumps({"version": DATA_FORMAT_VERSION, "band": [band.d_id, band.d_csd], "n_pairs": int(n_pairs),
+                      "seed": int(seed), "config": config}, sort_keys=True, default=list)
     return key, hashlib.sha256(key.encode()).hexdigest()[:16]
 
 
@@ -3391,8 +3254,7 @@ def load_or_generate_dataset(band: BandType, cfg: Config, n_pairs: int | None = 
 #   saved; a second Ctrl-C stops at once.
 STAGE1_KIND = "inr-dom-stage1-checkpoint-v1"
 CHECKPOINT_NAME, METRICS_NAME = "stage1.pt", "stage1_metrics.jsonl"
-_TRAIN_KEYS = ("partial", "complete", "normals", "complete_np", "medial", "near", "uniform",
-               "box_lo", "box_hi")
+_TRAIN_KEYS = ("partial", "complete", "normals", "complete_np", "medial", "near", "uniform", "box_lo", "box_hi")
 
 
 def stage1_dir(cfg: Config, root: str = "runs") -> str:
@@ -3408,40 +3270,22 @@ def _dataset_job(job) -> None:
     load_or_generate_dataset(band, cfg)  # writes the cache file the parent then reads
 
 
-def stage1_training_data(cfg: Config, band_types, log=print) -> dict:
-    """The training arrays of all `band_types`, concatenated along the pair axis (metres)."""
-    band_types = list(band_types)
-    if not band_types:
-        raise ValueError("pretrain needs at least one band type")
-    missing = [b for b in band_types if not dataset_path(b, cfg).exists()]
-    workers = min(resolve_workers(cfg), len(missing))
-    if workers > 1:  # each band type has its own generator (`_band_rng`): the sets do not depend on this
-        log(f"[data] generating {len(missing)} band types' data sets, {workers} at a time")
-        list(parallel_map(_dataset_job, [(b, cfg) for b in missing], workers))
-    sets = [load_or_generate_dataset(b, cfg, log=log) for b in band_types]
-    return {k: np.concatenate([s[k] for s in sets]) for k in _TRAIN_KEYS}
-
-
 def make_batch(data: dict, idx, cfg: Config, rng: np.random.Generator, resample: bool = True) -> dict:
     """A Stage I batch (dict of float32 tensors (B, ., 3), normalised frame) of the pairs `idx`."""
-    parts = {k: [] for k in STAGE1_BATCH_KEYS}
+    rows = []
     for i in idx:
         if resample:
-            q = sample_queries(data["complete"][i], data["normals"][i], data["box_lo"][i],
-                               data["box_hi"][i], cfg, rng)
+            q = sample_queries(data["complete"][i], data["normals"][i], data["box_lo"][i], data["box_hi"][i], cfg, rng)
         else:
             q = {"surface": data["complete"][i][: cfg.data_n_surface],
                  "normals": data["normals"][i][: cfg.data_n_surface],
                  "near": data["near"][i], "uniform": data["uniform"][i]}
-        parts["partial"].append(data["partial"][i])
-        parts["complete"].append(data["complete_np"][i])
-        parts["surface"].append(q["surface"])
-        parts["normals"].append(q["normals"])
-        parts["offsurface"].append(np.concatenate([q["near"], q["uniform"]]))  # Q \ bar-Q
-        parts["medial"].append(data["medial"][i])
+        rows.append({"partial": data["partial"][i], "complete": data["complete_np"][i], "surface": q["surface"],
+                     "normals": q["normals"], "offsurface": np.concatenate([q["near"], q["uniform"]]),  # Q \ bar-Q
+                     "medial": data["medial"][i]})
     batch = {}
-    for k, v in parts.items():
-        a = np.stack(v)  # (B, ., 3)
+    for k in STAGE1_BATCH_KEYS:
+        a = np.stack([row[k] for row in rows])  # (B, ., 3)
         if k != "normals":  # normals are directions: the frame map (shift + scale) keeps them
             a = normalise_frame(a, cfg.frame_center, cfg.frame_half_size)
         batch[k] = torch.as_tensor(a, dtype=torch.float32)
@@ -3457,22 +3301,30 @@ def check_stage1_config(cfg: Config) -> None:
     if cfg.pretrain_batch < 1 or cfg.pretrain_log_every < 1 or cfg.pretrain_ckpt_every < 1:
         raise ValueError("pretrain_batch, pretrain_log_every and pretrain_ckpt_every must be >= 1")
     if cfg.stage1_lr_schedule not in STAGE1_LR_SCHEDULES:
-        raise ValueError(f"stage1_lr_schedule must be one of {STAGE1_LR_SCHEDULES}, "
-                         f"got {cfg.stage1_lr_schedule!r}")
+        raise ValueError(f"stage1_lr_schedule must be one of {STAGE1_LR_SCHEDULES}, got {cfg.stage1_lr_schedule!r}")
     if min(cfg.n_z, cfg.n_medial, cfg.n_complete, *cfg.encoder_widths, cfg.siren_width, cfg.hyper_hidden) < 1 \
             or not cfg.encoder_widths:
         raise ValueError("n_z, n_medial, n_complete, encoder_widths (non-empty), siren_width and hyper_hidden must be >= 1")
 
 
 def stage1_data(cfg: Config, band_types: list, out_dir, steps: int, log: Callable) -> tuple[dict, Path, Path]:
-    """Stage I's training data and out_dir's checkpoint and metrics paths, after the checks: a ValueError
-    for a negative step count, a field out of its range, or a batch larger than the data set."""
+    """Stage I's training arrays of all `band_types`, concatenated along the pair axis (metres), and
+    out_dir's checkpoint and metrics paths, after the checks: a ValueError for a negative step count, no
+    band type, a field out of its range, or a batch larger than the data set."""
     if steps < 0:
         raise ValueError(f"steps must be >= 0, got {steps}")
     check_stage1_config(cfg)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    data = stage1_training_data(cfg, band_types, log=log)
+    if not band_types:
+        raise ValueError("pretrain needs at least one band type")
+    missing = [b for b in band_types if not dataset_path(b, cfg).exists()]
+    workers = min(resolve_workers(cfg), len(missing))
+    if workers > 1:  # each band type has its own generator (`_band_rng`): the sets do not depend on this
+        log(f"[data] generating {len(missing)} band types' data sets, {workers} at a time")
+        list(parallel_map(_dataset_job, [(b, cfg) for b in missing], workers))
+    sets = [load_or_generate_dataset(b, cfg, log=log) for b in band_types]
+    data = {k: np.concatenate([s[k] for s in sets]) for k in _TRAIN_KEYS}
     if cfg.pretrain_batch > len(data["partial"]):
         raise ValueError(f"pretrain_batch ({cfg.pretrain_batch}) exceeds the data set ({len(data['partial'])} pairs)")
     return data, out / CHECKPOINT_NAME, out / METRICS_NAME
@@ -3482,10 +3334,8 @@ def stage1_learner(cfg: Config, seed: int):
     """The INR on its device, its Adam, and the two generators a step draws from (Sec. III-B)."""
     device = resolve_device(cfg)
     model = INR(cfg, seed).to(device)
-    optimiser = make_stage1_optimiser(model, cfg)
-    rng = np.random.default_rng(seed)  # batches and their queries
-    generator = torch.Generator().manual_seed(seed)  # on the CPU: a checkpoint loads on any device
-    return model, optimiser, rng, generator, device
+    return (model, make_stage1_optimiser(model, cfg), np.random.default_rng(seed),  # batches and their queries
+            torch.Generator().manual_seed(seed), device)  # the generator on the CPU: a checkpoint loads on any device
 
 
 def stage1_checkpoint(cfg: Config, band_types: list, seed: int, step: int, model: INR, optimiser, rng, generator,
@@ -3510,10 +3360,9 @@ def resume_stage1(ckpt_path: Path, metrics_path: Path, cfg: Config, band_types: 
     step, window = ckpt["step"], {k: list(v) for k, v in ckpt.get("window", {}).items()}
     horizon = int(ckpt.get("lr_horizon", steps))
     if cfg.stage1_lr_schedule != "constant" and step < steps != horizon:
-        raise ValueError(f"checkpoint {ckpt_path} was planned for {horizon} steps and its "
-                         f"{cfg.stage1_lr_schedule} learning rate ends there; continuing it to "
-                         f"{steps} would change the schedule: resume with {horizon} steps, or "
-                         f"use another out_dir or resume=False")
+        raise ValueError(f"checkpoint {ckpt_path} was planned for {horizon} steps and its {cfg.stage1_lr_schedule} "
+                         f"learning rate ends there; continuing it to {steps} would change the schedule: resume "
+                         f"with {horizon} steps, or use another out_dir or resume=False")
     _truncate_metrics(metrics_path, step)
     log(f"[stage1] resumed from {ckpt_path} at step {step}")
     if step > steps:
@@ -3537,9 +3386,8 @@ def write_stage1_record(metrics, step: int, steps: int, window: dict, t_start: f
            **{k: float(np.mean(v)) for k, v in window.items()}}
     metrics.write(json.dumps(rec) + "\n")
     metrics.flush()
-    log(f"[stage1] step {step}/{steps}  {rate:.2f} it/s  ETA "
-        f"{_format_eta((steps - step) / max(rate, 1e-9))}  loss {rec['total']:.2f} "
-        f"(sdf {rec['sdf']:.2f} skel {rec['skel']:.3f} kl {rec['kl']:.2f} "
+    log(f"[stage1] step {step}/{steps}  {rate:.2f} it/s  ETA {_format_eta((steps - step) / max(rate, 1e-9))}  "
+        f"loss {rec['total']:.2f} (sdf {rec['sdf']:.2f} skel {rec['skel']:.3f} kl {rec['kl']:.2f} "
         f"weight {rec['weight']:.4f} cns {rec['cns']:.4f})")
 
 
@@ -3631,6 +3479,11 @@ def reconstruct(model: INR, partial: np.ndarray, cfg: Config, m: int, rng: np.ra
     return None
 
 
+def cd_emd(points: np.ndarray, target: np.ndarray) -> tuple[float, float]:
+    """CD and EMD (metres) of a scored set against the target."""
+    return chamfer_distance(points, target), earth_movers_distance(points, target)
+
+
 def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int | None = None,
                             seed: int | None = None, keep_points: bool = False) -> dict:
     """Mean CD / EMD (metres) of the INR reconstruction and of the copy-input floor on `data`.
@@ -3651,8 +3504,7 @@ def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int 
     m = int(cfg.eval_points)
     if m < 1 or cfg.eval_dense_factor < 1:
         raise ValueError(f"eval_points and eval_dense_factor must be >= 1, got {m}, {cfg.eval_dense_factor}")
-    out = {k: np.full(n, np.nan) for k in ("cd_each", "emd_each", "copy_cd_each", "copy_emd_each",
-                                            "perfect_cd_each", "perfect_emd_each")}
+    out = {f"{k}_each": np.full(n, np.nan) for k in ("cd", "emd", "copy_cd", "copy_emd", "perfect_cd", "perfect_emd")}
     kept: dict[str, list] = {"reconstructions": [], "targets": []}
     for i in range(n):
         rng = np.random.default_rng([seed, i])
@@ -3666,27 +3518,27 @@ def evaluate_reconstruction(model: INR, data: dict, cfg: Config, n_samples: int 
         copy = spread_subset(partial, m)
         if 2 * m <= len(complete):  # the rest of the true surface: a perfect reconstruction's
             perfect = spread_subset(complete[perm[m:]], m)  # score, the metric's resolution
-            out["perfect_cd_each"][i] = chamfer_distance(perfect, target)
-            out["perfect_emd_each"][i] = earth_movers_distance(perfect, target)
-        out["copy_cd_each"][i] = chamfer_distance(copy, target)
-        out["copy_emd_each"][i] = earth_movers_distance(copy, target)
-        kept["targets"].append(target)
-        kept["reconstructions"].append(None)
+            out["perfect_cd_each"][i], out["perfect_emd_each"][i] = cd_emd(perfect, target)
+        out["copy_cd_each"][i], out["copy_emd_each"][i] = cd_emd(copy, target)
         rec = None if model is None else reconstruct(model, partial, cfg, m, rng)
-        if rec is None:
-            continue
-        kept["reconstructions"][-1] = rec
-        out["cd_each"][i] = chamfer_distance(rec, target)
-        out["emd_each"][i] = earth_movers_distance(rec, target)
+        kept["targets"].append(target)
+        kept["reconstructions"].append(rec)
+        if rec is not None:
+            out["cd_each"][i], out["emd_each"][i] = cd_emd(rec, target)
     ok = np.isfinite(out["cd_each"])
     out.update(n=n, failed=int(n - ok.sum()) if model is not None else 0,
-               cd=float(out["cd_each"][ok].mean()) if ok.any() else float("nan"),
-               emd=float(out["emd_each"][ok].mean()) if ok.any() else float("nan"),
+               cd=finite_mean(out["cd_each"][ok]), emd=finite_mean(out["emd_each"][ok]),
                copy_cd=float(out["copy_cd_each"].mean()), copy_emd=float(out["copy_emd_each"].mean()),
                perfect_cd=float(np.mean(out["perfect_cd_each"])), perfect_emd=float(np.mean(out["perfect_emd_each"])))
     if keep_points:
         out.update(kept)
     return out
+
+
+def finite_mean(values) -> float:
+    """The mean of the finite values, NaN if there is none."""
+    v = np.asarray(values, dtype=float)
+    return float(v[np.isfinite(v)].mean()) if np.isfinite(v).any() else float("nan")
 
 
 def _mm(x: float, failed: int = 0) -> str:
@@ -3703,11 +3555,7 @@ def loo_table_markdown(rows: list) -> str:
     fails = {"cd": "failed", "emd": "failed", "noskel_cd": "noskel_failed", "noskel_emd": "noskel_failed"}
     body = "".join(f"| {r['band']} | " + " | ".join(_mm(r[c], r.get(fails.get(c), 0)) for c in cols)
                    + " |\n" for r in rows)
-    def mean(c):  # over the types with a score (NaN: every extraction of that type failed)
-        v = np.array([r[c] for r in rows], dtype=float)
-        return float(v[np.isfinite(v)].mean()) if np.isfinite(v).any() else float("nan")
-
-    means = [mean(c) for c in cols]
+    means = [finite_mean([r[c] for r in rows]) for c in cols]  # NaN: every extraction of that type failed
     return head + body + "| **mean** | " + " | ".join(_mm(v) for v in means) + " |\n"
 
 
@@ -3743,24 +3591,19 @@ def leave_one_out(cfg: Config, band_types=BAND_TYPES, held_out=None, steps: int 
     held_out = band_types if held_out is None else list(held_out)
     steps = cfg.pretrain_steps if steps is None else int(steps)
     seed = cfg.seed if seed is None else int(seed)
-    if out_dir is None:
-        out_dir = stage1_dir(cfg.replace(pretrain_steps=steps, seed=seed), cfg.loo_dir)
-    out_dir = Path(out_dir)
-    for band in held_out:
-        if band not in band_types:
-            raise ValueError(f"held-out type {band} is not among the band types")
+    out_dir = Path(out_dir if out_dir is not None
+                   else stage1_dir(cfg.replace(pretrain_steps=steps, seed=seed), cfg.loo_dir))
+    if unknown := [band for band in held_out if band not in band_types]:
+        raise ValueError(f"held-out type {unknown[0]} is not among the band types")
     for band in band_types:  # build the data caches here, so that no two workers write one
         load_or_generate_dataset(band, cfg, log=log)
-    jobs = [(band, variant, cfg, band_types, out_dir, steps, seed)
-            for band in held_out for variant in LOO_VARIANTS]
+    jobs = [(band, variant, cfg, band_types, out_dir, steps, seed) for band in held_out for variant in LOO_VARIANTS]
     if workers > 1:
         log(f"[loo] {len(jobs)} trainings of {steps} steps, {workers} at a time; each logs to "
             f"{out_dir}/<type>/<variant>/log.txt")
-    runs = (parallel_map(_loo_job, jobs, workers) if workers > 1
-            else (loo_run(*job, log=log) for job in jobs))
+    runs = (parallel_map(_loo_job, jobs, workers) if workers > 1 else (loo_run(*job, log=log) for job in jobs))
     scores, t0 = {}, time.perf_counter()
-    for k, (job, ev) in enumerate(zip(jobs, runs), 1):
-        band, variant = job[:2]
+    for k, ((band, variant, *_), ev) in enumerate(zip(jobs, runs), 1):
         scores[(band, variant)] = ev
         eta = (len(jobs) - k) * (time.perf_counter() - t0) / k / 60
         log(f"[loo] {k}/{len(jobs)} {band} {variant}: CD {_mm(ev['cd'], ev['failed'])} / EMD "
@@ -3769,11 +3612,9 @@ def leave_one_out(cfg: Config, band_types=BAND_TYPES, held_out=None, steps: int 
     rows = []
     for band in held_out:
         full, noskel = scores[(band, "full")], scores[(band, "noskel")]
-        rows.append({"band": str(band), "cd": full["cd"], "emd": full["emd"], "failed": full["failed"],
-                     "noskel_cd": noskel["cd"], "noskel_emd": noskel["emd"],
-                     "noskel_failed": noskel["failed"], "copy_cd": full["copy_cd"],
-                     "copy_emd": full["copy_emd"], "perfect_cd": full["perfect_cd"],
-                     "perfect_emd": full["perfect_emd"], "n": full["n"],
+        rows.append({"band": str(band), **{k: full[k] for k in ("cd", "emd", "failed")},
+                     **{f"noskel_{k}": noskel[k] for k in ("cd", "emd", "failed")},
+                     **{k: full[k] for k in ("copy_cd", "copy_emd", "perfect_cd", "perfect_emd", "n")},
                      "seconds": full["seconds"] + noskel["seconds"]})
     table = loo_table_markdown(rows)
     log(table)
@@ -4810,6 +4651,14 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
 # ==================================================================================================
 
 
+def timed(split: dict, key: str, fn: Callable, *args):
+    """fn(*args), its wall time added to split[key]."""
+    t0 = time.perf_counter()
+    out = fn(*args)
+    split[key] += time.perf_counter() - t0
+    return out
+
+
 def bench_sim(cfg: Config, control_steps: int = 200) -> dict:
     """Physics and control-step rates of a band looped round two poles, gripper moving, observed each step."""
     band = BandType(0.10, 0.01)
@@ -4821,33 +4670,25 @@ def bench_sim(cfg: Config, control_steps: int = 200) -> dict:
     sim.gripper.position[:] = [tip[0], tip[1], sim.r]
     sim.gripper.body.position = tuple(tip)
     sim.gripper.command(np.zeros(3), np.zeros(3), True)
-    split = {"physics": 0.0, "rendering": 0.0, "sampling": 0.0}
+    split = dict.fromkeys(("physics", "rendering", "sampling"), 0.0)
     t_start = time.perf_counter()
     for k in range(control_steps):
         phase = 2 * np.pi * k / 50
         v = cfg.v_max * np.array([0.5 * np.cos(phase), 0.5 * np.sin(phase), 0.3 * np.sin(2 * phase)])
         sim.gripper.command(v, np.zeros(3), True)
-        t0 = time.perf_counter()
-        sim.step()
-        t1 = time.perf_counter()
-        pts, _ = camera.visible_points(sim.centres(), sim.r, sim.obstacles)
-        t2 = time.perf_counter()
-        camera.downsample(pts, cfg.n_points) if len(pts) else None
-        t3 = time.perf_counter()
-        split["physics"] += t1 - t0
-        split["rendering"] += t2 - t1
-        split["sampling"] += t3 - t2
+        timed(split, "physics", sim.step)
+        pts, _ = timed(split, "rendering", lambda: camera.visible_points(sim.centres(), sim.r, sim.obstacles))
+        if len(pts):
+            timed(split, "sampling", camera.downsample, pts, cfg.n_points)
     total = time.perf_counter() - t_start
     t0 = time.perf_counter()
     for _ in range(2000):
         sim.space.step(cfg.dt)
     bare = 2000 / (time.perf_counter() - t0)
-    return {"band": str(band), "particles": sim.n, "n_points": cfg.n_points,
-            "bare_pymunk_steps_per_s": bare,
+    return {"band": str(band), "particles": sim.n, "n_points": cfg.n_points, "bare_pymunk_steps_per_s": bare,
             "physics_steps_per_s": control_steps * cfg.substeps / split["physics"],
-            "control_steps_per_s": control_steps / total,
-            "ms_per_control_step": {k: 1e3 * v / control_steps for k, v in split.items()},
-            "truncation": sim.truncation}
+            "control_steps_per_s": control_steps / total, "truncation": sim.truncation,
+            "ms_per_control_step": {k: 1e3 * v / control_steps for k, v in split.items()}}
 
 
 def bench_tasks(cfg: Config, steps: int = 60) -> dict:
@@ -4883,14 +4724,12 @@ def bench_sac(cfg: Config, updates: int = 30, action_dim: int = 4) -> dict:
     rng = np.random.default_rng(cfg.seed)
     agent = SACAgent(PROPRIO_DIM, action_dim, cfg, lambda: FramedEncoder(cfg).eval(), seed=cfg.seed)
     buffer, no_demos = sac_bench_buffers(cfg, rng, action_dim)
-    split = {"sampling and key assignment": 0.0, "gradient steps": 0.0}
+    split = dict.fromkeys(("sampling and key assignment", "gradient steps"), 0.0)
     for _ in range(updates):
-        t0 = time.perf_counter()
-        batch, keys = buffer.sample_transitions(cfg.sac_batch_size, rng), assign_keys(buffer, no_demos, agent.key_embeddings, rng, cfg)
-        t1 = time.perf_counter()
-        agent.update(batch, keys)
-        split["sampling and key assignment"] += t1 - t0
-        split["gradient steps"] += time.perf_counter() - t1
+        keyed = "sampling and key assignment"
+        batch = timed(split, keyed, buffer.sample_transitions, cfg.sac_batch_size, rng)
+        keys = timed(split, keyed, assign_keys, buffer, no_demos, agent.key_embeddings, rng, cfg)
+        timed(split, "gradient steps", agent.update, batch, keys)
     return {"updates_per_s": updates / sum(split.values()),
             "ms_per_update": {k: 1e3 * v / updates for k, v in split.items()}}
 
@@ -4898,8 +4737,7 @@ def bench_sac(cfg: Config, updates: int = 30, action_dim: int = 4) -> dict:
 def random_stage1_batch(cfg: Config, generator: torch.Generator) -> dict:
     """A Stage I batch of cfg's sizes with random points in the frame cube (for timing)."""
     sizes = {"partial": cfg.n_points, "complete": cfg.n_points, "surface": cfg.data_n_surface,
-             "normals": cfg.data_n_surface, "offsurface": cfg.data_n_near + cfg.data_n_uniform,
-             "medial": cfg.n_medial}
+             "normals": cfg.data_n_surface, "offsurface": cfg.data_n_near + cfg.data_n_uniform, "medial": cfg.n_medial}
     batch = {k: torch.rand(cfg.pretrain_batch, n, 3, generator=generator) - 0.5 for k, n in sizes.items()}
     batch["normals"] = F.normalize(batch["normals"], dim=-1)
     return batch
@@ -4919,11 +4757,11 @@ def bench_stage1(cfg: Config, steps: int = 20) -> float:
 
 def print_bench_sim(cfg: Config):
     r = bench_sim(cfg)
+    split = ", ".join(f"{k} {v:.2f} ms" for k, v in r["ms_per_control_step"].items())
     print(f"band {r['band']} ({r['particles']} particles), N_p = {r['n_points']}")
     print(f"  bare pymunk space.step       {r['bare_pymunk_steps_per_s']:9.0f} steps/s")
     print(f"  physics step (2.5D rules)    {r['physics_steps_per_s']:9.0f} steps/s")
     print(f"  control step + observation   {r['control_steps_per_s']:9.1f} steps/s")
-    split = ", ".join(f"{k} {v:.2f} ms" for k, v in r["ms_per_control_step"].items())
     print(f"  time per control step: {split}")
     for task, rate in bench_tasks(cfg).items():
         print(f"  {task:16s} env step (random actions) {rate:7.1f} steps/s")
@@ -4975,8 +4813,7 @@ def expert_states(task: str, cfg: Config, episodes: int) -> dict:
         starts.add(obs["points"].tobytes())
         policy, t, done = expert_policy(env), 0, False
         while True:
-            for k, v in (("points", obs["points"]), ("twist", info.get("twist", 0)), ("episode", e),
-                         ("band", repr(env.sim.band)), ("t", t)):
+            for k, v in zip(out, (obs["points"], info.get("twist", 0), e, repr(env.sim.band), t)):
                 out[k].append(v)
             if done:
                 break
@@ -4990,8 +4827,7 @@ def expert_states(task: str, cfg: Config, episodes: int) -> dict:
 
 def latent_map(encoder: nn.Module, states: dict) -> dict:
     """PCA map and the two statistics of the latent-map figure for one encoder."""
-    with torch.no_grad():
-        z = embed_mean(encoder, torch.as_tensor(states["points"], dtype=torch.float32)).numpy()  # (S, N_z)
+    z = embed_numpy(encoder, states["points"])  # (S, N_z)
     ep, t = states["episode"], states["t"]
     first = np.array([np.flatnonzero(ep == e)[0] for e in np.unique(ep)])
     last = np.array([np.flatnonzero(ep == e)[-1] for e in np.unique(ep)])
@@ -5011,8 +4847,7 @@ def reward_curves(root: str, bins: int = 20) -> dict:
         rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
         if not rows:
             continue
-        steps = np.array([r["step"] for r in rows])
-        returns = np.array([r["return"] for r in rows])
+        steps, returns = np.array([r["step"] for r in rows]), np.array([r["return"] for r in rows])
         edges = np.linspace(0, steps.max(), bins + 1)
         which = np.clip(np.searchsorted(edges, steps, side="left") - 1, 0, bins - 1)
         binned = [returns[which == b].mean() if (which == b).any() else np.nan for b in range(bins)]
@@ -5065,13 +4900,12 @@ def experiment_figures(cfg: Config, table1_root: str = "runs/table1", log: Calla
     encoders["Stage I encoder"].phi.load_state_dict(model.encoder.state_dict())
     tuned = Path(table1_root) / f"disentanglement-none-s{cfg.seed}" / "checkpoint.pt"
     try:  # the encoder table1 fine-tuned from this Stage I model, if that run exists
-        state = load_checkpoint(str(tuned), cfg, kind="stage2-disentanglement-none") if tuned.exists() else None
+        if tuned.exists():
+            state = load_checkpoint(str(tuned), cfg, kind="stage2-disentanglement-none")
+            encoders["fine-tuned encoder"] = FramedEncoder(cfg)
+            encoders["fine-tuned encoder"].load_state_dict(state["agent"]["modules"]["encoder"])
     except ValueError as error:  # e.g. table1 ran with another Stage I budget: say so, map the rest
         log(f"[figures] no fine-tuned encoder map: {error}")
-        state = None
-    if state is not None:
-        encoders["fine-tuned encoder"] = FramedEncoder(cfg)
-        encoders["fine-tuned encoder"].load_state_dict(state["agent"]["modules"]["encoder"])
     result["latent_maps"] = {name: latent_map(enc.eval(), states) for name, enc in encoders.items()}
     for name, mp in result["latent_maps"].items():
         log(f"[figures] {name}: convergence (last / first pairwise distance) {mp['convergence']:.2f}")
@@ -5097,12 +4931,13 @@ def ridge_fit(x: np.ndarray, y: np.ndarray, penalty: float) -> np.ndarray:
     return np.linalg.solve(xb.T @ xb + reg, xb.T @ y)
 
 
-def ridge_predict(w: np.ndarray, x: np.ndarray) -> np.ndarray:
-    return np.column_stack([x, np.ones(len(x))]) @ w
+def ridge_readout(z: np.ndarray, y: np.ndarray, fit: np.ndarray, score: np.ndarray, penalty: float) -> np.ndarray:
+    """The `score` rows' predictions of a ridge fit of y on the `fit` rows of z, z standardised by those rows."""
+    zs = (z - z[fit].mean(0)) / (z[fit].std(0) + 1e-8)
+    return np.column_stack([zs[score], np.ones(score.sum())]) @ ridge_fit(zs[fit], y[fit], penalty)
 
 
-def probe_scores(z: np.ndarray, states: dict, penalty: float, top_m: int = 5, n_frames: int = 8,
-                 seed: int = 0) -> dict:
+def probe_scores(z: np.ndarray, states: dict, penalty: float, top_m: int = 5, n_frames: int = 8, seed: int = 0) -> dict:
     """What z (S, D) tells of the true state: a progress read-out fitted on all blocks of four
     episodes but one and scored on it (mean and sd over the blocks); the progress gap to the
     z-nearest state of another band's episode (a same-band mirror start would be a free match); and
@@ -5111,8 +4946,7 @@ def probe_scores(z: np.ndarray, states: dict, penalty: float, top_m: int = 5, n_
     block, r2 = ep // 4, []  # each block of four episodes starts with T = -2, -1, 1, 2
     for b in np.unique(block):
         fit, score = block != b, block == b
-        zs = (z - z[fit].mean(0)) / (z[fit].std(0) + 1e-8)  # standardised by the fitting episodes
-        residual = progress[score] - ridge_predict(ridge_fit(zs[fit], progress[fit], penalty), zs[score])
+        residual = progress[score] - ridge_readout(z, progress, fit, score, penalty)
         r2.append(1 - (residual ** 2).sum() / ((progress[score] - progress[score].mean()) ** 2).sum())
     nan = float("nan")
     out = {"progress_r2": float(np.mean(r2)), "progress_r2_sd": float(np.std(r2))}
@@ -5150,17 +4984,14 @@ def paired_starts(cfg: Config, pairs: int) -> dict:
     return {"points": np.stack(points), "sign": np.array(sign, dtype=float), "pair": np.repeat(np.arange(pairs), 2)}
 
 
-def paired_sign_accuracy(z: np.ndarray, sign: np.ndarray, pair: np.ndarray, penalty: float,
-                         folds: int = 10) -> dict:
+def paired_sign_accuracy(z: np.ndarray, sign: np.ndarray, pair: np.ndarray, penalty: float, folds: int = 10) -> dict:
     """The twist sign read out of z (2P, D) by a ridge fit on the other folds of pairs (a start and its
     mirror are never split), scored on the held-out fold; the accuracy with a 95 % interval from the
     spread of the pairs' scores (each pair 0, 1/2 or 1)."""
     fold, hit = pair % folds, np.zeros(len(sign))
     for f in range(folds):
         fit, score = fold != f, fold == f
-        mu, sd = z[fit].mean(0), z[fit].std(0) + 1e-8  # standardised by the fitting pairs
-        w = ridge_fit((z[fit] - mu) / sd, sign[fit], penalty)
-        hit[score] = np.sign(ridge_predict(w, (z[score] - mu) / sd)) == sign[score]
+        hit[score] = np.sign(ridge_readout(z, sign, fit, score, penalty)) == sign[score]
     per_pair = np.bincount(pair, weights=hit) / np.bincount(pair)  # (P,)
     half = 1.96 * per_pair.std(ddof=1) / math.sqrt(len(per_pair))
     return {"accuracy": float(per_pair.mean()), "low": float(per_pair.mean() - half),
@@ -5195,12 +5026,12 @@ def probe_encoders(task: str, cfg: Config, root: str = "runs") -> dict:
         if ablation == "privileged":  # no encoder
             continue
         run = Path(root) / f"{task}-{ablation}-s{cfg.seed}" / "checkpoint.pt"
-        if not run.exists():
+        if run.exists():
+            state = load_checkpoint(str(run), cfg, kind=f"stage2-{task}-{ablation}")
+            found[name] = FramedEncoder(cfg)
+            found[name].load_state_dict(state["agent"]["modules"]["encoder"])
+        else:
             found[name] = f"no run at {run} (python inr_dom.py --task {task} --ablation {ablation})"
-            continue
-        state = load_checkpoint(str(run), cfg, kind=f"stage2-{task}-{ablation}")
-        found[name] = FramedEncoder(cfg)
-        found[name].load_state_dict(state["agent"]["modules"]["encoder"])
     return found
 
 
@@ -5265,12 +5096,9 @@ def probe_table(rows: dict, cfg: Config, twisted: bool) -> str:
               f"R^2 | alignment error, other bands (chance {cell(first['alignment_chance'], d=3)}) | DTW positive "
               f"starts with the query's twist sign (chance {cell(first['key_same_sign_chance'])}) |")
     lines = [header, "|---|---|---|---|---|"]
-    for name, r in rows.items():
-        if "missing" in r:
-            lines.append(f"| {name} | {r['missing']} | | | |")
-        else:
-            lines.append(f"| {name} | {sign(r)} | {cell(r['progress_r2'], r['progress_r2_sd'])} | "
-                         f"{cell(r['alignment_error'], d=3)} | {cell(r['key_same_sign'])} |")
+    lines += [f"| {name} | {r['missing']} | | | |" if "missing" in r else
+              f"| {name} | {sign(r)} | {cell(r['progress_r2'], r['progress_r2_sd'])} | "
+              f"{cell(r['alignment_error'], d=3)} | {cell(r['key_same_sign'])} |" for name, r in rows.items()]
     return "\n".join(lines)
 
 
@@ -5329,14 +5157,14 @@ def plot_figures(result: dict, out: Path, log: Callable = print) -> list[str]:
         return []
     written = []
 
-    def save(fig, name):
-        fig.tight_layout()
+    def save(fig, name, tight=True):
+        if tight:  # (not the latent map: its colour bar spans the panels)
+            fig.tight_layout()
         fig.savefig(out / name, dpi=120)
         plt.close(fig)
         written.append(str(out / name))
 
-    curves = result["reward_curves"]
-    if curves:
+    if curves := result["reward_curves"]:
         fig, axes = plt.subplots(1, len(curves), figsize=(4.2 * len(curves), 3.2), squeeze=False)
         for ax, task in zip(axes[0], [t for t in TASKS if t in curves]):
             for k, variant in enumerate(VARIANTS.values()):  # one colour per variant in every panel
@@ -5369,9 +5197,7 @@ def plot_figures(result: dict, out: Path, log: Callable = print) -> list[str]:
         ax.set_title(f"{name}\nconvergence {mp['convergence']:.2f}", fontsize=9)  # two lines: panels side by side
         ax.set(xlabel="PC 1", ylabel="PC 2")
     fig.colorbar(dots, ax=axes[0].tolist(), label="twist count T (half twists)")
-    fig.savefig(out / "latent_map.png", dpi=120)
-    plt.close(fig)
-    written.append(str(out / "latent_map.png"))
+    save(fig, "latent_map.png", tight=False)
     return written
 
 
@@ -5386,21 +5212,18 @@ SMOKE = {  # `--smoke`: every stage at a tiny size, end to end
     "encoder_widths": (16, 32), "hyper_hidden": 32, "siren_width": 16, "pretrain_steps": 4,
     "pretrain_batch": 2, "pretrain_log_every": 2, "pretrain_ckpt_every": 2, "eval_points": 32,
     "eval_samples": 2, "probe_pairs": 10, "ft_steps": 100, "ft_warmup": 20, "ft_demos": 2, "ft_bc_steps": 4,
-    "ft_actor_delay": 20, "ft_eval_episodes": 2,
-    "max_episode_steps": 80, "sac_batch_size": 16, "cl_batch": 4, "cl_negatives": 2, "cl_top_m": 2,
-    "cl_pool": 4, "cl_frames": 4, "replay_capacity_episodes": 10, "log_every_s": 1.0, "data_cache_dir": "runs/smoke/data",
-    "demo_cache_dir": "runs/smoke/demos",
-    "loo_dir": "runs/smoke/loo", "fig_dir": "runs/smoke/figures",  # a smoke run leaves the real runs alone
+    "ft_actor_delay": 20, "ft_eval_episodes": 2, "max_episode_steps": 80, "sac_batch_size": 16, "cl_batch": 4,
+    "cl_negatives": 2, "cl_top_m": 2, "cl_pool": 4, "cl_frames": 4, "replay_capacity_episodes": 10, "log_every_s": 1.0,
+    "data_cache_dir": "runs/smoke/data", "demo_cache_dir": "runs/smoke/demos", "loo_dir": "runs/smoke/loo",
+    "fig_dir": "runs/smoke/figures",  # a smoke run leaves the real runs alone
     "workers": 1}  # two episodes do not pay for starting worker processes
 
 
-def run_pipeline(task: str, cfg: Config, ablation: str, out_dir: str, resume: bool,
-                 log: Callable = print) -> dict:
+def run_pipeline(task: str, cfg: Config, ablation: str, out_dir: str, resume: bool, log: Callable = print) -> dict:
     """`python inr_dom.py --task TASK`: Stage I (or its cached checkpoint), Stage II, evaluation."""
     encoder_state = None
     if ablation in PRETRAINED:
-        log(f"[stage I] pre-training on the nine band types ({cfg.pretrain_steps} steps; "
-            "reused when cached)")
+        log(f"[stage I] pre-training on the nine band types ({cfg.pretrain_steps} steps; reused when cached)")
         model, _ = pretrain(cfg, BAND_TYPES, stage1_dir(cfg), resume=True, log=log)
         encoder_state = model.encoder.state_dict()
     log(f"[stage II] fine-tuning on {task} ({cfg.ft_steps} env steps, ablation {ablation})")
@@ -5409,12 +5232,9 @@ def run_pipeline(task: str, cfg: Config, ablation: str, out_dir: str, resume: bo
 
 def _finished_cell(out: str, steps: int) -> dict | None:
     """The result of a Table I cell that finished at this step budget, or None (to be trained)."""
-    done = os.path.join(out, "result.json")
-    if not os.path.exists(done):
-        return None
-    with open(done) as f:
-        result = json.load(f)
-    return result if result["steps"] == steps else None
+    done = Path(out) / "result.json"
+    result = json.loads(done.read_text()) if done.exists() else None
+    return result if result is not None and result["steps"] == steps else None
 
 
 def _table1_job(job) -> dict:
@@ -5484,48 +5304,45 @@ def experiment_table1(cfg: Config, seeds=(0, 1, 2), tasks=TASKS, variants=tuple(
     table, check_table, cd_table = markdown(cells, 0), markdown(cd_check, 0), markdown(final_cd, 1)
     os.makedirs(root, exist_ok=True)
     name = "table1" if tuple(tasks) == TASKS else "table1-" + "-".join(tasks)  # a column: its own file
-    with open(os.path.join(root, f"{name}.md"), "w") as f:
-        f.write(f"Success rate [%] over {cfg.ft_eval_episodes} test episodes, mean +- std over "
-                f"seeds {list(seeds)}\n\n{table}\n\nThe paper's check, CD <= delta at the end [%], the "
-                f"same episodes\n\n{check_table}\n\nFinal CD to the goal [mm], the same episodes "
-                f"(lower is closer; progress short of success)\n\n{cd_table}\n")
-    with open(os.path.join(root, f"{name}.json"), "w") as f:
-        json.dump([{"task": j[0], "ablation": j[1], "seed": j[2], **r} for j, r in zip(jobs, results)],
-                  f, indent=1)
+    Path(root, f"{name}.md").write_text(
+        f"Success rate [%] over {cfg.ft_eval_episodes} test episodes, mean +- std over seeds {list(seeds)}\n\n"
+        f"{table}\n\nThe paper's check, CD <= delta at the end [%], the same episodes\n\n{check_table}\n\n"
+        f"Final CD to the goal [mm], the same episodes (lower is closer; progress short of success)\n\n{cd_table}\n")
+    Path(root, f"{name}.json").write_text(json.dumps(
+        [{"task": j[0], "ablation": j[1], "seed": j[2], **r} for j, r in zip(jobs, results)], indent=1))
     log(table + "\n\nthe paper's CD check [%]\n" + check_table + "\n\nfinal CD [mm]\n" + cd_table)
     return {"table": table, "cd_table": cd_table, "cells": {f"{a}/{t}": v for (a, t), v in cells.items()},
             "final_cd_mm": {f"{a}/{t}": v for (a, t), v in final_cd.items()}}
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="inr_dom.py", description="INR-DOM reference at CPU scale. `--task TASK` alone runs "
-        "the whole pipeline: Stage I pre-training (cached), Stage II fine-tuning, evaluation.")
+    p = argparse.ArgumentParser(prog="inr_dom.py", description="INR-DOM reference at CPU scale. `--task TASK` "
+                                "alone runs the whole pipeline: Stage I pre-training (cached), Stage II fine-tuning, "
+                                "evaluation.")
     p.add_argument("--task", choices=TASKS, help="the task to train, or to roll out with --expert")
-    p.add_argument("--ablation", choices=ABLATIONS, default="none",
-                   help="none = INR-DOM, no-pretrain = INR-DOM -p, no-contrastive = INR-DOM -cl; reference "
-                   "rows: bc = the demos cloned into encoder and actor, no RL; privileged = the same SAC on "
-                   "the simulator's true state, no camera or encoder")
+    p.add_argument("--ablation", choices=ABLATIONS, default="none", help="none = INR-DOM, no-pretrain = INR-DOM -p, "
+                   "no-contrastive = INR-DOM -cl; reference rows: bc = the demos cloned into encoder and actor, no RL; "
+                   "privileged = the same SAC on the simulator's true state, no camera or encoder")
     p.add_argument("--stage", choices=["pretrain"], help="run only Stage I pre-training")
-    p.add_argument("--experiment", choices=["recon", "table1", "figures", "probe"], help="recon: the "
-                   "leave-one-out reconstruction table (INR-DOM, -skel, copy-the-input floor); table1: "
-                   "the three variants x three tasks (or --task's column) x --seeds, to runs/table1/; "
-                   "figures: reward curves (of table1), a reconstruction panel, the latent map, to "
-                   "runs/figures/; probe: linear read-outs of twist sign and progress from z, and "
-                   "cross-episode alignment, for each encoder found (--task, default disentanglement)")
+    p.add_argument("--experiment", choices=["recon", "table1", "figures", "probe"], help="recon: the leave-one-out "
+                   "reconstruction table (INR-DOM, -skel, copy-the-input floor); table1: the three variants x three "
+                   "tasks (or --task's column) x --seeds, to runs/table1/; figures: reward curves (of table1), a "
+                   "reconstruction panel, the latent map, to runs/figures/; probe: linear read-outs of twist sign and "
+                   "progress from z, and cross-episode alignment, for each encoder found (--task, default "
+                   "disentanglement)")
     p.add_argument("--seeds", type=int, default=3, help="training seeds of --experiment table1")
     p.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
     p.add_argument("--smoke", action="store_true", help="every stage at a tiny size (< 1 min)")
     p.add_argument("--out", default=None, help="output directory (default runs/TASK-ABLATION-sSEED)")
-    p.add_argument("--expert", type=int, metavar="N", help="run the scripted expert for N seeded "
-                   "episodes of --task and print its success rate")
+    p.add_argument("--expert", type=int, metavar="N", help="run the scripted expert for N seeded episodes of --task "
+                   "and print its success rate")
     p.add_argument("--random", type=int, metavar="N", help="the same for a uniform random policy")
-    p.add_argument("--do-nothing", type=int, metavar="N", help="the same for a policy that keeps "
-                   "the jaws open and does not move")
-    p.add_argument("--tear", type=int, metavar="N", help="the same for a policy that drags the band "
-                   "until it overstretches (a guard's ending never pays)")
-    p.add_argument("--render", action="store_true", help="with a baseline flag: write a picture "
-                   "strip of the first episode under runs/")
+    p.add_argument("--do-nothing", type=int, metavar="N", help="the same for a policy that keeps the jaws open and "
+                   "does not move")
+    p.add_argument("--tear", type=int, metavar="N", help="the same for a policy that drags the band until it "
+                   "overstretches (a guard's ending never pays)")
+    p.add_argument("--render", action="store_true", help="with a baseline flag: write a picture strip of the first "
+                   "episode under runs/")
     p.add_argument("--bench", choices=["sim"], help="sim: simulator, observation, SAC-update and Stage I "
                    "rates (their top costs: python -m cProfile, README)")
     p.add_argument("--seed", type=int, default=Config.seed, help="master seed")
@@ -5546,9 +5363,7 @@ def parse_overrides(items: list[str]) -> dict:
         kind = type(defaults[name])
         try:
             if kind is bool:
-                if text.lower() not in ("true", "false"):
-                    raise ValueError
-                value = text.lower() == "true"
+                value = {"true": True, "false": False}[text.lower()]
             elif kind is tuple:  # numbers; as many as the default's unless annotated tuple[int, ...]
                 value = tuple(ast.literal_eval(text))
                 fixed = "..." not in annotations[name]
@@ -5557,7 +5372,7 @@ def parse_overrides(items: list[str]) -> dict:
                     raise ValueError
             else:
                 value = kind(text)
-        except (ValueError, TypeError, SyntaxError):
+        except (ValueError, TypeError, SyntaxError, KeyError):
             what = (f"tuple of {len(defaults[name])} numbers" if kind is tuple and "..." not in annotations[name]
                     else "non-empty tuple of numbers" if kind is tuple else kind.__name__)
             raise ValueError(f"{name} takes a {what}, got {text!r}") from None
@@ -5609,8 +5424,7 @@ def main(argv=None) -> int:
 def cli_config(args: argparse.Namespace) -> Config:
     """The run's Config: --seed, then --smoke, then each --set; every range checked before any stage
     starts, threads and device set up. A ValueError names a bad field or value."""
-    cfg = Config(seed=args.seed).replace(**(SMOKE if args.smoke else {}))
-    cfg = cfg.replace(**parse_overrides(args.set))
+    cfg = Config(seed=args.seed).replace(**{**(SMOKE if args.smoke else {}), **parse_overrides(args.set)})
     if any(item.partition("=")[0] == "seed" for item in args.set):
         raise ValueError("set the seed with --seed N (it also names the run's directory)")
     check_config(cfg, args.task)
@@ -5625,10 +5439,8 @@ def run_experiment(args: argparse.Namespace, cfg: Config) -> None:
         result = leave_one_out(cfg, BAND_TYPES, workers=resolve_workers(cfg))
         name = "runs/smoke-recon" if args.smoke else "runs/recon"
         os.makedirs("runs", exist_ok=True)
-        with open(f"{name}.md", "w") as f:
-            f.write(result["table"] + "\n")
-        with open(f"{name}.json", "w") as f:
-            json.dump(result["rows"], f, indent=1)
+        Path(f"{name}.md").write_text(result["table"] + "\n")
+        Path(f"{name}.json").write_text(json.dumps(result["rows"], indent=1))
         print(f"wrote {name}.md and {name}.json")
     elif args.experiment == "probe":
         experiment_probe(args.task or "disentanglement", cfg, "runs/smoke" if args.smoke else "runs")
@@ -5643,37 +5455,29 @@ def run_experiment(args: argparse.Namespace, cfg: Config) -> None:
 def run_cli(argv=None) -> int:
     """The command line (`--help`); returns the exit code: 0, 2 for bad input, 130 after Ctrl-C."""
     args = build_parser().parse_args(argv)
-    if args.seeds < 1:
-        print(f"error: --seeds must be >= 1, got {args.seeds}", file=sys.stderr)
-        return 2
+    baseline = next((flag for flag in BASELINES if getattr(args, flag.replace("-", "_")) is not None), None)
     try:
+        if args.seeds < 1:
+            raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
         cfg = cli_config(args)
-    except ValueError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    try:
         if args.bench:
             print_bench_sim(cfg)
-            return 0
-        for flag in BASELINES:
-            n = getattr(args, flag.replace("-", "_"))
-            if n is not None:
-                if args.task is None or n < 1:
-                    print(f"error: --{flag} N needs --task and N >= 1", file=sys.stderr)
-                    return 2
-                report_rollouts(args.task, flag, n, cfg, render=args.render)
-                return 0
-        if args.stage == "pretrain":
+        elif baseline is not None:
+            n = getattr(args, baseline.replace("-", "_"))
+            if args.task is None or n < 1:
+                raise ValueError(f"--{baseline} N needs --task and N >= 1")
+            report_rollouts(args.task, baseline, n, cfg, render=args.render)
+        elif args.stage == "pretrain":
             pretrain(cfg, BAND_TYPES, stage1_dir(cfg), resume=True)
-            return 0
-        if args.experiment is not None:
+        elif args.experiment is not None:
             run_experiment(args, cfg)
-            return 0
-        if args.task is not None:
+        elif args.task is not None:
             out = args.out or os.path.join("runs", ("smoke-" if args.smoke else "")
                                            + f"{args.task}-{args.ablation}-s{args.seed}")
             run_pipeline(args.task, cfg, args.ablation, out, args.resume)
-            return 0
+        else:
+            build_parser().print_help()
+        return 0
     except KeyboardInterrupt:
         again = "rerun the same command (it resumes)" if args.experiment else "rerun with --resume"
         print(f"interrupted; the last checkpoints are kept ({again})", file=sys.stderr)
@@ -5681,8 +5485,6 @@ def run_cli(argv=None) -> int:
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    build_parser().print_help()
-    return 0
 
 
 if __name__ == "__main__":

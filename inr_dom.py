@@ -5116,7 +5116,7 @@ def probe_runs(task: str, cfg: Config, root: str, log: Callable) -> dict:
             ratio = (f"grad ratio {d['ratio_median']:.1f} ({d['ratio_p10']:.1f}-{d['ratio_p90']:.1f})"
                      if "ratio_median" in d else "no InfoNCE")
             untouched = ""
-            if ablation != "none" and {"none", ablation} <= online.keys():  # the encoder's effect on behaviour
+            if ablation in ("no-pretrain", "no-contrastive") and {"none", ablation} <= online.keys():  # the encoder's effect
                 d["untouched"], d["acted_otherwise"] = untouched_episodes(online["none"], online[ablation])
                 untouched = (f"; of {d['acted_otherwise']} training episodes it acted otherwise than INR-DOM in, "
                              f"{d['untouched']} left INR-DOM's clouds bit for bit (the band untouched)")

@@ -2523,12 +2523,12 @@ def test_the_bc_row_is_inr_doms_start_bit_for_bit_and_the_privileged_row_sees_th
     """INR-DOM minus bc is what RL adds only if bc's networks are INR-DOM's at its first online step."""
     cfg = short_cfg(ft_steps=30, ft_demos=2)
     state = m.PointNetVAE(cfg).state_dict()
-    bc = m.fine_tune("installation", cfg, "bc", str(tmp_path / "bc"), encoder_state=state, log=quiet)
-    assert bc["steps"] == 0 and bc["updates"] == 0 and not (tmp_path / "bc" / "metrics.jsonl").exists()
-    assert (tmp_path / "bc" / "test_episode.png").exists()
+    bc = m.fine_tune("installation", cfg, "bc", str(tmp_path / "installation-bc-s0"), encoder_state=state, log=quiet)
+    assert bc["steps"] == 0 and bc["updates"] == 0 and not (tmp_path / "installation-bc-s0" / "metrics.jsonl").exists()
+    assert (tmp_path / "installation-bc-s0" / "test_episode.png").exists()
     logs = []
-    run = m.fine_tune("installation", cfg, "privileged", str(tmp_path / "p"), log=logs.append)
-    modules = torch.load(tmp_path / "p" / "checkpoint.pt", weights_only=False)["agent"]["modules"]
+    run = m.fine_tune("installation", cfg, "privileged", str(tmp_path / "installation-privileged-s0"), log=logs.append)
+    modules = torch.load(tmp_path / "installation-privileged-s0" / "checkpoint.pt", weights_only=False)["agent"]["modules"]
     assert "encoder" not in modules and run["steps"] == 30
     assert modules["actor"]["net.0.weight"].shape[1] == m.PROPRIO_DIM + 3 * cfg.privileged_nodes + 2  # s^p, true state
     assert any("behaviour-cloned start: 4 steps on 2 demonstrations" in line for line in logs)
@@ -2537,12 +2537,15 @@ def test_the_bc_row_is_inr_doms_start_bit_for_bit_and_the_privileged_row_sees_th
         raise KeyboardInterrupt
     monkeypatch.setattr(m.BandTaskEnv, "step", interrupted)  # INR-DOM saves its start and stops
     with pytest.raises(KeyboardInterrupt):
-        m.fine_tune("installation", cfg, "none", str(tmp_path / "none"), encoder_state=state, log=quiet)
-    bc, none = (torch.load(tmp_path / d / "checkpoint.pt", weights_only=False)["agent"]["modules"] for d in ("bc", "none"))
+        m.fine_tune("installation", cfg, "none", str(tmp_path / "installation-none-s0"), encoder_state=state, log=quiet)
+    bc, none = (torch.load(tmp_path / f"installation-{d}-s0" / "checkpoint.pt", weights_only=False)["agent"]["modules"]
+                for d in ("bc", "none"))
     assert all(torch.equal(bc["encoder"][f"phi.{k}"], v) for k, v in state.items())  # Stage I's: the critic's to train
     assert none["actor"]["net.0.weight"].shape == bc["actor"]["net.0.weight"].shape
     for net in ("actor", "critic", "critic_target", "encoder"):
         assert all(torch.equal(bc[net][k], v) for k, v in none[net].items()), net
+    runs = m.probe_runs("installation", cfg, str(tmp_path), quiet)  # the probe reads the clouds of encoder rows only
+    assert "untouched" not in runs["SAC on the true state (reference)"]
 
 def test_training_episodes_log_whether_they_grasped_the_band(tmp_path, monkeypatch, quick_demos):
     """By an agent acting as the expert does (it grasps within 20 steps) and one closing its jaws on nothing."""

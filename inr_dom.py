@@ -674,7 +674,9 @@ def complete_cloud(centres, r, n_points, rng):
         along = np.where(cyl, rng.random(k), 0.0)
         p = a[seg] + along[:, None] * ab[seg] + r * w  # (k, 3)
         keep = tube_sdf(p, c, r) >= -1e-9
-        pts, nrm, have = pts + [p[keep]], nrm + [w[keep]], have + int(keep.sum())
+        pts.append(p[keep])
+        nrm.append(w[keep])
+        have += int(keep.sum())
     return np.concatenate(pts)[:n_points], np.concatenate(nrm)[:n_points]
 
 

@@ -240,6 +240,7 @@ class Reporting:  # how Stage I reports and is scored: no trained weight depends
 class StageII:  # Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A)
     sac_hidden: tuple[int, ...] = (256, 128, 64)  # actor and critic MLP widths, ReLU (Sec. IV-A)
     sac_critic_layer_norm: bool = True  # RLPD's LayerNorm after each hidden layer of the Q heads (README)
+    sac_standardise: bool = True  # actor and Q heads see x standardised by the demos' mean and std (README)
     sac_bc_weight: float = 100.0  # BC on demo rows x mean |Q| (TD3+BC's 1 / alpha at alpha 0.01; README); 0 = off
     sac_gamma: float = 0.99  # discount factor
     sac_tau: float = 0.005  # Polyak rate of the target Q heads
@@ -337,7 +338,7 @@ ENCODER_SHAPE = section_fields(Encoder, Frame)
 STAGE1_FIXED = DATA_FIELDS | ENCODER_SHAPE | {"hyper_hidden", "hyper_layers", "siren_width", "siren_layers",
                                               "siren_omega", "seed"}
 STAGE2_FIXED = section_fields(Simulator, Gripper, Camera, Tasks) | ENCODER_SHAPE | {
-    "sac_hidden", "sac_critic_layer_norm", "privileged_nodes", "ft_demos", "ft_demo_seed", "seed"}
+    "sac_hidden", "sac_critic_layer_norm", "sac_standardise", "privileged_nodes", "ft_demos", "ft_demo_seed", "seed"}
 
 
 def available_cores() -> int:
@@ -3978,16 +3979,35 @@ def embed_mean(encoder: nn.Module, points: torch.Tensor) -> torch.Tensor:
     return out[1]  # (z, mu, logvar)
 
 
+class Standardise(nn.Module):
+    """x -> (x - mean) / std with fixed statistics, buffers of the state dict: the identity until `fit`."""
+
+    def __init__(self, dim: int, floor: float = 1e-2):
+        super().__init__()
+        self.floor = floor  # a feature the demos hold (nearly) constant is not blown up online
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("std", torch.ones(dim))
+
+    @torch.no_grad()
+    def fit(self, x: np.ndarray) -> None:  # (T, in_dim), in float64: the same statistics at any thread count
+        self.mean.copy_(torch.as_tensor(x.mean(0)))
+        self.std.copy_(torch.as_tensor(np.maximum(x.std(0), self.floor)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean) / self.std
+
+
 class Actor(nn.Module):
     """Tanh-squashed Gaussian policy on x = concat(s^p, z)."""
 
     def __init__(self, in_dim: int, action_dim: int, cfg: Config):
         super().__init__()
+        self.inputs = Standardise(in_dim)
         self.net = mlp(in_dim, cfg.sac_hidden, 2 * action_dim)
         self.log_std_min, self.log_std_max = cfg.sac_log_std_min, cfg.sac_log_std_max
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, raw = self.net(x).chunk(2, dim=-1)
+        mean, raw = self.net(self.inputs(x)).chunk(2, dim=-1)
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(raw) + 1)
         return mean, log_std
 
@@ -4006,11 +4026,12 @@ class TwinQ(nn.Module):
 
     def __init__(self, in_dim: int, action_dim: int, cfg: Config):
         super().__init__()
+        self.inputs = Standardise(in_dim)
         self.q1 = mlp(in_dim + action_dim, cfg.sac_hidden, 1, cfg.sac_critic_layer_norm)
         self.q2 = mlp(in_dim + action_dim, cfg.sac_hidden, 1, cfg.sac_critic_layer_norm)
 
     def forward(self, x: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        xa = torch.cat([x, a], dim=-1)
+        xa = torch.cat([self.inputs(x), a], dim=-1)
         return self.q1(xa).squeeze(-1), self.q2(xa).squeeze(-1)
 
 
@@ -4152,6 +4173,12 @@ class SACAgent:
         rows = {k: self.tensor(np.concatenate([e[k] for e in demos.episodes])) for k in ("actions", "rewards", "terminated")}
         returns = self.tensor(np.concatenate([discounted_returns(e["rewards"], self.cfg.sac_gamma) for e in demos.episodes]))
         return {"x": torch.cat(xs), "next_x": torch.cat(x2s), **rows, "returns": returns}  # (T_all, .)
+
+    def standardise_inputs(self, x: torch.Tensor) -> None:
+        """Fit the actor's and the Q heads' (and target heads') input standardisation to features x (T, in_dim)."""
+        x = x.double().cpu().numpy()
+        for net in (self.actor, self.critic, self.critic_target):
+            net.inputs.fit(x)
 
     def clone_step(self, f: dict) -> dict:
         """One step of the behaviour-cloned start on demo rows of fixed features (demo_features): each
@@ -4472,12 +4499,11 @@ def demo_replay(demos: list[dict], cfg: Config, privileged: bool, action_dim: in
     return buf
 
 
-def clone_demos(agent: SACAgent, demos: EpisodeReplay, cfg: Config, rng: np.random.Generator,
+def clone_demos(agent: SACAgent, features: dict, cfg: Config, rng: np.random.Generator,
                 log: Callable) -> dict:
-    """The behaviour-cloned start (README, Deviations): x = (s^p, z) of every demo observation once, z by
-    the encoder as Stage I left it (the encoder stays the critic's, Sec. III-C), then cfg.ft_bc_steps
-    clone steps on batches of cfg.ft_bc_batch of them."""
-    features = agent.demo_features(demos)
+    """The behaviour-cloned start (README, Deviations): cfg.ft_bc_steps clone steps on batches of
+    cfg.ft_bc_batch demo rows of fixed features (`demo_features`: z by the encoder as Stage I left it;
+    the encoder stays the critic's, Sec. III-C)."""
     n = len(features["actions"])
     progress, logs = Progress(cfg.ft_bc_steps, cfg.log_every_s, log, unit="clone step"), {}
     for k in range(1, cfg.ft_bc_steps + 1):
@@ -4607,10 +4633,13 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
                                                     watch, log)
     else:
         Path(metrics_path).unlink(missing_ok=True)
+        features = agent.demo_features(demos) if len(demos) and (cloned or cfg.sac_standardise) else None
+        if features is not None and cfg.sac_standardise:  # the clone's inputs on one scale (README, Deviations)
+            agent.standardise_inputs(features["x"])
         if cloned:  # the warm start (README, Deviations)
             log(f"[stage II] behaviour-cloned start: {cfg.ft_bc_steps} steps on {len(demos)} demonstrations "
                 f"({demos.n_transitions} transitions){', then no RL' if ablation == 'bc' else ''}")
-            logs = clone_demos(agent, demos, cfg, rngs[0], log)
+            logs = clone_demos(agent, features, cfg, rngs[0], log)
     progress = Progress(steps, cfg.log_every_s, log, start=step)
     boundary = stage2_checkpoint(kind, cfg, agent, online, rngs, step, episode, logs, recent)
     save_checkpoint(ckpt_path, boundary)  # the first file in out_dir: save_checkpoint makes the directory

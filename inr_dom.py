@@ -3638,7 +3638,8 @@ def leave_one_out(cfg: Config, band_types=BAND_TYPES, held_out=None, steps: int 
 # - Keys are searched in a sample of B embedded fresh by the key encoder (README, Deviations), drawn from
 #   their own generator so the -cl ablation sees the same RL batches; InfoNCE steps after SAC (CURL).
 # - Sec. IV-B's RLPD option: half of each batch from demonstrations (`sample_mixed`; `--set ft_demos=0` off).
-#   Two additions, RLPD's LayerNorm Q heads and a TD3+BC term on the demo rows (README, Deviations).
+#   Three additions: RLPD's LayerNorm Q heads, a TD3+BC term on the demo rows and inputs standardised by the
+#   demos' statistics (README, Deviations).
 
 # ----------------------------------------------------------------------------
 # Dynamic time warping and InfoNCE

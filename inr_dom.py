@@ -3981,18 +3981,21 @@ def embed_mean(encoder: nn.Module, points: torch.Tensor) -> torch.Tensor:
 
 
 class Standardise(nn.Module):
-    """x -> (x - mean) / std with fixed statistics, buffers of the state dict: the identity until `fit`."""
+    """x -> (x - mean) / std with fixed statistics, buffers of the state dict: the identity until `fit`.
+    A feature the demos hold constant is only centred: it tells the clone nothing, and scaled up, its
+    online change (a turn the expert never made) would swamp x."""
 
     def __init__(self, dim: int, floor: float = 1e-2):
         super().__init__()
-        self.floor = floor  # a feature the demos hold (nearly) constant is not blown up online
+        self.floor = floor  # below it a feature counts as constant in the demos
         self.register_buffer("mean", torch.zeros(dim))
         self.register_buffer("std", torch.ones(dim))
 
     @torch.no_grad()
     def fit(self, x: np.ndarray) -> None:  # (T, in_dim), in float64: the same statistics at any thread count
+        std = x.std(0)
         self.mean.copy_(torch.as_tensor(x.mean(0)))
-        self.std.copy_(torch.as_tensor(np.maximum(x.std(0), self.floor)))
+        self.std.copy_(torch.as_tensor(np.where(std < self.floor, 1.0, std)))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self.mean) / self.std

@@ -2242,18 +2242,21 @@ def test_layer_norm_q_heads_normalise_each_hidden_layer_before_its_relu():
     assert not any(isinstance(layer, nn.LayerNorm) for layer in m.TwinQ(3, 2, CFG.replace(sac_critic_layer_norm=False)).q1)
 
 def test_actor_and_q_heads_see_x_standardised_by_the_statistics_they_were_fitted_to():
-    """Fitted to features of mixed scales (one column constant), each net's first layer sees (x - mean) / std by hand
-    (the floored std leaves the constant column at 0); unfitted, x itself."""
+    """Fitted to features of mixed scales (one column constant), each net's first layer sees (x - mean) / std by hand,
+    the constant column only centred (moved by 0.3 after the fit, it reads 0.3, not 30); unfitted, x itself."""
     agent, g = m.SACAgent(3, 2, CFG.replace(sac_hidden=(16,)), None, seed=0), torch.Generator().manual_seed(0)
     x = torch.randn(50, 3, generator=g) * torch.tensor([0.05, 1.0, 0.0]) + torch.tensor([0.1, -2.0, 0.5])  # (T, 3)
     a = torch.rand(50, 2, generator=g)
     torch.testing.assert_close(agent.actor(x)[0], agent.actor.net(x).chunk(2, -1)[0])
     agent.standardise_inputs(x)
-    h = ((x.double() - x.double().mean(0)) / x.double().std(0, unbiased=False).clamp(min=1e-2)).float()
+    std = x.double().std(0, unbiased=False)
+    h = ((x.double() - x.double().mean(0)) / torch.where(std < 1e-2, 1.0, std)).float()
     torch.testing.assert_close(agent.actor(x)[0], agent.actor.net(h).chunk(2, -1)[0])
     for heads in (agent.critic, agent.critic_target):
         torch.testing.assert_close(heads(x, a)[0], heads.q1(torch.cat([h, a], -1)).squeeze(-1))
     assert h[:, 2].abs().max() == 0 and h[:, :2].mean(0).abs().max() < 1e-5 and (h[:, :2].std(0, unbiased=False) - 1).abs().max() < 1e-5
+    moved = x + torch.tensor([0.0, 0.0, 0.3])
+    torch.testing.assert_close(agent.actor.inputs(moved)[:, 2], torch.full((50,), 0.3))
 
 def encoder_agent(seed=0, vae=False, **overrides):
     cfg = m.Config().replace(n_z=8, sac_hidden=(32, 32), cl_batch=16, cl_negatives=4, cl_top_m=2, **overrides)
@@ -2548,7 +2551,7 @@ def test_the_bc_row_is_inr_doms_start_bit_for_bit_and_the_privileged_row_sees_th
     x = np.concatenate([np.c_[d["proprio"], d["state"]][:-1] for d in m.load_or_collect_demos("installation", cfg, quiet)])
     for net in ("actor", "critic", "critic_target"):  # each standardised by the demos' statistics, by hand
         torch.testing.assert_close(modules[net]["inputs.mean"], torch.as_tensor(x.astype(np.float64).mean(0)).float())
-        torch.testing.assert_close(modules[net]["inputs.std"], torch.as_tensor(np.maximum(x.std(0), 1e-2)).float())
+        torch.testing.assert_close(modules[net]["inputs.std"], torch.as_tensor(np.where(x.std(0) < 1e-2, 1, x.std(0))).float())
     assert any("behaviour-cloned start: 4 steps on 2 demonstrations" in line for line in logs)
 
     def interrupted(self, action):

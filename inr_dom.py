@@ -4454,7 +4454,8 @@ class DemoWatch:
         t = agent._tensors(self.batch)
         x = agent._features(t["proprio"], t["points"], agent.encoder)
         q = torch.min(*agent.critic(x, t["actions"])).cpu().numpy()
-        z = F.normalize(torch.as_tensor(agent.key_embeddings(self.batch["points"])), dim=-1).numpy()
+        z = torch.as_tensor(agent.key_embeddings(self.batch["points"])).double()  # float64: 1 - cos of a slow drift
+        z = F.normalize(z, dim=-1).numpy()
         drift = float("nan") if self.previous is None else float(1.0 - (z * self.previous).sum(1).mean())
         self.previous = z
         return {"q_demo": float(q.mean()), "mc_demo": float(self.mc.mean()), "key_drift": drift}

@@ -242,6 +242,7 @@ class StageII:  # Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A)
     sac_critic_layer_norm: bool = True  # RLPD's LayerNorm after each hidden layer of the Q heads (README)
     sac_standardise: bool = True  # actor and Q heads see x standardised by the demos' mean and std (README)
     sac_bc_weight: float = 100.0  # BC on demo rows x mean |Q| (TD3+BC's 1 / alpha at alpha 0.01; README); 0 = off
+    sac_anchor: bool = True  # online rows clone the cloned start, read by its own encoder (BRAC-like prior; README)
     sac_gamma: float = 0.99  # discount factor
     sac_tau: float = 0.005  # Polyak rate of the target Q heads
     sac_lr_critic: float = 3e-4  # Adam learning rate of the Q heads
@@ -268,6 +269,7 @@ class StageII:  # Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A)
     ft_demo_seed: int = 50_000  # first seed of the demonstration episodes
     ft_bc_steps: int = 20_000  # behaviour-cloned start: steps on the demos before acting (0: warm-up)
     ft_bc_batch: int = 256  # demo transitions per clone step (fixed features: cheap)
+    ft_bc_lr: float = 3e-4  # the actor's Adam rate in the cloned start (online: sac_lr_actor)
     ft_actor_delay: int = 1_000  # after a cloned start, online updates in which the actor only clones (README)
     privileged_nodes: int = 16  # the privileged row's state: centres resampled along the band
 
@@ -338,7 +340,7 @@ ENCODER_SHAPE = section_fields(Encoder, Frame)
 STAGE1_FIXED = DATA_FIELDS | ENCODER_SHAPE | {"hyper_hidden", "hyper_layers", "siren_width", "siren_layers",
                                               "siren_omega", "seed"}
 STAGE2_FIXED = section_fields(Simulator, Gripper, Camera, Tasks) | ENCODER_SHAPE | {
-    "sac_hidden", "sac_critic_layer_norm", "sac_standardise", "privileged_nodes", "ft_demos", "ft_demo_seed", "seed"}
+    "sac_hidden", "sac_critic_layer_norm", "sac_standardise", "sac_anchor", "privileged_nodes", "ft_demos", "ft_demo_seed", "seed"}
 
 
 def available_cores() -> int:
@@ -4078,6 +4080,8 @@ class SACAgent:
         self.generator = torch.Generator().manual_seed(seed)  # on the CPU: a checkpoint loads on any device
         self.n_updates = 0
         self.clone_only_updates = 0  # the first updates in which the actor only clones (fine_tune sets it)
+        self.anchor: Actor | None = None  # frozen copies of the cloned start's actor and encoder (fine_tune
+        self.anchor_encoder: nn.Module | None = None  # sets them; sac_anchor)
 
     def tensor(self, a) -> torch.Tensor:
         """An array as a float32 tensor on the agent's device."""
@@ -4148,9 +4152,9 @@ class SACAgent:
 
     def actor_loss(self, proprio: torch.Tensor, z: torch.Tensor | None, demo_actions: torch.Tensor | None = None,
                    demo: torch.Tensor | None = None, clone_only: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
-        """E[alpha log pi - min Q] on a detached z, plus on demonstration rows (demo = 1) TD3+BC's
-        sac_bc_weight x mean|Q| x mean_A (tanh(mean) - a_demo)^2 (README, Deviations); clone_only:
-        that mean squared error alone."""
+        """E[alpha log pi - min Q] on a detached z, plus on the rows of weight demo > 0 TD3+BC's
+        sac_bc_weight x mean|Q| x mean_A (tanh(mean) - target)^2 (README, Deviations); targets: the
+        demo actions, or `bc_targets`; clone_only: that mean squared error alone."""
         x = proprio if z is None else torch.cat([proprio, z.detach()], dim=-1)
         a, logp = self.actor.sample(x, self.generator)
         q = torch.min(*self.critic(x, a))
@@ -4201,6 +4205,17 @@ class SACAgent:
         self.actor_opt.step()
         return {"critic_loss": critic_loss.item(), "bc_loss": bc.item()}
 
+    @torch.no_grad()
+    def bc_targets(self, t: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each row's BC target and weight: the demo action on demo rows and, with an anchor, the cloned
+        start's action on online rows, read by its own encoder so the online encoder's drift is undone
+        (README, Deviations). (B, A), (B,)"""
+        if self.anchor is None or "demo" not in t:
+            return t["actions"], t.get("demo")
+        x = self._features(t["proprio"], t.get("points"), self.anchor_encoder)
+        anchor = torch.tanh(self.anchor(x)[0])
+        return torch.where(t["demo"][:, None] > 0, t["actions"], anchor), torch.ones_like(t["demo"])
+
     def contrastive_loss(self, cb: dict) -> torch.Tensor:
         """InfoNCE (Eq. 6): queries by the online encoder; the keys came from the key encoder."""
         query, z_pos, z_neg = self.tensor(cb["query"]), self.tensor(cb["positive_z"]), self.tensor(cb["negative_z"])
@@ -4223,7 +4238,7 @@ class SACAgent:
             logs["grad_rl"] = self._encoder_grad_norm()
         self.critic_opt.step()
 
-        actor_loss, logp = self.actor_loss(t["proprio"], z, t["actions"], t.get("demo"),
+        actor_loss, logp = self.actor_loss(t["proprio"], z, *self.bc_targets(t),
                                            clone_only=self.n_updates < self.clone_only_updates)
         self.actor_opt.zero_grad()
         actor_loss.backward()
@@ -4413,6 +4428,8 @@ def load_checkpoint(path: str, cfg: Config, kind: str, run: dict | None = None) 
 
 def agent_state(agent: SACAgent) -> dict:
     modules = {"actor": agent.actor, "critic": agent.critic, "critic_target": agent.critic_target}
+    if agent.anchor is not None:
+        modules.update(anchor=agent.anchor, **({"anchor_encoder": agent.anchor_encoder} if agent.has_encoder else {}))
     if agent.has_encoder:
         modules.update(encoder=agent.encoder, encoder_target=agent.encoder_target)
     return {"modules": {k: v.state_dict() for k, v in modules.items()},
@@ -4440,13 +4457,17 @@ def mean_logs(logs: list[dict]) -> dict:
 
 
 class DemoWatch:
-    """Per-episode diagnostics on fixed demo transitions: online Q beside the Monte-Carlo return, and
-    the key encoder's drift since the last call, 1 - cos (README, Deviations "Keys")."""
+    """Per-episode diagnostics on fixed demo transitions: online Q beside the Monte-Carlo return; the
+    actor's mean |tanh(mean) - a_demo|; the online z's move since Stage II's start in the heads'
+    standardised units, as a shift shared by all rows and a spread across them (median over z's
+    dimensions; README, Results); and the key encoder's drift since the last call, 1 - cos."""
 
-    def __init__(self, demos: EpisodeReplay, cfg: Config, n: int = 64):
+    @torch.no_grad()
+    def __init__(self, demos: EpisodeReplay, cfg: Config, agent: SACAgent, n: int = 64):
         idx = np.random.default_rng([cfg.seed, 2]).integers(demos.n_transitions, size=n)
         mc = np.concatenate([discounted_returns(e["rewards"], cfg.sac_gamma) for e in demos.episodes])
         self.batch, self.mc = demos.transitions(idx), mc[idx]
+        self.start_z = agent._z(agent.encoder, agent.tensor(self.batch["points"]))  # (n, N_z): before any update
         self.previous = None
 
     @torch.no_grad()
@@ -4454,11 +4475,15 @@ class DemoWatch:
         t = agent._tensors(self.batch)
         x = agent._features(t["proprio"], t["points"], agent.encoder)
         q = torch.min(*agent.critic(x, t["actions"])).cpu().numpy()
+        error = (torch.tanh(agent.actor(x)[0]) - t["actions"]).abs().mean().item()
+        move = (x[:, agent.proprio_dim:] - self.start_z) / agent.actor.inputs.std[agent.proprio_dim:]  # (n, N_z)
         z = torch.as_tensor(agent.key_embeddings(self.batch["points"])).double()  # float64: 1 - cos of a slow drift
         z = F.normalize(z, dim=-1).numpy()
         drift = float("nan") if self.previous is None else float(1.0 - (z * self.previous).sum(1).mean())
         self.previous = z
-        return {"q_demo": float(q.mean()), "mc_demo": float(self.mc.mean()), "key_drift": drift}
+        return {"q_demo": float(q.mean()), "mc_demo": float(self.mc.mean()), "demo_action_error": error,
+                "z_shift": move.mean(0).abs().median().item(), "z_spread": move.std(0).median().item(),
+                "key_drift": drift}
 
 
 def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
@@ -4473,9 +4498,9 @@ def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
 def check_stage2_config(cfg: Config) -> None:
     """ValueError naming a Stage II field out of its range."""
     if min(cfg.ft_steps, cfg.ft_eval_episodes, cfg.sac_utd_ratio, cfg.ft_bc_batch) < 1 \
-            or min(cfg.ft_demos, cfg.ft_bc_steps, cfg.ft_actor_delay) < 0:
+            or min(cfg.ft_demos, cfg.ft_bc_steps, cfg.ft_actor_delay, cfg.ft_bc_lr) < 0:
         raise ValueError("ft_steps, ft_eval_episodes, sac_utd_ratio and ft_bc_batch must be >= 1, ft_demos, "
-                         "ft_bc_steps and ft_actor_delay >= 0")
+                         "ft_bc_steps, ft_actor_delay and ft_bc_lr >= 0")
     if cfg.checkpoint_every_episodes < 1 or cfg.max_episode_steps < 1 or not cfg.sac_hidden or min(cfg.sac_hidden) < 1:
         raise ValueError("checkpoint_every_episodes and max_episode_steps must be >= 1, sac_hidden non-empty and >= 1")
     if min(cfg.cl_batch, cfg.cl_negatives, cfg.cl_top_m, cfg.cl_episodes) < 1 or cfg.cl_frames < 2 \
@@ -4511,12 +4536,19 @@ def clone_demos(agent: SACAgent, features: dict, cfg: Config, rng: np.random.Gen
     the encoder stays the critic's, Sec. III-C)."""
     n = len(features["actions"])
     progress, logs = Progress(cfg.ft_bc_steps, cfg.log_every_s, log, unit="clone step"), {}
+    set_lr(agent.actor_opt, cfg.ft_bc_lr)
     for k in range(1, cfg.ft_bc_steps + 1):
         idx = torch.as_tensor(rng.integers(n, size=cfg.ft_bc_batch), device=agent.device)
         logs = agent.clone_step({key: v[idx] for key, v in features.items()})
         progress(k, **logs)
     progress(cfg.ft_bc_steps, force=True, **logs)
+    set_lr(agent.actor_opt, cfg.sac_lr_actor)  # online, RLPD's half batch of demo rows is noisier (README)
     return logs
+
+
+def set_lr(optimiser: torch.optim.Optimizer, lr: float) -> None:
+    for group in optimiser.param_groups:
+        group["lr"] = lr
 
 
 def stage2_learner(task: str, cfg: Config, ablation: str, encoder_state: dict | None, log: Callable):
@@ -4625,9 +4657,12 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
     env, view, agent, online, demos = stage2_learner(task, cfg, ablation, encoder_state, log)
     rngs = (np.random.default_rng(cfg.seed),  # clone batches, warm-up actions and RL batches
             np.random.default_rng([cfg.seed, 1]))  # key assignment only: -cl sees the same RL batches
-    watch = DemoWatch(demos, cfg) if len(demos) and ablation != "privileged" else None
+    watch = DemoWatch(demos, cfg, agent) if len(demos) and ablation != "privileged" else None
     cloned = bool(cfg.ft_bc_steps and len(demos))
     agent.clone_only_updates = cfg.ft_actor_delay if cloned else 0  # the critic first learns online data
+    if cloned and cfg.sac_anchor:  # the actor's weights: the clone's, after clone_demos or from the checkpoint
+        agent.anchor = copy.deepcopy(agent.actor).requires_grad_(False)
+        agent.anchor_encoder = copy.deepcopy(agent.encoder).requires_grad_(False) if agent.has_encoder else None
     steps, warmup = cell_steps(ablation, cfg), 0 if cloned else cfg.ft_warmup  # a cloned actor acts at once
     use_cl = ablation in ("none", "no-pretrain")  # InfoNCE on DTW-assigned keys (Sec. III-C)
     step, episode, logs, recent = 0, 0, {}, []  # recent: (success, return, grasped) of each training episode
@@ -4645,6 +4680,8 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
             log(f"[stage II] behaviour-cloned start: {cfg.ft_bc_steps} steps on {len(demos)} demonstrations "
                 f"({demos.n_transitions} transitions){', then no RL' if ablation == 'bc' else ''}")
             logs = clone_demos(agent, features, cfg, rngs[0], log)
+            if agent.anchor is not None:
+                agent.anchor.load_state_dict(agent.actor.state_dict())
     progress = Progress(steps, cfg.log_every_s, log, start=step)
     boundary = stage2_checkpoint(kind, cfg, agent, online, rngs, step, episode, logs, recent)
     save_checkpoint(ckpt_path, boundary)  # the first file in out_dir: save_checkpoint makes the directory

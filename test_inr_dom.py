@@ -2389,6 +2389,42 @@ def test_bc_term_matches_hand_computation_on_demo_rows():
     clone_only, _ = agent.actor_loss(x, None, a_demo, demo, clone_only=True)
     assert clone_only.item() == pytest.approx(err[demo > 0].mean().item(), rel=1e-6)  # no Q, no entropy
 
+def test_anchored_bc_targets_are_the_clones_action_by_its_own_encoder_on_online_rows():
+    """With an anchor (actor and encoder other than the online ones), demo rows keep a_demo and online rows take
+    tanh(mean) of the anchor actor on z of the anchor encoder, every row weighted 1; update() trains on them and the
+    anchor takes no gradient."""
+    rng = np.random.default_rng(21)
+    buf, _ = filled_buffer(rng, 3)
+    agent, _ = encoder_agent(sac_bc_weight=0.7)
+    agent.anchor = perturbed(copy.deepcopy(agent.actor), 6).requires_grad_(False)
+    agent.anchor_encoder = perturbed(copy.deepcopy(agent.encoder), 7, scale=1.0).requires_grad_(False)
+    batch = m.sample_mixed(buf, buf, 8, rng, 0.5)
+    t = agent._tensors(batch)
+    targets, weight = agent.bc_targets(t)
+    with torch.no_grad():
+        by = {name: torch.tanh(agent.anchor(agent._features(t["proprio"], t["points"], enc))[0])
+              for name, enc in (("anchor", agent.anchor_encoder), ("online", agent.encoder))}
+    online = t["demo"] == 0
+    assert online.any() and (~online).any() and torch.equal(weight, torch.ones(8))
+    torch.testing.assert_close(targets[~online], t["actions"][~online])
+    torch.testing.assert_close(targets[online], by["anchor"][online])
+    assert (by["online"] - by["anchor"])[online].abs().max() > 0.05  # the online encoder's z would give another target
+    agent.anchor, agent.anchor_encoder = None, None
+    torch.testing.assert_close(agent.bc_targets(t)[0], t["actions"])  # no anchor: demo rows only, as before
+    torch.testing.assert_close(agent.bc_targets(t)[1], t["demo"])
+
+def test_an_update_leaves_the_anchor_untouched():
+    rng = np.random.default_rng(22)
+    buf, _ = filled_buffer(rng, 3)
+    agent, _ = encoder_agent()
+    agent.anchor = copy.deepcopy(agent.actor).requires_grad_(False)
+    agent.anchor_encoder = copy.deepcopy(agent.encoder).requires_grad_(False)
+    before = [copy.deepcopy(n.state_dict()) for n in (agent.anchor, agent.anchor_encoder)]
+    agent.update(m.sample_mixed(buf, buf, 8, rng, 0.5))
+    for net, sd in zip((agent.anchor, agent.anchor_encoder), before):
+        assert all(torch.equal(v, net.state_dict()[k]) for k, v in sd.items())
+    assert not all(torch.equal(v, agent.actor.state_dict()[k]) for k, v in before[0].items())  # the actor moved
+
 def test_the_actor_only_clones_in_its_first_updates(monkeypatch):
     """update() asks actor_loss for the clone-only loss while n_updates < clone_only_updates, then SAC's."""
     rng = np.random.default_rng(3)
@@ -2565,6 +2601,8 @@ def test_the_bc_row_is_inr_doms_start_bit_for_bit_and_the_privileged_row_sees_th
     assert none["actor"]["net.0.weight"].shape == bc["actor"]["net.0.weight"].shape
     for net in ("actor", "critic", "critic_target", "encoder"):
         assert all(torch.equal(bc[net][k], v) for k, v in none[net].items()), net
+    assert all(torch.equal(bc["actor"][k], v) for k, v in none["anchor"].items())  # the anchor: the clone, not an init
+    assert all(torch.equal(none["anchor_encoder"][f"phi.{k}"], v) for k, v in state.items())  # and Stage I's encoder
     with pytest.raises(KeyboardInterrupt):
         m.fine_tune("installation", cfg.replace(sac_standardise=False), "none", str(tmp_path / "raw"), encoder_state=state,
                     log=quiet)
@@ -2572,6 +2610,22 @@ def test_the_bc_row_is_inr_doms_start_bit_for_bit_and_the_privileged_row_sees_th
     assert not bc["actor"]["inputs.mean"].eq(0).all() and raw["inputs.mean"].eq(0).all() and raw["inputs.std"].eq(1).all()
     runs = m.probe_runs("installation", cfg, str(tmp_path), quiet)  # the probe reads the clouds of encoder rows only
     assert "untouched" not in runs["SAC on the true state (reference)"]
+
+def test_the_actor_clones_at_ft_bc_lr_and_fine_tunes_at_sac_lr_actor(tmp_path, monkeypatch, quick_demos):
+    """Two distinguishable rates: every clone step sees ft_bc_lr, every online update sac_lr_actor."""
+    cfg, seen = short_cfg(ft_steps=30, ft_demos=2, ft_bc_lr=1e-3, sac_lr_actor=2e-5), {"clone_step": [], "update": []}
+    def recording(real, lrs):
+        def method(self, *a):
+            lrs.append(self.actor_opt.param_groups[0]["lr"])
+            return real(self, *a)
+        return method
+    for name, lrs in seen.items():
+        monkeypatch.setattr(m.SACAgent, name, recording(getattr(m.SACAgent, name), lrs))
+    m.fine_tune("installation", cfg, "no-contrastive", str(tmp_path), encoder_state=m.PointNetVAE(cfg).state_dict(),
+                log=quiet)
+    assert set(seen["clone_step"]) == {1e-3} and set(seen["update"]) == {2e-5} and len(seen["update"]) == 10  # after the first episode
+    with pytest.raises(ValueError, match="ft_bc_lr"):
+        m.fine_tune("installation", cfg.replace(ft_bc_lr=-1.0), "none", str(tmp_path / "bad"), log=quiet)
 
 def test_training_episodes_log_whether_they_grasped_the_band(tmp_path, monkeypatch, quick_demos):
     """By an agent acting as the expert does (it grasps within 20 steps) and one closing its jaws on nothing."""
@@ -2643,7 +2697,31 @@ def test_contrastive_and_no_contrastive_runs_see_the_same_rl_batches_and_log_key
     last = lines[-1]
     assert last["grad_ratio"] > 0 and last["grad_rl"] > 0 and last["grad_nce"] > 0  # episode means: InfoNCE ran
     assert np.isfinite(last["q_demo"]) and np.isfinite(last["mc_demo"]) and last["mc_demo"] <= 100
+    assert last["z_shift"] > 0 and last["z_spread"] > 0 and 0 < last["demo_action_error"] <= 2  # the encoder moved
     np.testing.assert_allclose(m.discounted_returns(np.array([1.0, 0.0, 2.0]), 0.5), [1.5, 1.0, 2.0])  # MC return
+
+def test_demo_watch_splits_the_encoders_move_into_a_shared_shift_and_a_spread_in_the_heads_units():
+    """An encoder whose output moves by c in every row shifts by median |c / std| and spreads 0; perturbed weights
+    spread; the action error is the actor's mean |tanh(mean) - a_demo| on the watched rows, by hand."""
+    rng = np.random.default_rng(23)
+    buf, _ = filled_buffer(rng, 3)
+    agent, cfg = encoder_agent()
+    watch = m.DemoWatch(buf, cfg, agent, n=16)
+    std = torch.linspace(0.5, 2.0, 8)
+    agent.actor.inputs.std[14:] = std
+    first = watch(agent)
+    assert first["z_shift"] == 0 and first["z_spread"] == 0
+    c = torch.linspace(-0.4, 0.6, 8)
+    with torch.no_grad():
+        agent.encoder.head.bias.add_(c)
+    moved = watch(agent)
+    assert moved["z_shift"] == pytest.approx((c / std).abs().median().item(), rel=1e-5) and moved["z_spread"] < 1e-6
+    perturbed(agent.encoder.point_mlp, 8)
+    assert watch(agent)["z_spread"] > 0.01
+    t = agent._tensors(watch.batch)
+    with torch.no_grad():
+        a = torch.tanh(agent.actor(agent._features(t["proprio"], t["points"], agent.encoder))[0])
+    assert watch(agent)["demo_action_error"] == pytest.approx((a - t["actions"]).abs().mean().item(), rel=1e-6)
 
 def test_fields_fine_tune_takes_as_given_are_checked_before_it_starts(tmp_path):
     """ema_update, info_nce, EpisodeReplay and sample_mixed do not check these: fine_tune does, before it starts."""

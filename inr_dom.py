@@ -247,7 +247,7 @@ class StageII:  # Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A)
     sac_tau: float = 0.005  # Polyak rate of the target Q heads
     sac_lr_critic: float = 3e-4  # Adam learning rate of the Q heads
     sac_lr_encoder: float = 3e-6  # Adam rate of the encoder in its critic and InfoNCE steps: fine-tuned slower (README)
-    sac_lr_actor: float = 3e-4  # Adam learning rate of the actor
+    sac_lr_actor: float = 3e-5  # Adam rate of the actor online: RLPD's half batch of demo rows is noisier (README)
     sac_lr_alpha: float = 3e-4  # Adam learning rate of log(alpha)
     sac_init_alpha: float = 1e-3  # initial entropy temperature alpha: small beside Eq. (5)'s 100 (README)
     sac_log_std_min: float = -5.0  # lower bound of the actor's log standard deviation
@@ -4542,7 +4542,7 @@ def clone_demos(agent: SACAgent, features: dict, cfg: Config, rng: np.random.Gen
         logs = agent.clone_step({key: v[idx] for key, v in features.items()})
         progress(k, **logs)
     progress(cfg.ft_bc_steps, force=True, **logs)
-    set_lr(agent.actor_opt, cfg.sac_lr_actor)  # online, RLPD's half batch of demo rows is noisier (README)
+    set_lr(agent.actor_opt, cfg.sac_lr_actor)
     return logs
 
 

@@ -2205,7 +2205,7 @@ def rollout_final_distance(policy, seed, n_episodes=20):
     return float(np.mean(dists))
 
 def test_sac_solves_point_mass():
-    cfg = m.Config().replace(sac_hidden=(64, 64), sac_batch_size=64, sac_init_alpha=0.1)  # from scratch: CURL's alpha
+    cfg = m.Config().replace(sac_hidden=(64, 64), sac_batch_size=64, sac_init_alpha=0.1, sac_lr_actor=3e-4)  # from scratch
     agent, env, rng = m.SACAgent(2, 2, cfg, encoder_factory=None, seed=0), PointMass(0), np.random.default_rng(0)
     buf, steps, warmup, first_logs, logs = m.EpisodeReplay(1000, 2, 2, None), 0, 200, None, None
     while steps < 1500:  # long enough for the default critic
@@ -2451,6 +2451,7 @@ def linear_demos(rng, n=8, length=20, proprio_dim=3):
 def clone_batches(agent, demos, rng, steps, batch=64):
     """`steps` clone steps on random batches of the demos' fixed features; the last step's logs."""
     f = agent.demo_features(demos)
+    m.set_lr(agent.actor_opt, agent.cfg.ft_bc_lr)  # as clone_demos does
     for _ in range(steps):
         idx = torch.as_tensor(rng.integers(len(f["actions"]), size=batch))
         logs = agent.clone_step({k: v[idx] for k, v in f.items()})

@@ -4460,7 +4460,8 @@ class DemoWatch:
     """Per-episode diagnostics on fixed demo transitions: online Q beside the Monte-Carlo return; the
     actor's mean |tanh(mean) - a_demo|; the online z's move since Stage II's start in the heads'
     standardised units, as a shift shared by all rows and a spread across them (median over z's
-    dimensions; README, Results); and the key encoder's drift since the last call, 1 - cos."""
+    dimensions), and the mean cosine between two rows' z (InfoNCE's view; README, Results); and the
+    key encoder's drift since the last call, 1 - cos."""
 
     @torch.no_grad()
     def __init__(self, demos: EpisodeReplay, cfg: Config, agent: SACAgent, n: int = 64):
@@ -4477,12 +4478,15 @@ class DemoWatch:
         q = torch.min(*agent.critic(x, t["actions"])).cpu().numpy()
         error = (torch.tanh(agent.actor(x)[0]) - t["actions"]).abs().mean().item()
         move = (x[:, agent.proprio_dim:] - self.start_z) / agent.actor.inputs.std[agent.proprio_dim:]  # (n, N_z)
+        unit = F.normalize(x[:, agent.proprio_dim:].double(), dim=-1)
+        n = len(unit)
+        cos = ((unit.sum(0).pow(2).sum() - n) / (n * (n - 1))).item()  # the off-diagonal mean of unit @ unit.T
         z = torch.as_tensor(agent.key_embeddings(self.batch["points"])).double()  # float64: 1 - cos of a slow drift
         z = F.normalize(z, dim=-1).numpy()
         drift = float("nan") if self.previous is None else float(1.0 - (z * self.previous).sum(1).mean())
         self.previous = z
         return {"q_demo": float(q.mean()), "mc_demo": float(self.mc.mean()), "demo_action_error": error,
-                "z_shift": move.mean(0).abs().median().item(), "z_spread": move.std(0).median().item(),
+                "z_shift": move.mean(0).abs().median().item(), "z_spread": move.std(0).median().item(), "z_cos": cos,
                 "key_drift": drift}
 
 

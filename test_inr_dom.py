@@ -2699,6 +2699,7 @@ def test_contrastive_and_no_contrastive_runs_see_the_same_rl_batches_and_log_key
     assert last["grad_ratio"] > 0 and last["grad_rl"] > 0 and last["grad_nce"] > 0  # episode means: InfoNCE ran
     assert np.isfinite(last["q_demo"]) and np.isfinite(last["mc_demo"]) and last["mc_demo"] <= 100
     assert last["z_shift"] > 0 and last["z_spread"] > 0 and 0 < last["demo_action_error"] <= 2  # the encoder moved
+    assert -1 <= last["z_cos"] <= 1
     np.testing.assert_allclose(m.discounted_returns(np.array([1.0, 0.0, 2.0]), 0.5), [1.5, 1.0, 2.0])  # MC return
 
 def test_demo_watch_splits_the_encoders_move_into_a_shared_shift_and_a_spread_in_the_heads_units():
@@ -2723,6 +2724,9 @@ def test_demo_watch_splits_the_encoders_move_into_a_shared_shift_and_a_spread_in
     with torch.no_grad():
         a = torch.tanh(agent.actor(agent._features(t["proprio"], t["points"], agent.encoder))[0])
     assert watch(agent)["demo_action_error"] == pytest.approx((a - t["actions"]).abs().mean().item(), rel=1e-6)
+    u = F.normalize(agent._z(agent.encoder, t["points"]).double(), dim=-1)
+    pairs = (u @ u.T)[~torch.eye(16, dtype=torch.bool)]  # by brute force: every ordered pair of distinct rows
+    assert watch(agent)["z_cos"] == pytest.approx(pairs.mean().item(), rel=1e-9)
 
 def test_fields_fine_tune_takes_as_given_are_checked_before_it_starts(tmp_path):
     """ema_update, info_nce, EpisodeReplay and sample_mixed do not check these: fine_tune does, before it starts."""

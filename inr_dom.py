@@ -340,7 +340,8 @@ ENCODER_SHAPE = section_fields(Encoder, Frame)
 STAGE1_FIXED = DATA_FIELDS | ENCODER_SHAPE | {"hyper_hidden", "hyper_layers", "siren_width", "siren_layers",
                                               "siren_omega", "seed"}
 STAGE2_FIXED = section_fields(Simulator, Gripper, Camera, Tasks) | ENCODER_SHAPE | {
-    "sac_hidden", "sac_critic_layer_norm", "sac_standardise", "sac_anchor", "privileged_nodes", "ft_demos", "ft_demo_seed", "seed"}
+    "sac_hidden", "sac_critic_layer_norm", "sac_standardise", "sac_anchor", "privileged_nodes", "ft_demos",
+    "ft_demo_seed", "seed"}
 
 
 def available_cores() -> int:
@@ -3640,8 +3641,8 @@ def leave_one_out(cfg: Config, band_types=BAND_TYPES, held_out=None, steps: int 
 # - Keys are searched in a sample of B embedded fresh by the key encoder (README, Deviations), drawn from
 #   their own generator so the -cl ablation sees the same RL batches; InfoNCE steps after SAC (CURL).
 # - Sec. IV-B's RLPD option: half of each batch from demonstrations (`sample_mixed`; `--set ft_demos=0` off).
-#   Three additions: RLPD's LayerNorm Q heads, a TD3+BC term on the demo rows and inputs standardised by the
-#   demos' statistics (README, Deviations).
+#   Four additions: RLPD's LayerNorm Q heads, a TD3+BC term on the demo rows, the same term on online rows
+#   toward the cloned start's action (`bc_targets`), and inputs standardised by the demos' statistics (README).
 
 # ----------------------------------------------------------------------------
 # Dynamic time warping and InfoNCE
@@ -4150,18 +4151,18 @@ class SACAgent:
         q1, q2 = self.critic(x, a)
         return F.mse_loss(q1, y) + F.mse_loss(q2, y)
 
-    def actor_loss(self, proprio: torch.Tensor, z: torch.Tensor | None, demo_actions: torch.Tensor | None = None,
-                   demo: torch.Tensor | None = None, clone_only: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
-        """E[alpha log pi - min Q] on a detached z, plus on the rows of weight demo > 0 TD3+BC's
-        sac_bc_weight x mean|Q| x mean_A (tanh(mean) - target)^2 (README, Deviations); targets: the
-        demo actions, or `bc_targets`; clone_only: that mean squared error alone."""
+    def actor_loss(self, proprio: torch.Tensor, z: torch.Tensor | None, targets: torch.Tensor | None = None,
+                   weight: torch.Tensor | None = None, clone_only: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """E[alpha log pi - min Q] on a detached z, plus TD3+BC's sac_bc_weight x mean|Q| x the
+        weighted mean over rows of mean_A (tanh(mean) - target)^2 (README, Deviations); targets and
+        weight: the demo actions and the demo column, or `bc_targets`; clone_only: that error alone."""
         x = proprio if z is None else torch.cat([proprio, z.detach()], dim=-1)
         a, logp = self.actor.sample(x, self.generator)
         q = torch.min(*self.critic(x, a))
         loss = (self.alpha * logp - q).mean()
-        if demo is not None and (self.cfg.sac_bc_weight > 0 or clone_only) and demo.sum() > 0:
-            error = (torch.tanh(self.actor(x)[0]) - demo_actions).pow(2).mean(-1)  # (B,) TD3+BC's mse
-            bc = (error * demo).sum() / demo.sum()
+        if weight is not None and (self.cfg.sac_bc_weight > 0 or clone_only) and weight.sum() > 0:
+            error = (torch.tanh(self.actor(x)[0]) - targets).pow(2).mean(-1)  # (B,) TD3+BC's mse
+            bc = (error * weight).sum() / weight.sum()
             loss = bc if clone_only else loss + self.cfg.sac_bc_weight * q.abs().mean().detach() * bc
         return loss, logp
 
@@ -4551,6 +4552,7 @@ def clone_demos(agent: SACAgent, features: dict, cfg: Config, rng: np.random.Gen
 
 
 def set_lr(optimiser: torch.optim.Optimizer, lr: float) -> None:
+    """Every parameter group's rate (Adam's moments carry over)."""
     for group in optimiser.param_groups:
         group["lr"] = lr
 

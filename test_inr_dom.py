@@ -2787,6 +2787,7 @@ def test_interrupted_and_resumed_fine_tuning_equals_uninterrupted_and_a_larger_b
     assert any("interrupted: checkpoint saved" in line for line in logs)
     assert m.fine_tune("sealing", cfg, "no-pretrain", str(tmp_path / "cut"), resume=True, log=quiet) == ref
     a, b = (torch.load(tmp_path / d / "checkpoint.pt", weights_only=False)["agent"]["modules"] for d in ("ref", "cut"))
+    assert {"anchor", "anchor_encoder"} <= a.keys()  # the cloned start's anchor is part of what a resume restores
     assert all(torch.equal(a[name][k], b[name][k]) for name in a for k in a[name])
     assert (tmp_path / "ref" / "metrics.jsonl").read_text() == (tmp_path / "cut" / "metrics.jsonl").read_text()
     more = m.fine_tune("sealing", cfg.replace(ft_steps=80), "no-pretrain", str(tmp_path / "ref"), resume=True,

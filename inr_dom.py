@@ -4206,6 +4206,11 @@ class SACAgent:
         self.actor_opt.step()
         return {"critic_loss": critic_loss.item(), "bc_loss": bc.item()}
 
+    def make_anchor(self) -> None:
+        """Frozen copies of actor and encoder as they are now: `bc_targets`' anchor (sac_anchor)."""
+        self.anchor = copy.deepcopy(self.actor).requires_grad_(False)
+        self.anchor_encoder = copy.deepcopy(self.encoder).requires_grad_(False) if self.has_encoder else None
+
     @torch.no_grad()
     def bc_targets(self, t: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """Each row's BC target and weight: the demo action on demo rows and, with an anchor, the cloned
@@ -4441,6 +4446,11 @@ def agent_state(agent: SACAgent) -> dict:
 
 
 def load_agent_state(agent: SACAgent, state: dict) -> None:
+    """The agent as `agent_state` left it; the checkpoint says whether its run had an anchor (a resume
+    may change ft_bc_steps, not whether the run it continues was cloned)."""
+    agent.anchor = agent.anchor_encoder = None
+    if "anchor" in state["modules"]:
+        agent.make_anchor()  # its weights follow from the checkpoint
     for k, sd in state["modules"].items():
         getattr(agent, k).load_state_dict(sd)
     for k, sd in state["optims"].items():
@@ -4666,9 +4676,6 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
     watch = DemoWatch(demos, cfg, agent) if len(demos) and ablation != "privileged" else None
     cloned = bool(cfg.ft_bc_steps and len(demos))
     agent.clone_only_updates = cfg.ft_actor_delay if cloned else 0  # the critic first learns online data
-    if cloned and cfg.sac_anchor:  # the actor's weights: the clone's, after clone_demos or from the checkpoint
-        agent.anchor = copy.deepcopy(agent.actor).requires_grad_(False)
-        agent.anchor_encoder = copy.deepcopy(agent.encoder).requires_grad_(False) if agent.has_encoder else None
     steps, warmup = cell_steps(ablation, cfg), 0 if cloned else cfg.ft_warmup  # a cloned actor acts at once
     use_cl = ablation in ("none", "no-pretrain")  # InfoNCE on DTW-assigned keys (Sec. III-C)
     step, episode, logs, recent = 0, 0, {}, []  # recent: (success, return, grasped) of each training episode
@@ -4686,8 +4693,8 @@ def fine_tune(task: str, cfg: Config, ablation: str = "none", out_dir: str = "ru
             log(f"[stage II] behaviour-cloned start: {cfg.ft_bc_steps} steps on {len(demos)} demonstrations "
                 f"({demos.n_transitions} transitions){', then no RL' if ablation == 'bc' else ''}")
             logs = clone_demos(agent, features, cfg, rngs[0], log)
-            if agent.anchor is not None:
-                agent.anchor.load_state_dict(agent.actor.state_dict())
+            if cfg.sac_anchor:
+                agent.make_anchor()  # the clone, on the encoder it was cloned on
     progress = Progress(steps, cfg.log_every_s, log, start=step)
     boundary = stage2_checkpoint(kind, cfg, agent, online, rngs, step, episode, logs, recent)
     save_checkpoint(ckpt_path, boundary)  # the first file in out_dir: save_checkpoint makes the directory

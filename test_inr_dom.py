@@ -2417,8 +2417,7 @@ def test_an_update_leaves_the_anchor_untouched():
     rng = np.random.default_rng(22)
     buf, _ = filled_buffer(rng, 3)
     agent, _ = encoder_agent()
-    agent.anchor = copy.deepcopy(agent.actor).requires_grad_(False)
-    agent.anchor_encoder = copy.deepcopy(agent.encoder).requires_grad_(False)
+    agent.make_anchor()
     before = [copy.deepcopy(n.state_dict()) for n in (agent.anchor, agent.anchor_encoder)]
     agent.update(m.sample_mixed(buf, buf, 8, rng, 0.5))
     for net, sd in zip((agent.anchor, agent.anchor_encoder), before):
@@ -2611,6 +2610,22 @@ def test_the_bc_row_is_inr_doms_start_bit_for_bit_and_the_privileged_row_sees_th
     assert not bc["actor"]["inputs.mean"].eq(0).all() and raw["inputs.mean"].eq(0).all() and raw["inputs.std"].eq(1).all()
     runs = m.probe_runs("installation", cfg, str(tmp_path), quiet)  # the probe reads the clouds of encoder rows only
     assert "untouched" not in runs["SAC on the true state (reference)"]
+
+def test_a_resume_keeps_the_anchor_its_checkpoint_had_whatever_ft_bc_steps_says_now(tmp_path, quick_demos):
+    """A cloned run resumed with ft_bc_steps=0 continues with its saved anchor; a run without a clone resumed with
+    ft_bc_steps > 0 gets none (not an anchor copied from a random actor)."""
+    state = m.PointNetVAE(short_cfg()).state_dict()
+    for steps, anchored in ((4, True), (0, False)):
+        cfg, out = short_cfg(ft_steps=30, ft_demos=2, ft_bc_steps=steps), str(tmp_path / str(steps))
+        m.fine_tune("installation", cfg, "no-contrastive", out, encoder_state=state, log=quiet)
+        saved = torch.load(Path(out) / "checkpoint.pt", weights_only=False)["agent"]["modules"]
+        assert ("anchor" in saved) == anchored
+        m.fine_tune("installation", cfg.replace(ft_steps=40, ft_bc_steps=4 - steps), "no-contrastive", out,
+                    encoder_state=state, resume=True, log=quiet)
+        resumed = torch.load(Path(out) / "checkpoint.pt", weights_only=False)["agent"]["modules"]
+        assert ("anchor" in resumed) == anchored
+        if anchored:
+            assert all(torch.equal(v, resumed["anchor"][k]) for k, v in saved["anchor"].items())
 
 def test_the_actor_clones_at_ft_bc_lr_and_fine_tunes_at_sac_lr_actor(tmp_path, monkeypatch, quick_demos):
     """Two distinguishable rates: every clone step sees ft_bc_lr, every online update sac_lr_actor."""

@@ -247,7 +247,7 @@ class StageII:  # Stage II: SAC, DTW key assignment, InfoNCE (Sec. III-C, IV-A)
     sac_tau: float = 0.005  # Polyak rate of the target Q heads
     sac_lr_critic: float = 3e-4  # Adam learning rate of the Q heads
     sac_lr_encoder: float = 3e-6  # Adam rate of the encoder in its critic and InfoNCE steps: fine-tuned slower (README)
-    sac_lr_actor: float = 3e-5  # Adam rate of the actor online: RLPD's half batch of demo rows is noisier (README)
+    sac_lr_actor: float = 3e-5  # Adam rate of the actor online: at 3e-4 it left the clone (README; no clone: 3e-4)
     sac_lr_alpha: float = 3e-4  # Adam learning rate of log(alpha)
     sac_init_alpha: float = 1e-3  # initial entropy temperature alpha: small beside Eq. (5)'s 100 (README)
     sac_log_std_min: float = -5.0  # lower bound of the actor's log standard deviation

@@ -4081,8 +4081,8 @@ class SACAgent:
         self.generator = torch.Generator().manual_seed(seed)  # on the CPU: a checkpoint loads on any device
         self.n_updates = 0
         self.clone_only_updates = 0  # the first updates in which the actor only clones (fine_tune sets it)
-        self.anchor: Actor | None = None  # frozen copies of the cloned start's actor and encoder (fine_tune
-        self.anchor_encoder: nn.Module | None = None  # sets them; sac_anchor)
+        self.anchor: Actor | None = None  # the cloned start's actor, frozen (make_anchor; sac_anchor)
+        self.anchor_encoder: nn.Module | None = None  # and the encoder it was cloned on
 
     def tensor(self, a) -> torch.Tensor:
         """An array as a float32 tensor on the agent's device."""
@@ -4435,7 +4435,9 @@ def load_checkpoint(path: str, cfg: Config, kind: str, run: dict | None = None) 
 def agent_state(agent: SACAgent) -> dict:
     modules = {"actor": agent.actor, "critic": agent.critic, "critic_target": agent.critic_target}
     if agent.anchor is not None:
-        modules.update(anchor=agent.anchor, **({"anchor_encoder": agent.anchor_encoder} if agent.has_encoder else {}))
+        modules["anchor"] = agent.anchor
+    if agent.anchor_encoder is not None:
+        modules["anchor_encoder"] = agent.anchor_encoder
     if agent.has_encoder:
         modules.update(encoder=agent.encoder, encoder_target=agent.encoder_target)
     return {"modules": {k: v.state_dict() for k, v in modules.items()},
